@@ -1,0 +1,3 @@
+from plc_mock.cli import main
+
+main()

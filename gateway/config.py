@@ -1,0 +1,495 @@
+"""The gateway's configuration: one TOML file, validated once at start.
+
+``load_config(path)`` reads the file, checks every key and value with
+pydantic and returns a frozen :class:`GatewayConfig`. Anything wrong (a TOML
+syntax error, an unknown key, a value of the wrong type or out of range, a
+duplicate robot name) raises one exception, :class:`ConfigError`, whose
+message names the file, the key as a dotted path (``robots[0].ams_port``)
+and the reason. Omitted keys take the defaults documented in
+``docs/CONFIG.md`` and on the fields below.
+
+Relative paths in the file (certificates, trust store, model directory)
+resolve against the folder that holds the config file, so a config and its
+``pki/`` folder can be moved together.
+
+OPC-UA user passwords are stored only as salted PBKDF2-SHA256 hashes,
+made with :func:`hash_password` (``python -m gateway.config hash-password``).
+
+Exceptions::
+
+    ValueError
+     └── ConfigError      (file, key, reason)
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import hmac
+import ipaddress
+import math
+import os
+import re
+import sys
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+from urllib.parse import urlparse
+
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+
+__all__ = [
+    "ConfigError",
+    "DetectorConfig",
+    "GatewayConfig",
+    "MetricsConfig",
+    "ModelsConfig",
+    "OpcUaConfig",
+    "OpcUaUser",
+    "RobotConfig",
+    "RuntimeConfig",
+    "SECURITY_POLICIES",
+    "hash_password",
+    "load_config",
+    "verify_password",
+]
+
+#: OPC-UA security policies the gateway may offer, always with SignAndEncrypt.
+#: Basic128Rsa15 and Basic256 are deprecated by the OPC Foundation and refused.
+SECURITY_POLICIES = ("Basic256Sha256", "Aes256_Sha256_RsaPss", "Aes128_Sha256_RsaOaep")
+
+_PASSWORD_SCHEME = "pbkdf2_sha256"
+#: 100 000 iterations cost ~25 ms on the CX-class target; the check runs inside
+#: the asyncio loop (asyncua's user manager is synchronous), so this is the
+#: trade-off between brute-force cost and a stall of the 100 Hz path at login.
+_DEFAULT_PBKDF2_ITERATIONS = 100_000
+_MIN_PBKDF2_ITERATIONS = 10_000
+_PASSWORD_HASH_RE = re.compile(
+    rf"^{_PASSWORD_SCHEME}\$(?P<iterations>[0-9]+)\$(?P<salt>[A-Za-z0-9+/=]+)\$(?P<digest>[A-Za-z0-9+/=]+)$"
+)
+
+
+class ConfigError(ValueError):
+    """A config file that cannot be used: names the file, the key and the reason."""
+
+    def __init__(self, file: Path | str, key: str, reason: str) -> None:
+        self.file = Path(file)
+        self.key = key
+        self.reason = reason
+        where = f"{self.file}: {key}" if key else f"{self.file}"
+        super().__init__(f"{where}: {reason}")
+
+
+# --------------------------------------------------------------------------- passwords
+
+
+def hash_password(password: str, *, iterations: int = _DEFAULT_PBKDF2_ITERATIONS) -> str:
+    """Return ``pbkdf2_sha256$<iterations>$<salt>$<digest>`` for ``password`` (16-byte salt)."""
+    if not password:
+        raise ValueError("an empty password cannot be hashed")
+    if iterations < _MIN_PBKDF2_ITERATIONS:
+        raise ValueError(f"iterations must be at least {_MIN_PBKDF2_ITERATIONS}")
+    salt = os.urandom(16)
+    digest = hashlib.pbkdf2_hmac("sha256", password.encode("utf-8"), salt, iterations)
+    return "$".join(
+        (
+            _PASSWORD_SCHEME,
+            str(iterations),
+            base64.b64encode(salt).decode(),
+            base64.b64encode(digest).decode(),
+        )
+    )
+
+
+def verify_password(password: str, password_hash: str) -> bool:
+    """True when ``password`` matches a hash made by :func:`hash_password` (constant-time compare)."""
+    match = _PASSWORD_HASH_RE.match(password_hash)
+    if match is None:
+        return False
+    salt = base64.b64decode(match["salt"])
+    expected = base64.b64decode(match["digest"])
+    actual = hashlib.pbkdf2_hmac("sha256", password.encode("utf-8"), salt, int(match["iterations"]))
+    return hmac.compare_digest(actual, expected)
+
+
+def _check_password_hash(value: str) -> str:
+    match = _PASSWORD_HASH_RE.match(value)
+    if match is None:
+        raise ValueError(
+            f"expected '{_PASSWORD_SCHEME}$<iterations>$<salt>$<digest>' as made by "
+            "`python -m gateway.config hash-password` (plain-text passwords are not accepted)"
+        )
+    if int(match["iterations"]) < _MIN_PBKDF2_ITERATIONS:
+        raise ValueError(f"at least {_MIN_PBKDF2_ITERATIONS} PBKDF2 iterations are required")
+    try:
+        salt = base64.b64decode(match["salt"], validate=True)
+        digest = base64.b64decode(match["digest"], validate=True)
+    except ValueError as exc:
+        raise ValueError("salt or digest is not valid base64") from exc
+    if len(salt) < 8 or len(digest) != 32:
+        raise ValueError("salt must be at least 8 bytes and the SHA-256 digest 32 bytes")
+    return value
+
+
+# --------------------------------------------------------------------------- field helpers
+
+
+def _resolve_path(value: Path, info: ValidationInfo) -> Path:
+    """Relative paths are taken from the config file's folder (passed as validation context)."""
+    base_dir = (info.context or {}).get("base_dir")
+    path = value.expanduser()
+    if not path.is_absolute() and base_dir is not None:
+        path = Path(base_dir) / path
+    return path
+
+
+def _check_ipv4(value: str) -> str:
+    try:
+        ipaddress.IPv4Address(value)
+    except ValueError:
+        raise ValueError(f"{value!r} is not an IPv4 address (four dotted numbers 0-255)") from None
+    return value
+
+
+def _check_ams_net_id(value: str) -> str:
+    parts = value.split(".")
+    if len(parts) != 6 or not all(
+        p.isdigit() and int(p) <= 255 and str(int(p)) == p for p in parts
+    ):
+        raise ValueError(
+            f"{value!r} is not an AMS Net ID (six dotted numbers 0-255, e.g. 5.12.34.56.1.1)"
+        )
+    return value
+
+
+def _check_opc_tcp_url(value: str) -> str:
+    url = urlparse(value)
+    if url.scheme != "opc.tcp" or not url.hostname:
+        raise ValueError(f"{value!r} is not an opc.tcp://HOST:PORT/PATH endpoint")
+    try:
+        port = url.port
+    except ValueError:
+        raise ValueError(f"{value!r} has an invalid port") from None
+    if port is None:
+        raise ValueError(f"{value!r} needs an explicit port (OPC-UA's usual one is 4840)")
+    return value
+
+
+def _check_finite(value: float) -> float:
+    if not math.isfinite(value):
+        raise ValueError("must be a finite number")
+    return value
+
+
+IPv4 = Annotated[str, AfterValidator(_check_ipv4)]
+AmsNetId = Annotated[str, AfterValidator(_check_ams_net_id)]
+OpcTcpUrl = Annotated[str, AfterValidator(_check_opc_tcp_url)]
+FiniteFloat = Annotated[float, AfterValidator(_check_finite)]
+#: Robot names become OPC-UA node ids (``CDPR.<robot>.Detector...``) and metric
+#: labels, so no dots, spaces or quotes.
+RobotName = Annotated[str, Field(pattern=r"^[A-Za-z][A-Za-z0-9_-]{0,31}$")]
+Port = Annotated[int, Field(ge=1, le=65535)]
+
+
+class _Section(BaseModel):
+    # validate_default: default paths must be resolved against the file's folder too.
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True, validate_default=True)
+
+
+# --------------------------------------------------------------------------- sections
+
+
+class OpcUaUser(_Section):
+    """One OPC-UA login. ``viewer`` may read and subscribe; ``operator`` may also call Recalibrate."""
+
+    name: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.@-]{1,64}$")]
+    role: Literal["viewer", "operator"]
+    password_hash: Annotated[str, AfterValidator(_check_password_hash)]
+
+    def __repr__(self) -> str:  # keep hashes out of logs
+        return f"OpcUaUser(name={self.name!r}, role={self.role!r})"
+
+    __str__ = __repr__
+
+
+class OpcUaConfig(_Section):
+    """``[opcua]``: the gateway's own OPC-UA flag server (INTERFACES.md section 4)."""
+
+    endpoint: OpcTcpUrl = "opc.tcp://0.0.0.0:4840/cdpr-gateway"
+    #: Must appear in the server certificate's subjectAltName; clients check it.
+    application_uri: Annotated[str, Field(pattern=r"^urn:\S+$")] = "urn:cdpr-gateway:server"
+    #: true: also offer SecurityPolicy None with anonymous, read-only access (demo/tests only).
+    allow_insecure_read: bool = False
+    security_policies: tuple[Literal[SECURITY_POLICIES], ...] = (
+        "Basic256Sha256",
+        "Aes256_Sha256_RsaPss",
+    )
+    certificate: Annotated[Path, AfterValidator(_resolve_path)] = Path("pki/server_cert.der")
+    private_key: Annotated[Path, AfterValidator(_resolve_path)] = Path("pki/server_key.pem")
+    trusted_dir: Annotated[Path, AfterValidator(_resolve_path)] = Path("pki/trusted")
+    users: tuple[OpcUaUser, ...] = ()
+    max_sessions: Annotated[int, Field(ge=1, le=100)] = 10
+    max_subscriptions: Annotated[int, Field(ge=1, le=1000)] = 20
+    session_timeout_s: Annotated[float, Field(ge=5.0, le=3600.0)] = 120.0
+
+    @field_validator("certificate", "private_key", "trusted_dir", mode="before")
+    @classmethod
+    def _path_from_string(cls, value: Any) -> Any:
+        # TOML has no path type; strict mode would refuse the plain string.
+        return Path(value) if isinstance(value, str) else value
+
+    @field_validator("security_policies", mode="before")
+    @classmethod
+    def _policies_from_list(cls, value: Any) -> Any:
+        return tuple(value) if isinstance(value, list) else value
+
+    @field_validator("users", mode="before")
+    @classmethod
+    def _users_from_list(cls, value: Any) -> Any:
+        return tuple(value) if isinstance(value, list) else value
+
+    @field_validator("security_policies")
+    @classmethod
+    def _unique_policies(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        if len(set(value)) != len(value):
+            raise ValueError("each security policy may be listed once")
+        return value
+
+    @field_validator("users")
+    @classmethod
+    def _unique_users(cls, value: tuple[OpcUaUser, ...]) -> tuple[OpcUaUser, ...]:
+        names = [user.name for user in value]
+        duplicates = sorted({name for name in names if names.count(name) > 1})
+        if duplicates:
+            raise ValueError(f"user name(s) {', '.join(duplicates)} appear more than once")
+        return value
+
+    @model_validator(mode="after")
+    def _some_endpoint(self) -> OpcUaConfig:
+        if not self.security_policies and not self.allow_insecure_read:
+            raise ValueError(
+                "security_policies is empty and allow_insecure_read is false: the server would offer no endpoint"
+            )
+        return self
+
+
+class DetectorConfig(_Section):
+    """``[detector]``: the method and its parameters (paper section 4; INTERFACES.md section 2)."""
+
+    method: Literal["adaptive", "paper", "no-update", "power"] = "adaptive"
+    M: Annotated[int, Field(ge=1, le=100)] = 5
+    S: Annotated[int, Field(ge=1, le=100_000)] = 100
+    gamma: Annotated[FiniteFloat, Field(gt=0.0, lt=1.0)] = 0.25
+    K_max: Annotated[int, Field(ge=1, le=20)] = 5
+    #: C of the paper, in seconds of anomaly-free data at a stop never seen before.
+    calibration_s: Annotated[FiniteFloat, Field(gt=0.0, le=3600.0)] = 10.0
+    #: Extra parameters of the chosen method (``[detector.params]``). Checked here for
+    #: shape (identifier keys, finite scalar values); the method refuses names it lacks.
+    params: dict[
+        Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")], bool | int | FiniteFloat | str
+    ] = {}
+
+    @field_validator("gamma", "calibration_s", mode="before")
+    @classmethod
+    def _int_is_float(cls, value: Any) -> Any:
+        # `calibration_s = 10` is a TOML integer; strict mode would refuse it.
+        return float(value) if isinstance(value, int) and not isinstance(value, bool) else value
+
+    @field_validator("params")
+    @classmethod
+    def _no_shadowing(cls, value: dict[str, Any]) -> dict[str, Any]:
+        named = {"method", "M", "S", "gamma", "K_max", "calibration_s"}
+        shadowed = sorted(named & value.keys())
+        if shadowed:
+            raise ValueError(
+                f"{', '.join(shadowed)} belong(s) in [detector] itself, not in [detector.params]"
+            )
+        return value
+
+
+class RobotConfig(_Section):
+    """``[[robots]]``: one robot and the PLC link that feeds it."""
+
+    name: RobotName = "cdpr1"
+    source: Literal["ads", "opcua"] = "ads"
+    ip: IPv4 = "127.0.0.1"
+    #: Defaults to ``<ip>.1.1``, TwinCAT's usual choice.
+    ams_net_id: AmsNetId | None = None
+    ams_port: Port = 851
+    #: The PLC's TF6100 OPC-UA server; needed when ``source = "opcua"``.
+    opcua_endpoint: OpcTcpUrl | None = None
+    #: How often the ring buffer is read; must stay well under its 512 samples (5.12 s).
+    poll_interval_s: Annotated[FiniteFloat, Field(gt=0.0, le=2.5)] = 0.05
+    #: How often ST_GatewayStatus is written; the PLC trips after a few missed heartbeats.
+    write_interval_s: Annotated[FiniteFloat, Field(gt=0.0, le=1.0)] = 0.1
+
+    @field_validator("poll_interval_s", "write_interval_s", mode="before")
+    @classmethod
+    def _int_is_float(cls, value: Any) -> Any:
+        return float(value) if isinstance(value, int) and not isinstance(value, bool) else value
+
+    @model_validator(mode="after")
+    def _defaults_and_source(self) -> RobotConfig:
+        if self.ams_net_id is None:
+            object.__setattr__(self, "ams_net_id", f"{self.ip}.1.1")
+        if self.source == "opcua" and self.opcua_endpoint is None:
+            raise ValueError("source = 'opcua' needs opcua_endpoint (the PLC's OPC-UA server)")
+        return self
+
+
+class RuntimeConfig(_Section):
+    """``[runtime]``: process-wide settings."""
+
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+
+
+class MetricsConfig(_Section):
+    """``[metrics]``: the Prometheus endpoint."""
+
+    enabled: bool = True
+    host: IPv4 = "127.0.0.1"
+    port: Port = 9851
+
+
+class ModelsConfig(_Section):
+    """``[models]``: where per-robot, per-stop detector models are persisted."""
+
+    directory: Annotated[Path, AfterValidator(_resolve_path)] = Path("models")
+
+    @field_validator("directory", mode="before")
+    @classmethod
+    def _path_from_string(cls, value: Any) -> Any:
+        return Path(value) if isinstance(value, str) else value
+
+
+class GatewayConfig(_Section):
+    """The whole file: one field per TOML section."""
+
+    opcua: OpcUaConfig = OpcUaConfig()
+    detector: DetectorConfig = DetectorConfig()
+    robots: tuple[RobotConfig, ...] = (RobotConfig(),)
+    runtime: RuntimeConfig = RuntimeConfig()
+    metrics: MetricsConfig = MetricsConfig()
+    models: ModelsConfig = ModelsConfig()
+
+    @model_validator(mode="before")
+    @classmethod
+    def _omitted_sections(cls, data: Any) -> Any:
+        # An omitted section is validated as an empty table, so that its defaults
+        # see the validation context (the config file's folder) like given keys do.
+        if isinstance(data, dict):
+            data = {
+                section: {} for section in ("opcua", "detector", "runtime", "metrics", "models")
+            } | data
+            data.setdefault("robots", [{}])
+        return data
+
+    @field_validator("robots", mode="before")
+    @classmethod
+    def _robots_from_list(cls, value: Any) -> Any:
+        return tuple(value) if isinstance(value, list) else value
+
+    @field_validator("robots")
+    @classmethod
+    def _robots_unique(cls, value: tuple[RobotConfig, ...]) -> tuple[RobotConfig, ...]:
+        if not value:
+            raise ValueError("at least one [[robots]] entry is needed")
+        names = [robot.name for robot in value]
+        duplicates = sorted({name for name in names if names.count(name) > 1})
+        if duplicates:
+            raise ValueError(f"robot name(s) {', '.join(duplicates)} appear more than once")
+        return value
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def _dotted(loc: tuple[int | str, ...]) -> str:
+    """pydantic's ``('robots', 0, 'ams_port')`` as ``robots[0].ams_port``."""
+    key = ""
+    for part in loc:
+        if isinstance(part, int):
+            key += f"[{part}]"
+        elif not key:
+            key = str(part)
+        else:
+            key += f".{part}"
+    return key
+
+
+def _reason(error: dict[str, Any]) -> str:
+    if error["type"] == "extra_forbidden":
+        return "unknown key (see docs/CONFIG.md for the keys this section takes)"
+    message = str(error["msg"])
+    message = message.removeprefix("Value error, ")
+    if error["type"] not in {"value_error", "assertion_error"} and "input" in error:
+        message += f" (got {error['input']!r})"
+    return message
+
+
+def load_config(path: str | os.PathLike[str]) -> GatewayConfig:
+    """Read and validate a gateway config file.
+
+    Raises :class:`ConfigError` (naming the file, the dotted key and the reason)
+    when the file is missing or unreadable, is not valid TOML, has an unknown
+    key, or a value of the wrong type or out of range. With several problems,
+    the message lists them all, one per line.
+    """
+    file = Path(path)
+    try:
+        text = file.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(file, "", f"cannot read the file ({exc.strerror or exc})") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(file, "", f"not UTF-8 text ({exc.reason} at byte {exc.start})") from exc
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        # Python 3.11 folds "(at line L, column C)" into the message; 3.14 adds attributes.
+        raise ConfigError(file, "", f"TOML syntax error: {exc}") from exc
+    try:
+        return GatewayConfig.model_validate(data, context={"base_dir": file.resolve().parent})
+    except ValidationError as exc:
+        errors = exc.errors()
+        first = errors[0]
+        error = ConfigError(file, _dotted(first["loc"]), _reason(first))
+        if len(errors) > 1:
+            more = "\n".join(f"{file}: {_dotted(e['loc'])}: {_reason(e)}" for e in errors[1:])
+            error.args = (f"{error.args[0]}\n{more}",)
+        raise error from None
+
+
+def _main(argv: list[str]) -> int:
+    """``python -m gateway.config hash-password`` | ``check FILE``."""
+    import getpass
+
+    if argv[:1] == ["hash-password"]:
+        password = getpass.getpass("password: ")
+        if password != getpass.getpass("again: "):
+            print("the two passwords differ", file=sys.stderr)
+            return 1
+        print(hash_password(password))
+        return 0
+    if len(argv) == 2 and argv[0] == "check":
+        try:
+            load_config(argv[1])
+        except ConfigError as exc:
+            print(exc, file=sys.stderr)
+            return 1
+        print(f"{argv[1]}: ok")
+        return 0
+    print("usage: python -m gateway.config hash-password | check FILE.toml", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(_main(sys.argv[1:]))

@@ -1,0 +1,497 @@
+"""The gateway's OPC-UA flag server: detector verdicts for HMIs and SCADA (INTERFACES.md §4).
+
+One asyncua server inside the gateway's asyncio loop. For each robot it
+holds ``Objects/CDPR/<robot>/Detector/`` with the variables of
+:data:`VARIABLES` and a ``Recalibrate`` method, under namespace
+``urn:cdpr-gateway`` with string node ids ``CDPR.<robot>.Detector.<Name>``.
+The runtime pushes a :class:`~gateway.status.RobotStatus` with
+:meth:`FlagServer.publish`; clients only ever read.
+
+Security (asyncua's own defaults are open, so each is set explicitly):
+
+- endpoints: the configured policies (Basic256Sha256, Aes256_Sha256_RsaPss)
+  with SignAndEncrypt only; SecurityPolicy None only when
+  ``allow_insecure_read`` is set, and on that channel nobody may do more
+  than read, browse and subscribe, whatever user they log in as;
+- the server certificate and key are created on first start if both are
+  missing (RSA 2048, self-signed, application URI in the subjectAltName)
+  and reused afterwards;
+- a client certificate must be in the trust store (``trusted_dir``) both
+  to open a session and to log in with a user name;
+- users come from the config with salted password hashes; ``viewer`` may
+  read, ``operator`` may also call Recalibrate; anonymous is refused unless
+  ``allow_insecure_read``; no user ever gets asyncua's Admin role;
+- nobody may write (Write service refused, AccessLevel CurrentRead);
+- TCP connections (one session each), subscriptions and session timeouts
+  are bounded.
+
+Exceptions::
+
+    RuntimeError
+     └── FlagServerError   (bad PKI or user setup, cannot bind, unknown robot)
+"""
+
+from __future__ import annotations
+
+import datetime
+import ipaddress
+import logging
+import os
+import socket
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+from urllib.parse import urlparse
+
+from asyncua import Server, ua
+from asyncua.crypto import cert_gen
+from asyncua.crypto.permission_rules import USER_TYPES, PermissionRuleset, User, UserRole
+from asyncua.crypto.security_policies import SecurityPolicyNone
+from asyncua.crypto.truststore import TrustStore
+from asyncua.crypto.validator import CertificateValidator, CertificateValidatorOptions
+from cryptography import x509
+from cryptography.hazmat.primitives import serialization
+from cryptography.x509.oid import ExtendedKeyUsageOID
+
+from gateway.config import OpcUaConfig, hash_password, verify_password
+from gateway.status import RobotStatus
+
+__all__ = ["NAMESPACE_URI", "VARIABLES", "FlagServer", "FlagServerError", "node_id_string"]
+
+_logger = logging.getLogger(__name__)
+
+NAMESPACE_URI = "urn:cdpr-gateway"
+
+#: Browse name -> (RobotStatus field, variant type, array length or None).
+VARIABLES: dict[str, tuple[str, ua.VariantType, int | None]] = {
+    "Anomaly": ("anomaly", ua.VariantType.Boolean, None),
+    "SafeToProceed": ("safe_to_proceed", ua.VariantType.Boolean, None),
+    # PLC REAL: a Python float would become a Double variant.
+    "RelativeDistance": ("relative_distance", ua.VariantType.Float, None),
+    "State": ("state", ua.VariantType.String, None),
+    "ModelUpdates": ("model_updates", ua.VariantType.UInt32, None),
+    "Heartbeat": ("heartbeat", ua.VariantType.UInt32, None),
+    "SamplesProcessed": ("samples_processed", ua.VariantType.UInt64, None),
+    "SamplesLost": ("samples_lost", ua.VariantType.UInt64, None),
+    "StopId": ("stop_id", ua.VariantType.UInt16, None),
+    "MotorContribution": ("motor_contribution", ua.VariantType.Float, 4),
+}
+
+_POLICY_TYPES = {
+    "Basic256Sha256": ua.SecurityPolicyType.Basic256Sha256_SignAndEncrypt,
+    "Aes256_Sha256_RsaPss": ua.SecurityPolicyType.Aes256Sha256RsaPss_SignAndEncrypt,
+    "Aes128_Sha256_RsaOaep": ua.SecurityPolicyType.Aes128Sha256RsaOaep_SignAndEncrypt,
+}
+
+#: A connection that has not activated a session by then is closed (asyncua: 30 s).
+_ACTIVATION_GRACE_S = 10.0
+_CERT_VALID_DAYS = 5 * 365
+
+
+class FlagServerError(RuntimeError):
+    """The flag server cannot start or was asked something impossible; the message says why."""
+
+
+def node_id_string(robot_name: str, name: str = "") -> str:
+    """The string part of a node id: ``CDPR.<robot>.Detector[.<name>]``."""
+    base = f"CDPR.{robot_name}.Detector"
+    return f"{base}.{name}" if name else base
+
+
+# --------------------------------------------------------------------------- access control
+
+
+def _request_ids(*object_ids: int) -> frozenset[ua.NodeId]:
+    return frozenset(ua.NodeId(i) for i in object_ids)
+
+
+_WRITE_AND_CALL = _request_ids(
+    ua.ObjectIds.WriteRequest_Encoding_DefaultBinary,
+    ua.ObjectIds.CallRequest_Encoding_DefaultBinary,
+    ua.ObjectIds.HistoryReadRequest_Encoding_DefaultBinary,
+)
+#: Session handling, read, browse and subscribe; asyncua's "user" set minus writes and calls.
+_VIEWER_REQUESTS = frozenset(ua.NodeId(i) for i in USER_TYPES) - _WRITE_AND_CALL
+_OPERATOR_REQUESTS = _VIEWER_REQUESTS | _request_ids(
+    ua.ObjectIds.CallRequest_Encoding_DefaultBinary
+)
+
+
+@dataclass
+class _GatewayUser(User):
+    """asyncua's User plus our role; asyncua's own role stays User (never Admin)."""
+
+    gateway_role: str = "viewer"
+
+
+class _RoleRuleset(PermissionRuleset):
+    """Which services each gateway role may use; Write and node management are in no set."""
+
+    def __init__(self, *, read_only: bool) -> None:
+        self._read_only = read_only
+
+    def check_validity(self, user: User, action_type_id: ua.NodeId, body: Any) -> bool:
+        role = getattr(user, "gateway_role", None)
+        if role == "operator" and not self._read_only:
+            return action_type_id in _OPERATOR_REQUESTS
+        if role in ("viewer", "operator"):
+            return action_type_id in _VIEWER_REQUESTS
+        return False  # not (yet) logged in through our user manager
+
+
+class _ConfigUserManager:
+    """Checks logins against the config's users; see the module docstring for the rules."""
+
+    def __init__(self, config: OpcUaConfig, trust_store: TrustStore | None) -> None:
+        self._users = {user.name: user for user in config.users}
+        # Checked for unknown names too, so a login takes as long either way.
+        self._dummy_hash = hash_password(os.urandom(16).hex())
+        self._anonymous_ok = config.allow_insecure_read
+        self._trust_store = trust_store
+
+    def get_user(
+        self,
+        iserver: Any,
+        username: str | None = None,
+        password: str | None = None,
+        certificate: bytes | None = None,
+    ) -> User | None:
+        if username is None:
+            if self._anonymous_ok:
+                return _GatewayUser(
+                    role=UserRole.Anonymous, name="anonymous", gateway_role="viewer"
+                )
+            _logger.warning("OPC-UA: anonymous login refused")
+            return None
+        # Trust is checked before the (costly) password hash, so untrusted peers cost nothing.
+        if not certificate or self._trust_store is None:
+            _logger.warning("OPC-UA: login of %r refused: needs a secure channel", username)
+            return None
+        if not self._trust_store.validate(x509.load_der_x509_certificate(certificate)):
+            _logger.warning("OPC-UA: login of %r refused: client certificate not trusted", username)
+            return None
+        user = self._users.get(username)
+        matches = verify_password(password or "", user.password_hash if user else self._dummy_hash)
+        if user is None or not matches:
+            _logger.warning("OPC-UA: login of %r refused: unknown user or wrong password", username)
+            return None
+        _logger.info("OPC-UA: %r logged in as %s", username, user.role)
+        return _GatewayUser(role=UserRole.User, name=username, gateway_role=user.role)
+
+
+class _LockedDownServer(Server):
+    """asyncua Server whose None endpoint (if any) is read-only for every user."""
+
+    async def _setup_server_nodes(self) -> None:
+        # asyncua gives all endpoints one permission ruleset; the None channel is
+        # unauthenticated, so it gets the read-only one whatever the user.
+        await super()._setup_server_nodes()
+        for factory in self._policies:
+            if factory.cls is SecurityPolicyNone:
+                factory.permission_ruleset = _RoleRuleset(read_only=True)
+
+
+# --------------------------------------------------------------------------- PKI
+
+
+def _endpoint_host(endpoint: str) -> str:
+    return urlparse(endpoint).hostname or "localhost"
+
+
+def _ensure_server_certificate(config: OpcUaConfig) -> None:
+    """Create the key and self-signed certificate if both are missing; check them otherwise."""
+    cert_path, key_path = config.certificate, config.private_key
+    if not cert_path.exists() and not key_path.exists():
+        _create_server_certificate(config)
+        return
+    for path, key in ((cert_path, "opcua.certificate"), (key_path, "opcua.private_key")):
+        if not path.is_file():
+            raise FlagServerError(
+                f"{key} = {path} is missing while its partner exists; restore it, or delete both "
+                "to have a new certificate made (clients must then trust the new one)"
+            )
+    try:
+        cert = x509.load_der_x509_certificate(cert_path.read_bytes())
+        key = serialization.load_pem_private_key(key_path.read_bytes(), password=None)
+    except (OSError, ValueError) as exc:
+        raise FlagServerError(
+            f"cannot load the server certificate or key ({cert_path}, {key_path}): {exc}"
+        ) from exc
+    if cert.public_key().public_numbers() != key.public_key().public_numbers():  # type: ignore[union-attr]
+        raise FlagServerError(
+            f"opcua.private_key {key_path} does not belong to opcua.certificate {cert_path}"
+        )
+    if cert.not_valid_after_utc < datetime.datetime.now(datetime.UTC):
+        raise FlagServerError(
+            f"opcua.certificate {cert_path} expired on {cert.not_valid_after_utc:%Y-%m-%d}"
+        )
+    san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    if config.application_uri not in san.get_values_for_type(x509.UniformResourceIdentifier):
+        raise FlagServerError(
+            f"opcua.certificate {cert_path} is not for opcua.application_uri {config.application_uri!r}"
+        )
+
+
+def _create_server_certificate(config: OpcUaConfig) -> None:
+    hostname = socket.gethostname()
+    alt_names: list[x509.GeneralName] = [
+        x509.UniformResourceIdentifier(config.application_uri),
+        x509.DNSName(hostname),
+    ]
+    host = _endpoint_host(config.endpoint)
+    try:
+        alt_names.append(x509.IPAddress(ipaddress.ip_address(host)))
+    except ValueError:
+        if host != hostname:
+            alt_names.append(x509.DNSName(host))
+    key = cert_gen.generate_private_key()
+    cert = cert_gen.generate_self_signed_app_certificate(
+        key,
+        "cdpr-gateway",
+        {"organizationName": "cdpr-gateway"},
+        alt_names,
+        extended=[ExtendedKeyUsageOID.SERVER_AUTH],
+        days=_CERT_VALID_DAYS,
+    )
+    config.private_key.parent.mkdir(parents=True, exist_ok=True)
+    config.certificate.parent.mkdir(parents=True, exist_ok=True)
+    # The key is written owner-only from the first byte.
+    fd = os.open(config.private_key, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "wb") as key_file:
+        key_file.write(cert_gen.dump_private_key_as_pem(key))
+    config.certificate.write_bytes(cert.public_bytes(serialization.Encoding.DER))
+    _logger.info(
+        "OPC-UA: created server certificate %s for %s", config.certificate, config.application_uri
+    )
+
+
+async def _load_trust_store(trusted_dir: Path) -> tuple[TrustStore, int]:
+    if not trusted_dir.is_dir():
+        return TrustStore([], []), 0
+    store = TrustStore([trusted_dir], [])
+    await store.load()
+    count = sum(1 for p in trusted_dir.iterdir() if p.suffix.lower() in (".der", ".pem"))
+    return store, count
+
+
+# --------------------------------------------------------------------------- server
+
+
+class FlagServer:
+    """The OPC-UA flag server for a set of robots.
+
+    ``on_recalibrate(robot_name)`` is called (in the event loop, so keep it
+    short: set a flag, queue a request) when an operator calls a robot's
+    Recalibrate method. Use as ``async with FlagServer(...) as server:``
+    or call :meth:`start` and :meth:`stop`.
+    """
+
+    def __init__(
+        self,
+        config: OpcUaConfig,
+        robot_names: Sequence[str],
+        on_recalibrate: Callable[[str], None] | None = None,
+    ) -> None:
+        if len(set(robot_names)) != len(robot_names) or not robot_names:
+            raise FlagServerError(
+                f"robot names must be distinct and at least one: {list(robot_names)}"
+            )
+        self.config = config
+        self.robot_names = tuple(robot_names)
+        self._on_recalibrate = on_recalibrate
+        self._server: _LockedDownServer | None = None
+        self._namespace_index = 0
+        # robot -> [(node id, RobotStatus field, variant type)], built at start.
+        self._writes: dict[str, list[tuple[ua.NodeId, str, ua.VariantType]]] = {}
+
+    @property
+    def namespace_index(self) -> int:
+        """Index of ``urn:cdpr-gateway`` in the server's namespace array (valid after start)."""
+        return self._namespace_index
+
+    @property
+    def endpoint(self) -> str:
+        return self.config.endpoint
+
+    async def __aenter__(self) -> FlagServer:
+        await self.start()
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        await self.stop()
+
+    async def start(self) -> None:
+        """Build the address space, apply the security settings and listen.
+
+        Raises :class:`FlagServerError` when the secure setup is incomplete
+        (empty trust store or no users without ``allow_insecure_read``, a
+        broken certificate/key pair) or the endpoint cannot be bound.
+        """
+        if self._server is not None:
+            raise FlagServerError("the flag server is already running")
+        config = self.config
+        secure = bool(config.security_policies)
+        trust_store: TrustStore | None = None
+        if secure:
+            trust_store, trusted_count = await _load_trust_store(config.trusted_dir)
+            if trusted_count == 0:
+                message = (
+                    f"opcua.trusted_dir {config.trusted_dir} holds no client certificate (.der/.pem): "
+                    "no client could use the secure endpoints; copy each client's certificate there"
+                )
+                if not config.allow_insecure_read:
+                    raise FlagServerError(message)
+                _logger.warning("OPC-UA: %s", message)
+            if not config.users and not config.allow_insecure_read:
+                raise FlagServerError(
+                    "opcua.users is empty: nobody could log in to the secure endpoints"
+                )
+
+        server = _LockedDownServer(user_manager=_ConfigUserManager(config, trust_store))
+        await server.init()
+        server.set_endpoint(config.endpoint)
+        server.set_server_name("cdpr-gateway")
+        server.product_uri = NAMESPACE_URI
+        server.application_type = ua.ApplicationType.Server
+        await server.set_application_uri(config.application_uri)
+        server.allow_remote_admin(False)
+        self._bound_limits(server)
+
+        policies = [_POLICY_TYPES[name] for name in config.security_policies]
+        tokens: list[type] = [ua.UserNameIdentityToken] if secure else []
+        if config.allow_insecure_read:
+            policies.append(ua.SecurityPolicyType.NoSecurity)
+            tokens.append(ua.AnonymousIdentityToken)
+        server.set_security_policy(policies, permission_ruleset=_RoleRuleset(read_only=False))
+        server.set_identity_tokens(tokens)
+        if secure:
+            _ensure_server_certificate(config)
+            await server.load_certificate(str(config.certificate))
+            await server.load_private_key(str(config.private_key))
+            server.set_certificate_validator(
+                CertificateValidator(
+                    CertificateValidatorOptions.TRUSTED_VALIDATION
+                    | CertificateValidatorOptions.PEER_CLIENT,
+                    trust_store,
+                )
+            )
+
+        self._namespace_index = await server.register_namespace(NAMESPACE_URI)
+        await self._build_address_space(server)
+        try:
+            await server.start()
+        except OSError as exc:
+            raise FlagServerError(
+                f"opcua.endpoint {config.endpoint}: cannot listen ({exc.strerror or exc})"
+            ) from exc
+        self._server = server
+        for robot in self.robot_names:
+            await self.publish(robot, RobotStatus())
+        _logger.info(
+            "OPC-UA flag server on %s (policies: %s%s)",
+            config.endpoint,
+            ", ".join(config.security_policies) or "-",
+            ", None read-only" if config.allow_insecure_read else "",
+        )
+
+    def _bound_limits(self, server: Server) -> None:
+        iserver = server.iserver
+        # One session per TCP connection is how clients work; the connection cap is per server
+        # (asyncua's own session counter is process-wide, so it is left alone).
+        iserver.max_connections = self.config.max_sessions
+        iserver.max_subscriptions = self.config.max_subscriptions
+        iserver.max_session_timeout_ms = self.config.session_timeout_s * 1000.0
+        iserver.max_pending_activation_seconds = _ACTIVATION_GRACE_S
+
+    async def _build_address_space(self, server: Server) -> None:
+        idx = self._namespace_index
+        root = await server.nodes.objects.add_folder(
+            ua.NodeId("CDPR", idx), ua.QualifiedName("CDPR", idx)
+        )
+        for robot in self.robot_names:
+            robot_node = await root.add_object(
+                ua.NodeId(f"CDPR.{robot}", idx), ua.QualifiedName(robot, idx)
+            )
+            detector = await robot_node.add_object(
+                ua.NodeId(node_id_string(robot), idx), ua.QualifiedName("Detector", idx)
+            )
+            writes = []
+            initial = RobotStatus()
+            for name, (field, vtype, length) in VARIABLES.items():
+                node_id = ua.NodeId(node_id_string(robot, name), idx)
+                await detector.add_variable(
+                    node_id, ua.QualifiedName(name, idx), self._value(initial, field), vtype
+                )
+                if length is not None:  # declare the fixed array shape for clients
+                    for attr, variant in (
+                        (ua.AttributeIds.ValueRank, ua.Variant(1, ua.VariantType.Int32)),
+                        (ua.AttributeIds.ArrayDimensions, ua.Variant([length], ua.VariantType.UInt32)),
+                    ):
+                        await server.write_attribute_value(node_id, ua.DataValue(variant), attr)
+                writes.append((node_id, field, vtype))
+            self._writes[robot] = writes
+            await detector.add_method(
+                ua.NodeId(node_id_string(robot, "Recalibrate"), idx),
+                ua.QualifiedName("Recalibrate", idx),
+                self._recalibrate_handler(robot),
+                [],
+                [],
+            )
+
+    def _recalibrate_handler(self, robot: str) -> Callable[..., Any]:
+        async def recalibrate(parent: ua.NodeId) -> list[ua.Variant]:
+            # Reached only by operators on a secure channel (see _RoleRuleset).
+            _logger.info("OPC-UA: Recalibrate called for %s", robot)
+            if self._on_recalibrate is not None:
+                self._on_recalibrate(robot)
+            return []
+
+        return recalibrate
+
+    @staticmethod
+    def _value(status: RobotStatus, field: str) -> Any:
+        value = getattr(status, field)
+        if field == "state":
+            return value.name
+        if field == "motor_contribution":
+            return list(value)
+        return value
+
+    async def publish(self, robot_name: str, status: RobotStatus) -> None:
+        """Write every variable of one robot from ``status`` (typed variants, one timestamp).
+
+        Writes go straight into the address space (no client round trip) and
+        feed subscriptions. Raises :class:`FlagServerError` for an unknown
+        robot or when the server is not running.
+        """
+        if self._server is None:
+            raise FlagServerError("publish before start (or after stop)")
+        writes = self._writes.get(robot_name)
+        if writes is None:
+            raise FlagServerError(
+                f"unknown robot {robot_name!r}; known: {', '.join(self.robot_names)}"
+            )
+        now = datetime.datetime.now(datetime.UTC)
+        aspace = self._server.iserver.aspace
+        for node_id, field, vtype in writes:
+            value = ua.DataValue(
+                ua.Variant(self._value(status, field), vtype),
+                SourceTimestamp=now,
+                ServerTimestamp=now,
+            )
+            result = await aspace.write_attribute_value(node_id, ua.AttributeIds.Value, value)
+            if not result.is_good():  # a type slip here is a bug, not a runtime condition
+                raise FlagServerError(f"publishing {node_id.to_string()} failed: {result.name}")
+
+    async def stop(self) -> None:
+        """Close every session and stop listening. Safe to call twice."""
+        server, self._server = self._server, None
+        if server is not None:
+            await server.stop()

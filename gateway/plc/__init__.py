@@ -1,0 +1,42 @@
+"""The gateway's link to the PLC: sources that read torque samples, the sink that writes verdicts.
+
+Data flows PLC -> source -> detector -> sinks. Modules:
+
+- :mod:`gateway.plc.layout`: the wire contract (symbol names, byte layouts).
+- :mod:`gateway.plc.stream`: what sources yield (SampleBatch with gap
+  accounting, LinkDown/LinkUp) and the sequence tracker behind it.
+- :mod:`gateway.plc.ads_link`: ADS via pyads (AdsLink, AdsSource, AdsSink).
+- :mod:`gateway.plc.opcua_source`: the same batches from TF6100-style OPC-UA nodes.
+- :mod:`gateway.plc.errors`: the exception tree.
+
+See docs/PLC_LINK.md.
+"""
+
+from gateway.plc.ads_link import AdsLink, AdsSink, AdsSource, Backoff
+from gateway.plc.errors import (
+    PlcLinkError,
+    PlcNotRunning,
+    PlcProtocolError,
+    PlcUnreachable,
+    WriteNotAllowed,
+)
+from gateway.plc.layout import GatewayStatusRecord
+from gateway.plc.stream import Gap, LinkDown, LinkUp, SampleBatch, SourceEvent
+
+__all__ = [
+    "AdsLink",
+    "AdsSink",
+    "AdsSource",
+    "Backoff",
+    "Gap",
+    "GatewayStatusRecord",
+    "LinkDown",
+    "LinkUp",
+    "PlcLinkError",
+    "PlcNotRunning",
+    "PlcProtocolError",
+    "PlcUnreachable",
+    "SampleBatch",
+    "SourceEvent",
+    "WriteNotAllowed",
+]

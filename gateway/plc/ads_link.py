@@ -1,0 +1,456 @@
+"""The ADS link to one TwinCAT PLC: ring-buffer source and verdict sink (pyads).
+
+One :class:`AdsLink` per PLC owns the pyads ``Connection``, a single worker
+thread that runs every blocking pyads call (one AMS port has one pending
+request at a time, so calls are serialised there), the resolved symbols and
+the reconnect backoff. On top of it:
+
+- :class:`AdsSource` polls every ``poll_interval_s`` with ONE ADS sum read of
+  the symbol version, ``nSampleCount``, ``aTorqueBuffer``, ``bAtStop`` and
+  ``nStopId`` (one request: all five values from the same PLC cycle), checks
+  the ADS state (``is_open`` lies) and yields :class:`~gateway.plc.stream.SampleBatch`
+  values with exact gap accounting, and link events when the link breaks and
+  comes back.
+- :class:`AdsSink` writes ``ST_GatewayStatus`` in ONE ADS write by handle,
+  owns the heartbeat (+1 on every write, skipping 0), and writes a last
+  not-safe verdict on shutdown.
+
+Any failure closes the connection; the next call reconnects when the
+jittered exponential backoff (0.1 s doubling to 2 s) allows, re-resolving
+symbols and re-creating handles, since a PLC restart or online change makes
+them stale. A change of the PLC's symbol version (online change) is treated
+the same way. Errors are the ones of :mod:`gateway.plc.errors`.
+
+Only symbols in :data:`gateway.plc.layout.WRITABLE_SYMBOLS` can be written;
+anything else raises :class:`~gateway.plc.errors.WriteNotAllowed` before a
+byte is sent.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import ctypes
+import random
+import time
+from collections.abc import AsyncIterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+import pyads
+from pyads import constants
+from pyads.structs import SAdsSumRequest, SAdsSymbolEntry
+
+from gateway.plc.errors import (
+    PlcLinkError,
+    PlcNotRunning,
+    PlcProtocolError,
+    PlcUnreachable,
+    WriteNotAllowed,
+    from_ads_error,
+)
+from gateway.plc.layout import (
+    AT_STOP,
+    GATEWAY_STATUS,
+    SAMPLE_COUNT,
+    STOP_ID,
+    SYMBOL_SIZES,
+    TORQUE_BUFFER,
+    UDINT_MODULUS,
+    WRITABLE_SYMBOLS,
+    GatewayStatusRecord,
+    decode_ring,
+    encode_gateway_status,
+)
+from gateway.plc.stream import LinkDown, LinkUp, SampleBatch, SequenceTracker, SourceEvent
+from gateway.status import DetectorState, RobotStatus
+
+__all__ = ["AdsLink", "AdsSink", "AdsSource", "Backoff"]
+
+ADS_STATE_RUN = constants.ADSSTATE_RUN
+_SYMBOL_VERSION_SIZE = 1  # USINT at ADSIGRP_SYM_VERSION / 0, bumped by every online change
+_POLLED_SYMBOLS = (SAMPLE_COUNT, TORQUE_BUFFER, AT_STOP, STOP_ID)  # sum-read order
+
+
+class Backoff:
+    """Jittered exponential delays: ``initial_s`` doubling up to ``max_s``.
+
+    Each delay is drawn uniformly from the upper half of the current step, so
+    several gateways do not reconnect in lockstep and no delay exceeds ``max_s``.
+    """
+
+    def __init__(self, initial_s: float = 0.1, max_s: float = 2.0, seed: int | None = None):
+        if not 0 < initial_s <= max_s:
+            raise ValueError(f"need 0 < initial_s <= max_s, got {initial_s}, {max_s}")
+        self.initial_s = initial_s
+        self.max_s = max_s
+        self._attempt = 0
+        self._random = random.Random(seed)
+
+    def next_delay_s(self) -> float:
+        step_s = min(self.max_s, self.initial_s * 2.0**self._attempt)
+        self._attempt = min(self._attempt + 1, 64)
+        return self._random.uniform(step_s / 2, step_s)
+
+    def reset(self) -> None:
+        self._attempt = 0
+
+
+@dataclass(frozen=True)
+class _Snapshot:
+    """One consistent read of the polled symbols."""
+
+    sample_count: int
+    ring: np.ndarray
+    at_stop: bool
+    stop_id: int
+
+
+class _Session:
+    """One open pyads connection with its resolved symbols; lives in the worker thread."""
+
+    def __init__(self, link: AdsLink) -> None:
+        self.connection = pyads.Connection(link.ams_net_id, link.ams_port, link.ip)
+        self.connection.open()
+        try:
+            self.connection.set_timeout(int(link.request_timeout_s * 1000))
+            self.check_running()
+            requests = []
+            if link.check_symbol_version:
+                self.symbol_version = self._read_symbol_version()
+                requests.append(
+                    (constants.ADSIGRP_SYM_VERSION, 0, _SYMBOL_VERSION_SIZE)
+                )
+            for name in _POLLED_SYMBOLS:
+                entry = self._symbol_entry(name)
+                requests.append((entry.iGroup, entry.iOffs, SYMBOL_SIZES[name]))
+            self._sum_request = (SAdsSumRequest * len(requests))()
+            for slot, (group, offset, size) in zip(self._sum_request, requests, strict=True):
+                slot.iGroup, slot.iOffset, slot.size = group, offset, size
+            self._sizes = [size for _, _, size in requests]
+            self._has_version = link.check_symbol_version
+            self.handles: dict[str, int] = {}
+            for name in sorted(WRITABLE_SYMBOLS):
+                self._symbol_entry(name)  # size check before we ever write
+                self.handles[name] = self.connection.get_handle(name)
+        except BaseException:
+            self.close()
+            raise
+
+    def _symbol_entry(self, name: str) -> SAdsSymbolEntry:
+        entry = self.connection.read_write(
+            constants.ADSIGRP_SYM_INFOBYNAMEEX, 0, SAdsSymbolEntry, name, pyads.PLCTYPE_STRING
+        )
+        if entry.size != SYMBOL_SIZES[name]:
+            raise PlcProtocolError(
+                f"{name}: PLC symbol is {entry.size} bytes ({entry.symbol_type}), "
+                f"the contract says {SYMBOL_SIZES[name]}"
+            )
+        return entry
+
+    def _read_symbol_version(self) -> int:
+        return int(
+            self.connection.read(constants.ADSIGRP_SYM_VERSION, 0, pyads.PLCTYPE_USINT)
+        )
+
+    def check_running(self) -> None:
+        ads_state, _device_state = self.connection.read_state()
+        if ads_state != ADS_STATE_RUN:
+            raise PlcNotRunning(f"PLC ADS state is {ads_state}, not RUN ({ADS_STATE_RUN})")
+
+    def read_snapshot(self) -> _Snapshot:
+        self.check_running()
+        response = self.connection.read_write(
+            constants.ADSIGRP_SUMUP_READ,
+            len(self._sum_request),
+            None,
+            self._sum_request,
+            None,
+            check_length=False,
+        )
+        data = bytes(response)
+        n = len(self._sizes)
+        errors = np.frombuffer(data, dtype="<u4", count=n)
+        if errors.any():
+            raise PlcProtocolError(f"sum read: ADS error codes per symbol {errors.tolist()}")
+        offsets = np.cumsum([4 * n, *self._sizes])
+        values = [data[offsets[i] : offsets[i + 1]] for i in range(n)]
+        if self._has_version:
+            version = values.pop(0)[0]
+            if version != self.symbol_version:
+                raise PlcProtocolError(
+                    f"PLC symbol version changed {self.symbol_version} -> {version} "
+                    "(online change): symbols must be resolved again"
+                )
+        count, ring, at_stop, stop_id = values
+        return _Snapshot(
+            sample_count=int.from_bytes(count, "little"),
+            ring=decode_ring(ring),
+            at_stop=bool(at_stop[0]),
+            stop_id=int.from_bytes(stop_id, "little"),
+        )
+
+    def write(self, name: str, data: bytes) -> None:
+        self.connection.write(
+            constants.ADSIGRP_SYM_VALBYHND,
+            self.handles[name],
+            data,
+            ctypes.c_ubyte * len(data),
+        )
+
+    def close(self) -> None:
+        # Handles die with the PLC-side session; releasing them on a dead link
+        # would only wait for timeouts.
+        try:
+            self.connection.close()
+        except (pyads.ADSError, OSError):
+            pass
+
+
+class AdsLink:
+    """The ADS connection to one PLC, shared by its source and sink.
+
+    ``ams_net_id``/``ams_port``/``ip`` address the PLC (port 851 = PLC runtime 1).
+    ``request_timeout_s`` bounds every ADS request, so a dead PLC is noticed
+    within one poll plus this. ``local_ams_net_id`` sets this process's AMS Net
+    ID (Linux AdsLib router, process-wide; the PLC needs a route to it).
+    ``check_symbol_version=False`` is for ADS servers that do not serve
+    ADSIGRP_SYM_VERSION; online changes are then not detected.
+
+    One AdsLink per PLC per process: the Linux AdsLib router keeps one route
+    per AMS Net ID, and closing a second connection would drop the first's.
+    """
+
+    def __init__(
+        self,
+        ams_net_id: str,
+        ip: str,
+        ams_port: int = 851,
+        *,
+        request_timeout_s: float = 0.5,
+        check_symbol_version: bool = True,
+        local_ams_net_id: str | None = None,
+        backoff: Backoff | None = None,
+    ) -> None:
+        self.ams_net_id = ams_net_id
+        self.ip = ip
+        self.ams_port = ams_port
+        self.request_timeout_s = request_timeout_s
+        self.check_symbol_version = check_symbol_version
+        self.local_ams_net_id = local_ams_net_id
+        self.backoff = backoff or Backoff()
+        self.reconnects = 0  # successful connects after the first
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"ads-{ip}")
+        self._session: _Session | None = None
+        self._connect_lock = asyncio.Lock()
+        self._retry_at_s = 0.0  # time.monotonic() before which no reconnect is tried
+        self._last_error: PlcLinkError | None = None
+        self._ever_connected = False
+
+    def __repr__(self) -> str:
+        return f"AdsLink({self.ams_net_id}:{self.ams_port} at {self.ip})"
+
+    @property
+    def connected(self) -> bool:
+        """True between a successful connect and the next failure (our own flag)."""
+        return self._session is not None
+
+    def seconds_until_retry(self) -> float:
+        return max(0.0, self._retry_at_s - time.monotonic())
+
+    async def ensure_connected(self, *, ignore_backoff: bool = False) -> None:
+        """Connect if not connected, unless the backoff says not yet.
+
+        Raises PlcUnreachable immediately while waiting out the backoff (with
+        the last error as cause), or the error of the connect attempt.
+        """
+        async with self._connect_lock:
+            if self._session is not None:
+                return
+            if not ignore_backoff and time.monotonic() < self._retry_at_s:
+                raise PlcUnreachable(
+                    f"{self}: link down, next reconnect in {self.seconds_until_retry():.2f} s"
+                ) from self._last_error
+            try:
+                self._session = await self._in_worker(f"{self}: connect", self._open_session)
+            except PlcLinkError as error:
+                self._note_failure(error)
+                raise
+            if self._ever_connected:
+                self.reconnects += 1
+            self._ever_connected = True
+
+    def _open_session(self) -> _Session:
+        if self.local_ams_net_id is not None:
+            pyads.set_local_address(self.local_ams_net_id)
+        return _Session(self)
+
+    async def read_snapshot(self) -> _Snapshot:
+        """One sum read of the polled symbols after an ADS state check."""
+        session = self._require_session()
+        return await self._checked(f"{self}: read", session.read_snapshot)
+
+    async def write_symbol(self, name: str, data: bytes) -> None:
+        """Write ``data`` to a whitelisted symbol in one ADS write by handle.
+
+        Raises WriteNotAllowed (nothing sent) for any other symbol, ValueError
+        for a wrong size, and the link errors otherwise.
+        """
+        if name not in WRITABLE_SYMBOLS:
+            raise WriteNotAllowed(
+                f"{name} is not writable by the gateway (allowed: {sorted(WRITABLE_SYMBOLS)})"
+            )
+        if len(data) != SYMBOL_SIZES[name]:
+            raise ValueError(f"{name}: {len(data)} bytes given, symbol has {SYMBOL_SIZES[name]}")
+        session = self._require_session()
+        await self._checked(f"{self}: write {name}", session.write, name, data)
+
+    async def close(self) -> None:
+        """Close the connection (the link can connect again later)."""
+        async with self._connect_lock:
+            session, self._session = self._session, None
+            if session is not None:
+                await asyncio.get_running_loop().run_in_executor(self._executor, session.close)
+
+    async def aclose(self) -> None:
+        """Close the connection and stop the worker thread for good."""
+        await self.close()
+        self._executor.shutdown(wait=True)
+
+    def _require_session(self) -> _Session:
+        if self._session is None:
+            raise PlcUnreachable(f"{self}: not connected") from self._last_error
+        return self._session
+
+    async def _checked(self, doing: str, fn, *args):
+        """Run ``fn`` in the worker; on any link error drop the session, then re-raise."""
+        try:
+            result = await self._in_worker(doing, fn, *args)
+        except PlcLinkError as error:
+            session, self._session = self._session, None
+            if session is not None:
+                await asyncio.get_running_loop().run_in_executor(self._executor, session.close)
+            self._note_failure(error)
+            raise
+        self.backoff.reset()  # a real exchange worked: the next outage starts small
+        return result
+
+    async def _in_worker(self, doing: str, fn, *args):
+        loop = asyncio.get_running_loop()
+        try:
+            return await loop.run_in_executor(self._executor, fn, *args)
+        except PlcLinkError:
+            raise
+        except (pyads.ADSError, OSError) as error:
+            raise from_ads_error(error, doing) from error
+
+    def _note_failure(self, error: PlcLinkError) -> None:
+        self._last_error = error
+        self._retry_at_s = time.monotonic() + self.backoff.next_delay_s()
+
+
+class AdsSource:
+    """Batches of new samples from the PLC's ring buffer, every ``poll_interval_s``."""
+
+    def __init__(self, link: AdsLink, poll_interval_s: float = 0.05) -> None:
+        if poll_interval_s <= 0:
+            raise ValueError(f"poll_interval_s must be > 0, got {poll_interval_s}")
+        self.link = link
+        self.poll_interval_s = poll_interval_s
+        self._tracker = SequenceTracker()
+
+    async def poll(self) -> SampleBatch:
+        """Connect if needed (subject to backoff), read once, return the new samples.
+
+        Raises a PlcLinkError if the PLC cannot be read; the batch of the next
+        successful poll then accounts for whatever was lost meanwhile.
+        """
+        await self.link.ensure_connected()
+        snapshot = await self.link.read_snapshot()
+        return self._tracker.take(
+            snapshot.sample_count,
+            snapshot.ring,
+            at_stop=snapshot.at_stop,
+            stop_id=snapshot.stop_id,
+            read_monotonic_s=time.monotonic(),
+        )
+
+    async def batches(self) -> AsyncIterator[SourceEvent]:
+        """Poll forever: a SampleBatch per poll (possibly empty), LinkDown once per
+        outage and LinkUp when it ends. Never raises a PlcLinkError."""
+        down = False
+        next_poll_s = time.monotonic()
+        while True:
+            try:
+                batch = await self.poll()
+            except PlcLinkError as error:
+                if not down:
+                    down = True
+                    yield LinkDown(error, time.monotonic())
+                await asyncio.sleep(max(self.link.seconds_until_retry(), 0.01))
+                next_poll_s = time.monotonic()
+                continue
+            if down:
+                down = False
+                yield LinkUp(time.monotonic(), self.link.reconnects)
+            yield batch
+            # Fixed-rate schedule; after a stall, start afresh instead of bursting.
+            next_poll_s = max(next_poll_s + self.poll_interval_s, time.monotonic())
+            await asyncio.sleep(next_poll_s - time.monotonic())
+
+
+class AdsSink:
+    """Writes the gateway's verdict to ``GVL_CDPR.stGateway``, with the heartbeat.
+
+    ``last_heartbeat`` is the heartbeat value to continue after (0: none yet).
+    The counter advances before each attempt, so a write whose answer was
+    lost is never repeated with the same number.
+    """
+
+    def __init__(self, link: AdsLink, last_heartbeat: int = 0) -> None:
+        if not 0 <= last_heartbeat < UDINT_MODULUS:
+            raise ValueError(f"last_heartbeat {last_heartbeat} is not a UDINT")
+        self.link = link
+        self.heartbeat = last_heartbeat
+        self.writes = 0  # successful writes
+        self.last_written: GatewayStatusRecord | None = None
+
+    def _next_heartbeat(self) -> int:
+        # 1, 2, ..., 2**32 - 1, 1, ...: 0 stays "never written" for the PLC.
+        self.heartbeat = self.heartbeat % (UDINT_MODULUS - 1) + 1
+        return self.heartbeat
+
+    async def write(
+        self, status: RobotStatus, evaluated_seq: int, *, ignore_backoff: bool = False
+    ) -> GatewayStatusRecord:
+        """One ADS write of ST_GatewayStatus; returns what was written.
+
+        ``evaluated_seq`` is the nSeq of the newest sample the verdict covers.
+        The status's own ``heartbeat`` is ignored: the sink owns the counter.
+        Connects first if needed (subject to backoff unless ``ignore_backoff``).
+        Raises a PlcLinkError if the write did not succeed.
+        """
+        record = GatewayStatusRecord(
+            heartbeat=self._next_heartbeat(),
+            evaluated_seq=int(evaluated_seq) % UDINT_MODULUS,
+            anomaly=status.anomaly,
+            safe_to_proceed=status.safe_to_proceed,
+            state=status.state,
+            relative_distance=status.relative_distance,
+        )
+        await self.link.ensure_connected(ignore_backoff=ignore_backoff)
+        await self.link.write_symbol(GATEWAY_STATUS, encode_gateway_status(record))
+        self.writes += 1
+        self.last_written = record
+        return record
+
+    async def write_final_unsafe(
+        self, state: DetectorState = DetectorState.OFFLINE
+    ) -> GatewayStatusRecord:
+        """Write a last not-safe verdict (OFFLINE, or FAULT) before shutdown.
+
+        Tries once even while the backoff would wait, since there is no later.
+        """
+        evaluated_seq = self.last_written.evaluated_seq if self.last_written else 0
+        status = RobotStatus(anomaly=False, safe_to_proceed=False, state=state)
+        return await self.write(status, evaluated_seq, ignore_backoff=True)

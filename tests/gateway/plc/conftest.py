@@ -1,0 +1,135 @@
+"""A GVL_CDPR-like PLC on pyads's own ADS server, in the test process.
+
+``pyads.testserver.AdsTestServer`` with ``AdvancedHandler`` is a real ADS/AMS
+server over TCP on loopback; the gateway's link talks to it exactly as to a
+TwinCAT runtime. :class:`FakePlc` fills its ring buffer the way the PLC task
+does (slot = nSeq MOD 512, then nSampleCount), and can restart, do an online
+change (bump ADSIGRP_SYM_VERSION) or leave RUN. Addresses 127.0.0.60..79
+keep clear of the other test suites' mock PLCs.
+"""
+
+from __future__ import annotations
+
+import itertools
+import struct
+
+import numpy as np
+import pytest
+from pyads import constants
+from pyads.testserver import AdsTestServer, AdvancedHandler, PLCVariable
+
+from gateway.plc.layout import (
+    AT_STOP,
+    GATEWAY_STATUS,
+    RING_LENGTH,
+    SAMPLE_COUNT,
+    SAMPLE_DTYPE,
+    STOP_ID,
+    TORQUE_BUFFER,
+)
+
+_ADDRESSES = itertools.cycle(f"127.0.0.{x}" for x in range(60, 80))
+DC_TICKS_PER_SAMPLE = 100_000  # 10 ms in 100 ns units
+
+
+def torque_for(seq: np.ndarray) -> np.ndarray:
+    """Deterministic float32-exact torques of sample ``seq`` (n x 4)."""
+    seq = np.asarray(seq, dtype=np.float64)
+    return np.stack([seq % 1000 / 8 + motor for motor in range(4)], axis=1).astype(np.float32)
+
+
+class _StateHandler(AdvancedHandler):
+    """AdvancedHandler whose ADS state can be set (the stock one always says RUN)."""
+
+    ads_state = constants.ADSSTATE_RUN
+
+    def handle_request(self, request):
+        response = super().handle_request(request)
+        command = struct.unpack("<H", request.ams_header.command_id)[0]
+        if command == constants.ADSCOMMAND_READSTATE:
+            data = bytes(response.data[:4]) + struct.pack("<HH", self.ads_state, 0)
+            response = response._replace(data=data)
+        return response
+
+
+class FakePlc:
+    """GVL_CDPR on an AdsTestServer; call :meth:`produce` to run PLC cycles."""
+
+    def __init__(self, ip: str, *, ring_size: int = RING_LENGTH * SAMPLE_DTYPE.itemsize):
+        self.ip = ip
+        self.ams_net_id = f"{ip}.1.1"
+        self.handler = _StateHandler()
+        self.ring = np.zeros(RING_LENGTH, dtype=SAMPLE_DTYPE)
+        self.sample_count = 0
+        self.dc_base = 133_000_000_000_000_000  # some day in 2022, 100 ns since 1601
+        self._vars = {}
+        for name, value, ads_type, type_name in (
+            (SAMPLE_COUNT, bytes(4), constants.ADST_UINT32, "UDINT"),
+            (TORQUE_BUFFER, bytes(ring_size), constants.ADST_BIGTYPE,
+             "ARRAY [0..511] OF ST_TorqueSample"),
+            (AT_STOP, b"\x01", constants.ADST_BIT, "BOOL"),
+            (STOP_ID, struct.pack("<H", 1), constants.ADST_UINT16, "UINT"),
+            (GATEWAY_STATUS, bytes(16), constants.ADST_BIGTYPE, "ST_GatewayStatus"),
+            ("GVL_CDPR.bMayProceed", b"\x00", constants.ADST_BIT, "BOOL"),
+        ):
+            self._vars[name] = PLCVariable(name, value, ads_type, type_name)
+            self.handler.add_variable(self._vars[name])
+        self.symbol_version = PLCVariable(
+            "SymbolVersion", b"\x01", constants.ADST_UINT8, "USINT",
+            index_group=constants.ADSIGRP_SYM_VERSION, index_offset=0,
+        )
+        self.handler.add_variable(self.symbol_version)
+        self.server = AdsTestServer(handler=self.handler, ip_address=ip, logging=False)
+
+    def start(self) -> FakePlc:
+        self.server.start()
+        return self
+
+    def stop(self) -> None:
+        self.server.close()
+        self.server.join(timeout=2)
+
+    def produce(self, n: int) -> None:
+        """Run ``n`` PLC cycles: write samples into the ring, then publish the count."""
+        seq = (np.arange(n, dtype=np.uint64) + self.sample_count) % 2**32
+        slots = seq % RING_LENGTH
+        self.ring["seq"][slots] = seq
+        self.ring["dc_time"][slots] = self.dc_base + seq * DC_TICKS_PER_SAMPLE
+        self.ring["torque_nm"][slots] = torque_for(seq)
+        self._vars[TORQUE_BUFFER].value = self.ring.tobytes()
+        self.sample_count = int((self.sample_count + n) % 2**32)
+        self._vars[SAMPLE_COUNT].value = struct.pack("<I", self.sample_count)
+
+    def jump_to(self, sample_count: int) -> None:
+        """Pretend the PLC has run for ``sample_count`` samples (ring empty)."""
+        self.sample_count = sample_count
+
+    def restart(self) -> None:
+        """PLC cold start: zeroed variables, new time base, counting from 0."""
+        self.ring[:] = np.zeros(RING_LENGTH, dtype=SAMPLE_DTYPE)
+        self.sample_count = 0
+        self.dc_base += 7_777_777
+        self._vars[TORQUE_BUFFER].value = self.ring.tobytes()
+        self._vars[SAMPLE_COUNT].value = bytes(4)
+
+    def online_change(self) -> None:
+        self.symbol_version.value = bytes([(self.symbol_version.value[0] + 1) % 256])
+
+    def set_stop(self, at_stop: bool, stop_id: int) -> None:
+        self._vars[AT_STOP].value = bytes([at_stop])
+        self._vars[STOP_ID].value = struct.pack("<H", stop_id)
+
+    def value(self, name: str) -> bytes:
+        return self._vars[name].value
+
+
+@pytest.fixture
+def plc_address() -> str:
+    return next(_ADDRESSES)
+
+
+@pytest.fixture
+def fake_plc(plc_address):
+    plc = FakePlc(plc_address).start()
+    yield plc
+    plc.stop()

@@ -1,0 +1,178 @@
+"""What one mock-PLC cycle does with the next sample of a recording or scenario.
+
+Owns the sample feed and the cycle body that ``plc.PlcTask`` calls:
+
+* ``TorqueFeed`` hands out the torque rows in order, from a recording (one
+  array) or a scenario simulated on the fly (chunks computed ahead in a
+  background thread, so the cycle only slices bytes). With ``loop`` it starts
+  over at row 0 after the last one.
+* ``Replay`` is the cycle body: cycle ``k`` writes row ``k`` (of the looped
+  sequence) into the ST program's torque input and runs MAIN, or, without the
+  program, fills the ring buffer exactly as INTERFACES.md section 3 says:
+  ``aTorqueBuffer[k MOD 512] = (k, nDcTime, torques)``, ``nSampleCount = k + 1``,
+  ``bAtStop = TRUE``, ``nStopId = 1``.
+"""
+
+from __future__ import annotations
+
+import queue
+import struct
+import threading
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["ProgramInputs", "Replay", "TorqueFeed", "RING_LENGTH", "TORQUE_SAMPLE"]
+
+# ST_TorqueSample (INTERFACES.md section 3, pack_mode 1): nSeq UDINT, nDcTime
+# ULINT, afTorque ARRAY[1..4] OF REAL. Checked against the ST sources' layout
+# when a no-program Replay is built, so a change cannot go unnoticed.
+TORQUE_SAMPLE = struct.Struct("<IQ4f")
+RING_LENGTH = 512
+DC_TICKS_PER_CYCLE = 100_000  # 10 ms in 100 ns units
+
+
+class TorqueFeed:
+    """Torque rows (16 bytes: four little-endian REAL, N·m) in order.
+
+    ``make_chunks`` returns a fresh iterator of (n, 4) arrays from the start
+    of the source; with ``loop`` it is called again after the last chunk.
+    Chunks are packed ``prefetch`` ahead by a daemon thread.
+    """
+
+    _END = object()
+
+    def __init__(self, make_chunks: Callable[[], Iterable[np.ndarray]], *, loop: bool = False,
+                 prefetch: int = 2) -> None:
+        self._make_chunks = make_chunks
+        self._loop = loop
+        self._queue: queue.Queue = queue.Queue(maxsize=prefetch)
+        self._current = b""
+        self._position = 0
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._produce, name="torque-feed", daemon=True)
+        self._thread.start()
+
+    @classmethod
+    def from_array(cls, torque: np.ndarray, *, loop: bool = False) -> TorqueFeed:
+        torque = _checked(torque)
+        return cls(lambda: iter([torque]), loop=loop)
+
+    def _produce(self) -> None:
+        try:
+            while True:
+                produced = False
+                for chunk in self._make_chunks():
+                    chunk = _checked(chunk)
+                    self._queue.put(chunk.astype("<f4").tobytes())
+                    produced = True
+                if not (self._loop and produced):
+                    break
+        except BaseException as error:  # handed to the cycle, never lost
+            self._error = error
+        self._queue.put(self._END)
+
+    def next_row(self) -> bytes | None:
+        """The next row, or None after the last one (never, with ``loop``)."""
+        if self._position >= len(self._current):
+            item = self._queue.get()
+            if item is self._END:
+                self._queue.put(self._END)  # stay at the end
+                if self._error is not None:
+                    raise RuntimeError(f"torque source failed: {self._error}") from self._error
+                return None
+            self._current, self._position = item, 0
+        row = self._current[self._position:self._position + 16]
+        self._position += 16
+        return row
+
+
+def _checked(torque: np.ndarray) -> np.ndarray:
+    torque = np.asarray(torque, dtype=np.float64)
+    if torque.ndim != 2 or torque.shape[1] != 4 or len(torque) == 0:
+        raise ValueError(f"torque must be a non-empty n x 4 array, got shape {torque.shape}")
+    return torque
+
+
+def chunks_of_scenario(name: str, seed: int, hours: float | None,
+                       chunk_samples: int = 30_000) -> Callable[[], Iterator[np.ndarray]]:
+    """A ``make_chunks`` for ``TorqueFeed`` simulating scenario ``name`` on the fly.
+
+    Raises ``plc_mock.scenarios.UnknownScenarioError`` (it lists the known
+    names) or ValueError for bad hours, at once, not in the feed thread.
+    """
+    from plc_mock.scenarios import get_scenario
+    from plc_mock.simulator import iter_chunks
+
+    run = get_scenario(name).build(seed=seed, hours=hours)
+
+    def make_chunks() -> Iterator[np.ndarray]:
+        for chunk in iter_chunks(run.schedule, run.duration_s, seed=seed,
+                                 parameters=run.parameters, chunk_samples=chunk_samples):
+            yield chunk.torque_nm
+
+    return make_chunks
+
+
+@dataclass(frozen=True)
+class ProgramInputs:
+    """The ST input symbols the mock writes before each cycle."""
+
+    torque: str = "GVL_IO.afActTorque"  # ARRAY[1..4] OF REAL, N·m
+    hold_at_stop: str = "GVL_IO.bHoldAtStop"  # replay: the toolpath rests at stop 1
+
+
+@dataclass(frozen=True)
+class _RingSymbols:
+    """GVL_CDPR symbols the no-program cycle writes itself."""
+
+    ring: str = "GVL_CDPR.aTorqueBuffer"
+    sample_count: str = "GVL_CDPR.nSampleCount"
+    at_stop: str = "GVL_CDPR.bAtStop"
+    stop_id: str = "GVL_CDPR.nStopId"
+
+
+class Replay:
+    """Cycle body: feeds ``feed`` into ``runtime`` (the ST executor's runtime).
+
+    ``dc_time(k)`` is cycle ``k``'s DC time (100 ns since 1601). Calling the
+    body for cycle ``k`` returns False when the feed has ended (nothing was
+    written), True otherwise.
+    """
+
+    def __init__(self, runtime, feed: TorqueFeed, dc_time: Callable[[int], int], *,
+                 run_program: bool = True, inputs: ProgramInputs | None = None) -> None:
+        self.runtime = runtime
+        self.feed = feed
+        self.dc_time = dc_time
+        self.run_program = run_program
+        self.inputs = inputs or ProgramInputs()
+        self._ring = _RingSymbols()
+        if run_program:
+            runtime.write_bytes(self.inputs.hold_at_stop, b"\x01")
+        else:
+            size = runtime.resolve(self._ring.ring).size
+            if size != RING_LENGTH * TORQUE_SAMPLE.size:
+                raise ValueError(
+                    f"{self._ring.ring} is {size} bytes in the ST sources; the mock writes"
+                    f" {RING_LENGTH} x {TORQUE_SAMPLE.size}-byte ST_TorqueSample")
+            runtime.write_bytes(self._ring.at_stop, b"\x01")
+            runtime.write_bytes(self._ring.stop_id, struct.pack("<H", 1))
+
+    def __call__(self, k: int) -> bool:
+        torque = self.feed.next_row()
+        if torque is None:
+            return False
+        runtime = self.runtime
+        runtime.write_bytes(self.inputs.torque, torque)
+        if self.run_program:
+            runtime.cycle()
+            return True
+        ring = self._ring
+        sample = struct.pack("<IQ", k & 0xFFFFFFFF, self.dc_time(k)) + torque
+        runtime.write_bytes(f"{ring.ring}[{k % RING_LENGTH}]", sample)
+        runtime.write_bytes(ring.sample_count, struct.pack("<I", (k + 1) & 0xFFFFFFFF))
+        runtime.write_bytes(ring.at_stop, b"\x01")
+        runtime.write_bytes(ring.stop_id, struct.pack("<H", 1))
+        return True

@@ -69,3 +69,93 @@ def simulate(scenario_name: str, out_path: Path, hours: float | None, seed: int)
     click.echo(f"{out_path}: {scenario.name} seed {seed}, {recording.duration_s / 3600:.3g} h, "
                f"{len(recording.time_s)} samples, {len(recording.labels)} anomalies "
                f"-> {labels_path} ({time.perf_counter() - started:.1f} s)")
+
+
+@main.command()
+@click.option("--recording", "recording_path", metavar="REC.csv",
+              type=click.Path(path_type=Path), help="Recording to replay (INTERFACES.md §1).")
+@click.option("--scenario", "scenario_name", metavar="NAME",
+              help="Simulate this preset on the fly instead (see `simulate`).")
+@click.option("--speed", type=float, default=1.0, show_default=True,
+              help="Cycles run X times faster than real time (sim time: 10 ms per cycle).")
+@click.option("--ip", default="127.0.0.1", show_default=True,
+              help="Address the ADS (and OPC-UA) server binds, one per mock: 127.0.0.x.")
+@click.option("--ads-port", type=int, default=48898, show_default=True,
+              help="AMS/TCP port of the ADS server.")
+@click.option("--ams-net-id", default=None, metavar="A.B.C.D.E.F",
+              help="AMS Net ID of the mock PLC (default: <ip>.1.1).")
+@click.option("--opcua-endpoint", default=None, metavar="URL",
+              help="Serve OPC-UA at this endpoint, e.g. opc.tcp://127.0.0.1:4841 (default: off).")
+@click.option("--no-program", is_flag=True,
+              help="Do not run the ST program; only fill the ring buffer (and bAtStop, nStopId).")
+@click.option("--loop", is_flag=True, help="Start the source over at its end (nSeq keeps rising).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of --scenario.")
+@click.option("--hours", type=float, default=None,
+              help="Duration of --scenario in hours (default: the preset's own).")
+@click.option("--cycles", type=click.IntRange(min=1), default=None,
+              help="Stop after this many cycles (benchmarks).")
+def serve(recording_path: Path | None, scenario_name: str | None, speed: float, ip: str,
+          ads_port: int, ams_net_id: str | None, opcua_endpoint: str | None, no_program: bool,
+          loop: bool, seed: int, hours: float | None, cycles: int | None) -> None:
+    """Serve a mock CX5130 (ADS, optionally OPC-UA) replaying a recording or a scenario
+    at 100 samples/s. Prints a READY line when serving and a summary on exit."""
+    import ipaddress
+    import signal
+    import threading
+
+    from plc_mock.plc import BindError, ServeConfig, dc_time_100ns
+    from plc_mock.plc import serve as serve_mock
+    from plc_mock.replay import TorqueFeed, chunks_of_scenario
+
+    if (recording_path is None) == (scenario_name is None):
+        raise click.UsageError("give exactly one of --recording REC.csv or --scenario NAME")
+    if not (speed > 0 and math.isfinite(speed)):
+        raise click.ClickException(f"--speed must be a positive number, got {speed}")
+    try:
+        ipaddress.IPv4Address(ip)
+    except ValueError:
+        raise click.ClickException(f"--ip {ip!r} is not an IPv4 address (use 127.0.0.x)") from None
+    if not 0 < ads_port < 65536:
+        raise click.ClickException(f"--ads-port must be 1..65535, got {ads_port}")
+    ams_net_id = ams_net_id or f"{ip}.1.1"
+    parts = ams_net_id.split(".")
+    if len(parts) != 6 or not all(p.isdigit() and int(p) < 256 for p in parts):
+        raise click.ClickException(f"--ams-net-id {ams_net_id!r} is not six numbers 0..255 "
+                                   "(A.B.C.D.E.F)")
+    if opcua_endpoint is not None and not opcua_endpoint.startswith("opc.tcp://"):
+        raise click.ClickException(f"--opcua-endpoint {opcua_endpoint!r} must start with "
+                                   "opc.tcp://")
+    started_at = dt.datetime.now(dt.UTC)
+    if recording_path is not None:
+        from gateway.recordings import RecordingError, read_recording
+
+        if not recording_path.is_file():
+            raise click.ClickException(f"recording {recording_path} not found")
+        try:
+            recording = read_recording(recording_path)
+        except (RecordingError, OSError, ValueError) as error:
+            raise click.ClickException(f"cannot read recording {recording_path}: {error}") from None
+        feed = TorqueFeed.from_array(recording.torque, loop=loop)
+        started_at = getattr(recording, "start_datetime", None) or started_at
+    else:
+        from plc_mock.scenarios import UnknownScenarioError
+
+        try:
+            feed = TorqueFeed(chunks_of_scenario(scenario_name, seed, hours), loop=loop)
+        except UnknownScenarioError as error:
+            raise click.ClickException(str(error).strip("'\"")) from None
+        except ValueError as error:
+            raise click.ClickException(f"--hours: {error}") from None
+        started_at = _SIMULATED_START
+    config = ServeConfig(ip=ip, ads_port=ads_port, ams_net_id=ams_net_id,
+                         opcua_endpoint=opcua_endpoint, speed=speed,
+                         run_program=not no_program, cycles=cycles)
+    stop = threading.Event()
+    for signal_number in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signal_number, lambda *_: stop.set())
+    try:
+        summary = serve_mock(config, feed, dc_time_100ns(started_at), stop,
+                             announce=lambda line: click.echo(line))
+    except BindError as error:
+        raise click.ClickException(str(error)) from None
+    click.echo(f"SUMMARY {summary.text()}")

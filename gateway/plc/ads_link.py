@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import asyncio
 import ctypes
+import logging
 import random
 import time
 from collections.abc import AsyncIterator
@@ -70,6 +71,10 @@ __all__ = ["AdsLink", "AdsSink", "AdsSource", "Backoff"]
 ADS_STATE_RUN = constants.ADSSTATE_RUN
 _SYMBOL_VERSION_SIZE = 1  # USINT at ADSIGRP_SYM_VERSION / 0, bumped by every online change
 _POLLED_SYMBOLS = (SAMPLE_COUNT, TORQUE_BUFFER, AT_STOP, STOP_ID)  # sum-read order
+# ADS device errors that mean "this server has no symbol version": service not
+# supported, invalid index group / offset, symbol not found.
+_NOT_SERVED = frozenset({0x701, 0x702, 0x703, 0x710})
+_log = logging.getLogger(__name__)
 
 
 class Backoff:
@@ -116,11 +121,9 @@ class _Session:
             self.connection.set_timeout(int(link.request_timeout_s * 1000))
             self.check_running()
             requests = []
-            if link.check_symbol_version:
-                self.symbol_version = self._read_symbol_version()
-                requests.append(
-                    (constants.ADSIGRP_SYM_VERSION, 0, _SYMBOL_VERSION_SIZE)
-                )
+            self.symbol_version = self._read_symbol_version(link.check_symbol_version)
+            if self.symbol_version is not None:
+                requests.append((constants.ADSIGRP_SYM_VERSION, 0, _SYMBOL_VERSION_SIZE))
             for name in _POLLED_SYMBOLS:
                 entry = self._symbol_entry(name)
                 requests.append((entry.iGroup, entry.iOffs, SYMBOL_SIZES[name]))
@@ -128,7 +131,7 @@ class _Session:
             for slot, (group, offset, size) in zip(self._sum_request, requests, strict=True):
                 slot.iGroup, slot.iOffset, slot.size = group, offset, size
             self._sizes = [size for _, _, size in requests]
-            self._has_version = link.check_symbol_version
+            self._has_version = self.symbol_version is not None
             self.handles: dict[str, int] = {}
             for name in sorted(WRITABLE_SYMBOLS):
                 self._symbol_entry(name)  # size check before we ever write
@@ -148,10 +151,23 @@ class _Session:
             )
         return entry
 
-    def _read_symbol_version(self) -> int:
-        return int(
-            self.connection.read(constants.ADSIGRP_SYM_VERSION, 0, pyads.PLCTYPE_USINT)
-        )
+    def _read_symbol_version(self, check: bool | None) -> int | None:
+        """The PLC's symbol version, or None if not checked (see AdsLink)."""
+        if check is False:
+            return None
+        try:
+            return int(
+                self.connection.read(constants.ADSIGRP_SYM_VERSION, 0, pyads.PLCTYPE_USINT)
+            )
+        except pyads.ADSError as error:
+            if check is None and getattr(error, "err_code", None) in _NOT_SERVED:
+                _log.warning(
+                    "%s:%s does not serve the symbol version (%s): online changes "
+                    "are detected only by failing handles", self.connection.ip_address,
+                    self.connection.ams_net_port, error,
+                )
+                return None
+            raise
 
     def check_running(self) -> None:
         ads_state, _device_state = self.connection.read_state()
@@ -214,8 +230,11 @@ class AdsLink:
     ``request_timeout_s`` bounds every ADS request, so a dead PLC is noticed
     within one poll plus this. ``local_ams_net_id`` sets this process's AMS Net
     ID (Linux AdsLib router, process-wide; the PLC needs a route to it).
-    ``check_symbol_version=False`` is for ADS servers that do not serve
-    ADSIGRP_SYM_VERSION; online changes are then not detected.
+    ``check_symbol_version``: True requires the PLC's symbol version
+    (ADSIGRP_SYM_VERSION, read in every poll: a change means an online change),
+    None (default) uses it when the server serves it (TwinCAT always does;
+    the mock PLC may not), False never reads it (for servers that drop the
+    connection on unknown index groups, like the stock pyads test server).
 
     One AdsLink per PLC per process: the Linux AdsLib router keeps one route
     per AMS Net ID, and closing a second connection would drop the first's.
@@ -228,7 +247,7 @@ class AdsLink:
         ams_port: int = 851,
         *,
         request_timeout_s: float = 0.5,
-        check_symbol_version: bool = True,
+        check_symbol_version: bool | None = None,
         local_ams_net_id: str | None = None,
         backoff: Backoff | None = None,
     ) -> None:

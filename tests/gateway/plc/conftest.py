@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from pyads import constants
 from pyads.testserver import AdsTestServer, AdvancedHandler, PLCVariable
+from pyads.testserver.handler import AmsResponseData
 
 from gateway.plc.layout import (
     AT_STOP,
@@ -32,20 +33,20 @@ _ADDRESSES = itertools.cycle(f"127.0.0.{x}" for x in range(60, 80))
 DC_TICKS_PER_SAMPLE = 100_000  # 10 ms in 100 ns units
 
 
-def torque_for(seq: np.ndarray) -> np.ndarray:
-    """Deterministic float32-exact torques of sample ``seq`` (n x 4)."""
-    seq = np.asarray(seq, dtype=np.float64)
-    return np.stack([seq % 1000 / 8 + motor for motor in range(4)], axis=1).astype(np.float32)
-
-
 class _StateHandler(AdvancedHandler):
-    """AdvancedHandler whose ADS state can be set (the stock one always says RUN)."""
+    """AdvancedHandler whose ADS state can be set (the stock one always says RUN),
+    and which answers unknown addresses with ADS error 0x702 like TwinCAT
+    (the stock one drops the connection)."""
 
     ads_state = constants.ADSSTATE_RUN
 
     def handle_request(self, request):
-        response = super().handle_request(request)
         command = struct.unpack("<H", request.ams_header.command_id)[0]
+        try:
+            response = super().handle_request(request)
+        except KeyError:
+            state = struct.pack("<H", struct.unpack("<H", request.ams_header.state_flags)[0] | 1)
+            return AmsResponseData(state, bytes(4), struct.pack("<II", 0x702, 0))
         if command == constants.ADSCOMMAND_READSTATE:
             data = bytes(response.data[:4]) + struct.pack("<HH", self.ads_state, 0)
             response = response._replace(data=data)
@@ -55,7 +56,13 @@ class _StateHandler(AdvancedHandler):
 class FakePlc:
     """GVL_CDPR on an AdsTestServer; call :meth:`produce` to run PLC cycles."""
 
-    def __init__(self, ip: str, *, ring_size: int = RING_LENGTH * SAMPLE_DTYPE.itemsize):
+    def __init__(
+        self,
+        ip: str,
+        *,
+        ring_size: int = RING_LENGTH * SAMPLE_DTYPE.itemsize,
+        serve_symbol_version: bool = True,
+    ):
         self.ip = ip
         self.ams_net_id = f"{ip}.1.1"
         self.handler = _StateHandler()
@@ -78,8 +85,15 @@ class FakePlc:
             "SymbolVersion", b"\x01", constants.ADST_UINT8, "USINT",
             index_group=constants.ADSIGRP_SYM_VERSION, index_offset=0,
         )
-        self.handler.add_variable(self.symbol_version)
+        if serve_symbol_version:
+            self.handler.add_variable(self.symbol_version)
         self.server = AdsTestServer(handler=self.handler, ip_address=ip, logging=False)
+
+    @staticmethod
+    def torque_for(seq: np.ndarray) -> np.ndarray:
+        """Deterministic float32-exact torques of sample ``seq`` (n x 4)."""
+        seq = np.asarray(seq, dtype=np.float64)
+        return np.stack([seq % 1000 / 8 + m for m in range(4)], axis=1).astype(np.float32)
 
     def start(self) -> FakePlc:
         self.server.start()
@@ -95,7 +109,7 @@ class FakePlc:
         slots = seq % RING_LENGTH
         self.ring["seq"][slots] = seq
         self.ring["dc_time"][slots] = self.dc_base + seq * DC_TICKS_PER_SAMPLE
-        self.ring["torque_nm"][slots] = torque_for(seq)
+        self.ring["torque_nm"][slots] = self.torque_for(seq)
         self._vars[TORQUE_BUFFER].value = self.ring.tobytes()
         self.sample_count = int((self.sample_count + n) % 2**32)
         self._vars[SAMPLE_COUNT].value = struct.pack("<I", self.sample_count)
@@ -129,7 +143,19 @@ def plc_address() -> str:
 
 
 @pytest.fixture
-def fake_plc(plc_address):
-    plc = FakePlc(plc_address).start()
-    yield plc
-    plc.stop()
+def make_plc():
+    """Factory of FakePlc (not started); every one made is stopped at teardown."""
+    made = []
+
+    def make(ip: str, **kwargs) -> FakePlc:
+        made.append(FakePlc(ip, **kwargs))
+        return made[-1]
+
+    yield make
+    for plc in made:
+        plc.stop()
+
+
+@pytest.fixture
+def fake_plc(make_plc, plc_address):
+    return make_plc(plc_address).start()

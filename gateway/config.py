@@ -111,7 +111,7 @@ def hash_password(password: str, *, iterations: int = _DEFAULT_PBKDF2_ITERATIONS
 
 
 def verify_password(password: str, password_hash: str) -> bool:
-    """True when ``password`` matches a hash made by :func:`hash_password` (constant-time compare)."""
+    """True when ``password`` matches a :func:`hash_password` hash (constant-time compare)."""
     match = _PASSWORD_HASH_RE.match(password_hash)
     if match is None:
         return False
@@ -194,6 +194,18 @@ IPv4 = Annotated[str, AfterValidator(_check_ipv4)]
 AmsNetId = Annotated[str, AfterValidator(_check_ams_net_id)]
 OpcTcpUrl = Annotated[str, AfterValidator(_check_opc_tcp_url)]
 FiniteFloat = Annotated[float, AfterValidator(_check_finite)]
+
+
+def _check_param_value(value: Any) -> bool | int | float | str:
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ValueError("must be a finite number")
+    if not isinstance(value, bool | int | float | str):
+        raise ValueError(f"must be a number, a boolean or a string, not {type(value).__name__}")
+    return value
+
+
+#: One value of ``[detector.params]``: a scalar (one error message, not one per union member).
+ParamValue = Annotated[Any, AfterValidator(_check_param_value)]
 #: Robot names become OPC-UA node ids (``CDPR.<robot>.Detector...``) and metric
 #: labels, so no dots, spaces or quotes.
 RobotName = Annotated[str, Field(pattern=r"^[A-Za-z][A-Za-z0-9_-]{0,31}$")]
@@ -209,7 +221,7 @@ class _Section(BaseModel):
 
 
 class OpcUaUser(_Section):
-    """One OPC-UA login. ``viewer`` may read and subscribe; ``operator`` may also call Recalibrate."""
+    """One OPC-UA login: ``viewer`` reads and subscribes; ``operator`` may also Recalibrate."""
 
     name: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.@-]{1,64}$")]
     role: Literal["viewer", "operator"]
@@ -277,7 +289,8 @@ class OpcUaConfig(_Section):
     def _some_endpoint(self) -> OpcUaConfig:
         if not self.security_policies and not self.allow_insecure_read:
             raise ValueError(
-                "security_policies is empty and allow_insecure_read is false: the server would offer no endpoint"
+                "security_policies is empty and allow_insecure_read is false: "
+                "the server would offer no endpoint"
             )
         return self
 
@@ -294,9 +307,7 @@ class DetectorConfig(_Section):
     calibration_s: Annotated[FiniteFloat, Field(gt=0.0, le=3600.0)] = 10.0
     #: Extra parameters of the chosen method (``[detector.params]``). Checked here for
     #: shape (identifier keys, finite scalar values); the method refuses names it lacks.
-    params: dict[
-        Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")], bool | int | FiniteFloat | str
-    ] = {}
+    params: dict[Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")], ParamValue] = {}
 
     @field_validator("gamma", "calibration_s", mode="before")
     @classmethod

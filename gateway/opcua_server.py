@@ -46,6 +46,7 @@ from typing import Any
 from urllib.parse import urlparse
 
 from asyncua import Server, ua
+from asyncua.common.utils import ServiceError
 from asyncua.crypto import cert_gen
 from asyncua.crypto.permission_rules import USER_TYPES, PermissionRuleset, User, UserRole
 from asyncua.crypto.security_policies import SecurityPolicyNone
@@ -88,6 +89,11 @@ _POLICY_TYPES = {
 #: A connection that has not activated a session by then is closed (asyncua: 30 s).
 _ACTIVATION_GRACE_S = 10.0
 _CERT_VALID_DAYS = 5 * 365
+#: Client certificates: in the trust store, not revoked, in date, URI matching the
+#: client's description, key usage for signing/encryption, extended key usage clientAuth.
+_VALIDATION = (
+    CertificateValidatorOptions.TRUSTED_VALIDATION | CertificateValidatorOptions.PEER_CLIENT
+)
 
 
 class FlagServerError(RuntimeError):
@@ -230,7 +236,8 @@ def _ensure_server_certificate(config: OpcUaConfig) -> None:
     san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
     if config.application_uri not in san.get_values_for_type(x509.UniformResourceIdentifier):
         raise FlagServerError(
-            f"opcua.certificate {cert_path} is not for opcua.application_uri {config.application_uri!r}"
+            f"opcua.certificate {cert_path} is not made for "
+            f"opcua.application_uri {config.application_uri!r}"
         )
 
 
@@ -267,13 +274,24 @@ def _create_server_certificate(config: OpcUaConfig) -> None:
     )
 
 
-async def _load_trust_store(trusted_dir: Path) -> tuple[TrustStore, int]:
-    if not trusted_dir.is_dir():
-        return TrustStore([], []), 0
+async def _load_trust_store(trusted_dir: Path) -> TrustStore | None:
+    """The client certificates in ``trusted_dir``, or None when it holds none."""
+    if not trusted_dir.is_dir() or not any(
+        p.suffix.lower() in (".der", ".pem") for p in trusted_dir.iterdir()
+    ):
+        return None
     store = TrustStore([trusted_dir], [])
-    await store.load()
-    count = sum(1 for p in trusted_dir.iterdir() if p.suffix.lower() in (".der", ".pem"))
-    return store, count
+    try:
+        await store.load()
+    except ValueError as exc:
+        raise FlagServerError(
+            f"opcua.trusted_dir {trusted_dir}: unreadable certificate ({exc})"
+        ) from exc
+    return store
+
+
+async def _refuse_every_certificate(cert: x509.Certificate, app: ua.ApplicationDescription) -> None:
+    raise ServiceError(ua.StatusCodes.BadCertificateUntrusted)
 
 
 # --------------------------------------------------------------------------- server
@@ -340,10 +358,11 @@ class FlagServer:
         secure = bool(config.security_policies)
         trust_store: TrustStore | None = None
         if secure:
-            trust_store, trusted_count = await _load_trust_store(config.trusted_dir)
-            if trusted_count == 0:
+            trust_store = await _load_trust_store(config.trusted_dir)
+            if trust_store is None:
                 message = (
-                    f"opcua.trusted_dir {config.trusted_dir} holds no client certificate (.der/.pem): "
+                    f"opcua.trusted_dir {config.trusted_dir} holds no client certificate "
+                    "(.der/.pem): "
                     "no client could use the secure endpoints; copy each client's certificate there"
                 )
                 if not config.allow_insecure_read:
@@ -432,7 +451,10 @@ class FlagServer:
                 if length is not None:  # declare the fixed array shape for clients
                     for attr, variant in (
                         (ua.AttributeIds.ValueRank, ua.Variant(1, ua.VariantType.Int32)),
-                        (ua.AttributeIds.ArrayDimensions, ua.Variant([length], ua.VariantType.UInt32)),
+                        (
+                            ua.AttributeIds.ArrayDimensions,
+                            ua.Variant([length], ua.VariantType.UInt32),
+                        ),
                     ):
                         await server.write_attribute_value(node_id, ua.DataValue(variant), attr)
                 writes.append((node_id, field, vtype))

@@ -86,5 +86,6 @@ class RobotStatus:
             self.anomaly or self.state not in (DetectorState.MONITORING, DetectorState.UPDATING)
         ):
             raise ValueError(
-                f"safe_to_proceed=True is impossible with anomaly={self.anomaly} in state {self.state.name}"
+                f"safe_to_proceed=True is impossible with anomaly={self.anomaly} "
+                f"in state {self.state.name}"
             )

@@ -394,12 +394,11 @@ class FlagServer:
             _ensure_server_certificate(config)
             await server.load_certificate(str(config.certificate))
             await server.load_private_key(str(config.private_key))
+            # asyncua's validator skips the trust check without a store: refuse outright then.
             server.set_certificate_validator(
-                CertificateValidator(
-                    CertificateValidatorOptions.TRUSTED_VALIDATION
-                    | CertificateValidatorOptions.PEER_CLIENT,
-                    trust_store,
-                )
+                CertificateValidator(_VALIDATION, trust_store)
+                if trust_store is not None
+                else _refuse_every_certificate
             )
 
         self._namespace_index = await server.register_namespace(NAMESPACE_URI)

@@ -571,3 +571,19 @@ async def test_empty_trust_store_refuses_to_start(pki: Pki, tmp_path: Path) -> N
 async def test_no_users_refuses_to_start(pki: Pki) -> None:
     with pytest.raises(FlagServerError, match="opcua.users is empty"):
         await FlagServer(secure_config(pki, users=()), ["cdpr1"]).start()
+
+
+async def test_insecure_read_with_an_empty_trust_store_refuses_every_certificate(
+    pki: Pki, tmp_path: Path
+) -> None:
+    (tmp_path / "trusted").mkdir()
+    config = secure_config(pki, trusted_dir=tmp_path / "trusted", allow_insecure_read=True)
+    async with FlagServer(config, ["cdpr1"]):
+        with pytest.raises(ua.uaerrors.BadCertificateUntrusted):
+            async with connected(
+                config.endpoint, identity=pki.trusted, user="op", password=OPERATOR_PASSWORD
+            ):
+                pass
+        async with connected(config.endpoint) as client:  # None, anonymous: still reads
+            idx = await client.get_namespace_index(NAMESPACE_URI)
+            assert await detector_node(client, idx, "cdpr1", "State").read_value() == "OFFLINE"

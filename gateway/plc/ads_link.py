@@ -63,7 +63,8 @@ from gateway.plc.layout import (
     decode_ring,
     encode_gateway_status,
 )
-from gateway.plc.stream import LinkDown, LinkUp, SampleBatch, SequenceTracker, SourceEvent
+from gateway.plc.polling import poll_events
+from gateway.plc.stream import SampleBatch, SequenceTracker, SourceEvent
 from gateway.status import DetectorState, RobotStatus
 
 __all__ = ["AdsLink", "AdsSink", "AdsSource", "Backoff"]
@@ -394,28 +395,15 @@ class AdsSource:
             read_monotonic_s=time.monotonic(),
         )
 
-    async def batches(self) -> AsyncIterator[SourceEvent]:
+    def batches(self) -> AsyncIterator[SourceEvent]:
         """Poll forever: a SampleBatch per poll (possibly empty), LinkDown once per
         outage and LinkUp when it ends. Never raises a PlcLinkError."""
-        down = False
-        next_poll_s = time.monotonic()
-        while True:
-            try:
-                batch = await self.poll()
-            except PlcLinkError as error:
-                if not down:
-                    down = True
-                    yield LinkDown(error, time.monotonic())
-                await asyncio.sleep(max(self.link.seconds_until_retry(), 0.01))
-                next_poll_s = time.monotonic()
-                continue
-            if down:
-                down = False
-                yield LinkUp(time.monotonic(), self.link.reconnects)
-            yield batch
-            # Fixed-rate schedule; after a stall, start afresh instead of bursting.
-            next_poll_s = max(next_poll_s + self.poll_interval_s, time.monotonic())
-            await asyncio.sleep(next_poll_s - time.monotonic())
+        return poll_events(
+            self.poll,
+            poll_interval_s=self.poll_interval_s,
+            retry_in_s=self.link.seconds_until_retry,
+            reconnects=lambda: self.link.reconnects,
+        )
 
 
 class AdsSink:

@@ -110,6 +110,11 @@ class SequenceTracker:
         self._next_seq: int | None = None  # first sequence number not yet delivered
         self._last_dc_time: int | None = None  # dc time of sample _next_seq - 1
 
+    @property
+    def next_seq(self) -> int | None:
+        """First sequence number not yet delivered (None before the first batch)."""
+        return self._next_seq
+
     def take(
         self,
         sample_count: int,

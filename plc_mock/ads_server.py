@@ -436,10 +436,12 @@ class MockAdsServer(AdsTestServer):
     def __init__(self, handler: PlcAdsHandler, ip_address: str, port: int = ADS_TCP_PORT) -> None:
         super().__init__(handler=handler, ip_address=ip_address, port=port, logging=False)
         self.name = f"ads-server-{ip_address}:{port}"
+        # Listen now, not in the thread: once the constructor returns, clients
+        # can connect (the READY line is printed right after).
+        self.server.listen(16)
 
     def run(self) -> None:
         self._run = True
-        self.server.listen(16)
         while self._run:
             try:
                 ready, _, _ = select.select([self.server], [], [], 0.05)

@@ -94,9 +94,12 @@ def simulate(scenario_name: str, out_path: Path, hours: float | None, seed: int)
               help="Duration of --scenario in hours (default: the preset's own).")
 @click.option("--cycles", type=click.IntRange(min=1), default=None,
               help="Stop after this many cycles (benchmarks).")
+@click.option("--linger", "linger_s", type=click.FloatRange(min=0), default=1.0,
+              show_default=True, help="Seconds to keep serving after the last sample.")
 def serve(recording_path: Path | None, scenario_name: str | None, speed: float, ip: str,
           ads_port: int, ams_net_id: str | None, opcua_endpoint: str | None, no_program: bool,
-          loop: bool, seed: int, hours: float | None, cycles: int | None) -> None:
+          loop: bool, seed: int, hours: float | None, cycles: int | None,
+          linger_s: float) -> None:
     """Serve a mock CX5130 (ADS, optionally OPC-UA) replaying a recording or a scenario
     at 100 samples/s. Prints a READY line when serving and a summary on exit."""
     import ipaddress
@@ -136,7 +139,7 @@ def serve(recording_path: Path | None, scenario_name: str | None, speed: float, 
         except (RecordingError, OSError, ValueError) as error:
             raise click.ClickException(f"cannot read recording {recording_path}: {error}") from None
         feed = TorqueFeed.from_array(recording.torque, loop=loop)
-        started_at = getattr(recording, "start_datetime", None) or started_at
+        started_at = recording.start_datetime or started_at
     else:
         from plc_mock.scenarios import UnknownScenarioError
 
@@ -149,7 +152,7 @@ def serve(recording_path: Path | None, scenario_name: str | None, speed: float, 
         started_at = _SIMULATED_START
     config = ServeConfig(ip=ip, ads_port=ads_port, ams_net_id=ams_net_id,
                          opcua_endpoint=opcua_endpoint, speed=speed,
-                         run_program=not no_program, cycles=cycles)
+                         run_program=not no_program, cycles=cycles, linger_s=linger_s)
     stop = threading.Event()
     for signal_number in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signal_number, lambda *_: stop.set())

@@ -145,25 +145,34 @@ class MockOpcUaServer:
         server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
         index = await server.register_namespace(NAMESPACE_URI)
         self.namespace_index = index
-        plc_root = await server.nodes.objects.add_folder(
-            ua.NodeId("PLC1", index), ua.QualifiedName("PLC1", index))
-        nodes = {None: plc_root}
-        for obj in self.objects:
-            node_id = ua.NodeId(obj.path, index)
-            name = ua.QualifiedName(obj.browse_name, index)
-            nodes[obj.path] = await nodes[obj.parent].add_object(node_id, name)
         snapshot = self._snapshot()
+        # One bulk AddNodes call: node by node, 2000 nodes take seconds.
+        items = [_object_item(ua.NodeId("PLC1", index), ua.QualifiedName("PLC1", index),
+                              server.nodes.objects.nodeid, folder=True)]
+        root = items[0].RequestedNewNodeId
+        for obj in self.objects:
+            parent = root if obj.parent is None else ua.NodeId(obj.parent, index)
+            items.append(_object_item(ua.NodeId(obj.path, index),
+                                      ua.QualifiedName(obj.browse_name, index), parent,
+                                      folder=obj.parent is None))
         node_ids = []
         for leaf in self.leaves:
             node_id = ua.NodeId(leaf.path, index)
             value = ua.Variant(leaf.decode(snapshot[leaf.storage]), leaf.variant_type)
-            await nodes[leaf.parent].add_variable(
-                node_id, ua.QualifiedName(leaf.browse_name, index), value)
+            items.append(_variable_item(node_id, ua.QualifiedName(leaf.browse_name, index),
+                                        ua.NodeId(leaf.parent, index), value, leaf))
             node_ids.append(node_id)
-        async with server:
+        for result in await server.iserver.isession.add_nodes(items):
+            result.StatusCode.check()
+        await server.start()
+        try:
             self._started.set()
             await self._refresh(server, node_ids, snapshot)
-        # leaving ``async with`` stopped the server and closed its socket
+        finally:
+            # Close the endpoint and its sessions only: the internal server's
+            # full stop waits up to 1 s for its clock task, which asyncio.run
+            # cancels anyway when this coroutine returns.
+            await server.bserver.stop()
 
     async def _refresh(self, server: Server, node_ids: list[ua.NodeId],
                        previous: dict[str, bytes]) -> None:
@@ -188,6 +197,61 @@ class MockOpcUaServer:
                         value = ua.DataValue(ua.Variant(leaf.decode(new), leaf.variant_type))
                         await server.write_attribute_value(node_id, value)
             previous = current
+
+
+_DATA_TYPES = {
+    ua.VariantType.Boolean: ua.ObjectIds.Boolean, ua.VariantType.Byte: ua.ObjectIds.Byte,
+    ua.VariantType.SByte: ua.ObjectIds.SByte, ua.VariantType.UInt16: ua.ObjectIds.UInt16,
+    ua.VariantType.Int16: ua.ObjectIds.Int16, ua.VariantType.UInt32: ua.ObjectIds.UInt32,
+    ua.VariantType.Int32: ua.ObjectIds.Int32, ua.VariantType.UInt64: ua.ObjectIds.UInt64,
+    ua.VariantType.Int64: ua.ObjectIds.Int64, ua.VariantType.Float: ua.ObjectIds.Float,
+    ua.VariantType.Double: ua.ObjectIds.Double,
+}
+
+
+def _object_item(node_id: ua.NodeId, name: ua.QualifiedName, parent: ua.NodeId, *,
+                 folder: bool) -> ua.AddNodesItem:
+    item = ua.AddNodesItem()
+    item.RequestedNewNodeId = node_id
+    item.BrowseName = name
+    item.NodeClass = ua.NodeClass.Object
+    item.ParentNodeId = parent
+    item.ReferenceTypeId = ua.NodeId(ua.ObjectIds.Organizes if folder
+                                     else ua.ObjectIds.HasComponent)
+    item.TypeDefinition = ua.NodeId(ua.ObjectIds.FolderType if folder
+                                    else ua.ObjectIds.BaseObjectType)
+    attributes = ua.ObjectAttributes()
+    attributes.DisplayName = ua.LocalizedText(name.Name)
+    attributes.Description = ua.LocalizedText(name.Name)
+    item.NodeAttributes = attributes
+    return item
+
+
+def _variable_item(node_id: ua.NodeId, name: ua.QualifiedName, parent: ua.NodeId,
+                   value: ua.Variant, leaf: UaLeaf) -> ua.AddNodesItem:
+    item = ua.AddNodesItem()
+    item.RequestedNewNodeId = node_id
+    item.BrowseName = name
+    item.NodeClass = ua.NodeClass.Variable
+    item.ParentNodeId = parent
+    item.ReferenceTypeId = ua.NodeId(ua.ObjectIds.HasComponent)
+    item.TypeDefinition = ua.NodeId(ua.ObjectIds.BaseDataVariableType)
+    attributes = ua.VariableAttributes()
+    attributes.DisplayName = ua.LocalizedText(name.Name)
+    attributes.Description = ua.LocalizedText(name.Name)
+    attributes.DataType = ua.NodeId(_DATA_TYPES[leaf.variant_type])
+    attributes.Value = value
+    if leaf.count > 1:
+        attributes.ValueRank = ua.ValueRank.OneDimension
+        attributes.ArrayDimensions = [leaf.count]
+    else:
+        attributes.ValueRank = ua.ValueRank.Scalar
+    attributes.AccessLevel = ua.AccessLevel.CurrentRead.mask
+    attributes.UserAccessLevel = ua.AccessLevel.CurrentRead.mask
+    attributes.WriteMask = 0
+    attributes.UserWriteMask = 0
+    item.NodeAttributes = attributes
+    return item
 
 
 _CODE_OF_ADS_TYPE = {33: "?", 17: "B", 16: "b", 18: "H", 2: "h", 19: "I", 3: "i",

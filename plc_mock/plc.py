@@ -196,6 +196,7 @@ class ServeConfig:
     speed: float = 1.0
     run_program: bool = True
     cycles: int | None = None
+    linger_s: float = 1.0  # after the last sample, keep serving this long (clients catch up)
     project_dir: Path = DEFAULT_PROJECT_DIR
 
 
@@ -207,22 +208,21 @@ class BindError(OSError):
         self.address = address
 
 
-def set_dc_start(runtime, dc_start_100ns: int) -> None:
-    """Start the executor's DC clock (what the program time-stamps samples with)."""
-    runtime.dc_start_100ns = dc_start_100ns
-
-
-def load_runtime(project_dir: Path, run_program: bool):
-    """The ST executor's runtime of ``project_dir`` (MAIN instantiated when ``run_program``)."""
+def load_runtime(project_dir: Path, run_program: bool, dc_start_100ns: int):
+    """The ST executor's runtime of ``project_dir``: MAIN scheduled when ``run_program``;
+    its clock (``F_GetSystemTime``) starts at ``dc_start_100ns``."""
     from plc_mock.st import load_project
 
     project = load_project(project_dir)
-    return project.instantiate(programs=["MAIN"] if run_program else [])
+    return project.instantiate(programs=["MAIN"] if run_program else [],
+                               cycle_ms=round(CYCLE_S * 1000),
+                               start_filetime_100ns=dc_start_100ns)
 
 
 def serve(config: ServeConfig, feed: TorqueFeed, dc_start_100ns: int, stop: threading.Event,
           announce: Callable[[str], None] = print) -> CycleSummary:
-    """Run the mock PLC until the feed ends, ``config.cycles`` ran, or ``stop`` is set.
+    """Run the mock PLC until the feed ends, ``config.cycles`` ran, or ``stop`` is set
+    (then it serves the frozen memory ``config.linger_s`` longer, unless stopped).
 
     Binds the ADS server (and the OPC-UA server when configured), calls
     ``announce`` with the READY line once both serve, runs the task and
@@ -232,9 +232,8 @@ def serve(config: ServeConfig, feed: TorqueFeed, dc_start_100ns: int, stop: thre
     # The GIL hands over every 5 ms by default: far too coarse for a 10 ms
     # task sharing the process with server threads.
     sys.setswitchinterval(0.0005)
-    runtime = load_runtime(config.project_dir, config.run_program)
+    runtime = load_runtime(config.project_dir, config.run_program, dc_start_100ns)
     lock = runtime.lock
-    set_dc_start(runtime, dc_start_100ns)
     replay = Replay(runtime, feed, lambda k: dc_start_100ns + k * DC_TICKS_PER_CYCLE,
                     run_program=config.run_program)
     handler = PlcAdsHandler(SymbolTable(runtime), lock, ams_net_id=config.ams_net_id)
@@ -259,7 +258,9 @@ def serve(config: ServeConfig, feed: TorqueFeed, dc_start_100ns: int, stop: thre
             ready += f" opcua={config.opcua_endpoint} ns={opcua.namespace_index}"
         announce(ready)
         task = PlcTask(replay, lock, speed=config.speed)
-        return task.run(stop, config.cycles)
+        summary = task.run(stop, config.cycles)
+        stop.wait(config.linger_s)  # returns at once after a signal
+        return summary
     finally:
         if opcua is not None:
             opcua.stop()

@@ -1,0 +1,278 @@
+"""`cdpr-plc-mock serve` in a subprocess, read over real ADS/TCP with pyads."""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+import struct
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pyads
+import pytest
+
+from plc_mock.plc import dc_time_100ns
+
+SAMPLE = struct.Struct("<IQ4f")  # ST_TorqueSample, INTERFACES.md section 3
+GATEWAY = struct.Struct("<IIBBhf")  # ST_GatewayStatus
+RING = 512
+RING_TYPE = pyads.PLCTYPE_BYTE * (RING * SAMPLE.size)
+
+
+def symbol_entry(plc: pyads.Connection, name: str) -> pyads.structs.SAdsSymbolEntry:
+    """ADS symbol info (size, index group/offset, type) as any ADS client gets it."""
+    return plc.read_write(pyads.constants.ADSIGRP_SYM_INFOBYNAMEEX, 0,
+                          pyads.structs.SAdsSymbolEntry, name, pyads.PLCTYPE_STRING)
+
+
+def sample_count(plc: pyads.Connection) -> int:
+    return plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT)
+
+
+def read_ring(plc: pyads.Connection) -> list[tuple]:
+    raw = bytes(plc.read_by_name("GVL_CDPR.aTorqueBuffer", RING_TYPE))
+    return [SAMPLE.unpack_from(raw, SAMPLE.size * i) for i in range(RING)]
+
+
+def wait_for(condition, timeout_s: float, what: str, poll_s: float = 0.01):
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = condition()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(poll_s)
+
+
+def collect_samples(plc: pyads.Connection, mock, rows: int, timeout_s: float) -> dict[int, tuple]:
+    """Every sample 0..rows-1 read back from the ring, by nSeq (stops early if the mock exits)."""
+    samples: dict[int, tuple] = {}
+    deadline = time.monotonic() + timeout_s
+    while len(samples) < rows and time.monotonic() < deadline:
+        try:
+            count = sample_count(plc)
+            ring = read_ring(plc)
+        except pyads.ADSError:
+            if mock.process.poll() is not None:
+                break  # the recording ended and the mock exited
+            raise
+        for k in range(max(0, count - RING), count):
+            slot = ring[k % RING]
+            if slot[0] == k:
+                samples[k] = slot
+        time.sleep(0.02)
+    return samples
+
+
+def assert_rows_match(samples: dict[int, tuple], torque: np.ndarray, dc_start: int) -> None:
+    for k, (seq, dc_time, *values) in samples.items():
+        assert seq == k
+        assert dc_time == dc_start + k * 100_000, f"nDcTime of sample {k}"
+        np.testing.assert_array_equal(np.float32(values), torque[k].astype(np.float32),
+                                      err_msg=f"torques of sample {k}")
+
+
+def test_ring_holds_every_row_in_order_across_wraparound(mock_plc_recording, mock_plc_start,
+                                                         mock_plc_connect):
+    recording = mock_plc_recording(1300)
+    mock = mock_plc_start(["--recording", str(recording.path), "--speed", "10", "--no-program"])
+    plc = mock_plc_connect(mock)
+    samples = collect_samples(plc, mock, 1300, timeout_s=30)
+    assert sorted(samples) == list(range(1300)), "gaps in the samples read back"
+    assert_rows_match(samples, recording.torque, dc_time_100ns(recording.start))
+    assert mock.wait(10) == 0
+    assert "SUMMARY cycles=1300" in mock.output()
+
+
+def test_struct_layouts_match_interfaces(mock_plc_recording, mock_plc_start, mock_plc_connect):
+    recording = mock_plc_recording(3000)
+    mock = mock_plc_start(["--recording", str(recording.path), "--no-program"])
+    plc = mock_plc_connect(mock)
+    sizes = {name: symbol_entry(plc, name).size for name in (
+        "GVL_CDPR.aTorqueBuffer", "GVL_CDPR.nSampleCount", "GVL_CDPR.bAtStop",
+        "GVL_CDPR.nStopId", "GVL_CDPR.stGateway", "GVL_CDPR.bMayProceed",
+        "GVL_CDPR.eGateReason")}
+    assert sizes == {"GVL_CDPR.aTorqueBuffer": 512 * 28, "GVL_CDPR.nSampleCount": 4,
+                     "GVL_CDPR.bAtStop": 1, "GVL_CDPR.nStopId": 2, "GVL_CDPR.stGateway": 16,
+                     "GVL_CDPR.bMayProceed": 1, "GVL_CDPR.eGateReason": 2}
+    # ST_TorqueSample: one element, decoded with the documented layout.
+    wait_for(lambda: sample_count(plc) > 3, 10, "three samples")
+    raw = bytes(plc.read_by_name("GVL_CDPR.aTorqueBuffer[2]", pyads.PLCTYPE_BYTE * 28))
+    seq, dc_time, *values = SAMPLE.unpack(raw)
+    assert (seq, dc_time) == (2, dc_time_100ns(recording.start) + 2 * 100_000)
+    np.testing.assert_array_equal(np.float32(values), recording.torque[2].astype(np.float32))
+    assert plc.read_by_name("GVL_CDPR.aTorqueBuffer[2].nSeq", pyads.PLCTYPE_UDINT) == 2
+    # ST_GatewayStatus: one 16-byte write, members read back one by one.
+    status = GATEWAY.pack(7, 123, True, False, 3, 0.75)
+    assert len(status) == 16
+    plc.write_by_name("GVL_CDPR.stGateway", status, pyads.PLCTYPE_BYTE * 16)
+    member = {"nHeartbeat": (pyads.PLCTYPE_UDINT, 7), "nEvaluatedSeq": (pyads.PLCTYPE_UDINT, 123),
+              "bAnomaly": (pyads.PLCTYPE_BOOL, True), "bSafeToProceed": (pyads.PLCTYPE_BOOL, False),
+              "eState": (pyads.PLCTYPE_INT, 3), "fRelDistance": (pyads.PLCTYPE_REAL, 0.75)}
+    for name, (plc_type, expected) in member.items():
+        assert plc.read_by_name(f"GVL_CDPR.stGateway.{name}", plc_type) == expected, name
+    offsets = {name: symbol_entry(plc, f"GVL_CDPR.stGateway.{name}").iOffs for name in member}
+    base = symbol_entry(plc, "GVL_CDPR.stGateway").iOffs
+    assert {n: o - base for n, o in offsets.items()} == {
+        "nHeartbeat": 0, "nEvaluatedSeq": 4, "bAnomaly": 8, "bSafeToProceed": 9, "eState": 10,
+        "fRelDistance": 12}
+    assert bytes(plc.read_by_name("GVL_CDPR.stGateway", pyads.PLCTYPE_BYTE * 16)) == status
+    # While a recording replays the platform rests at stop 1.
+    assert plc.read_by_name("GVL_CDPR.bAtStop", pyads.PLCTYPE_BOOL) is True
+    assert plc.read_by_name("GVL_CDPR.nStopId", pyads.PLCTYPE_UINT) == 1
+
+
+def test_only_the_gateway_status_is_writable(mock_plc_recording, mock_plc_start,
+                                             mock_plc_connect):
+    recording = mock_plc_recording(3000)
+    mock = mock_plc_start(["--recording", str(recording.path), "--no-program"])
+    plc = mock_plc_connect(mock)
+    for name, plc_type, value in [("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT, 0),
+                                  ("GVL_CDPR.bMayProceed", pyads.PLCTYPE_BOOL, True),
+                                  ("GVL_IO.afActTorque", pyads.PLCTYPE_REAL * 4, [0.0] * 4)]:
+        with pytest.raises(pyads.ADSError) as refused:
+            plc.write_by_name(name, value, plc_type)
+        assert refused.value.err_code == 0x704, name
+    with pytest.raises(pyads.ADSError) as unknown:
+        plc.read_by_name("GVL_CDPR.nNoSuchSymbol", pyads.PLCTYPE_UDINT)
+    assert unknown.value.err_code == 0x710
+    plc.write_by_name("GVL_CDPR.stGateway.nHeartbeat", 5, pyads.PLCTYPE_UDINT)
+    assert plc.read_by_name("GVL_CDPR.stGateway.nHeartbeat", pyads.PLCTYPE_UDINT) == 5
+    assert plc.read_state()[0] == pyads.ADSSTATE_RUN
+    names = {symbol.name for symbol in plc.get_all_symbols()}
+    assert {"GVL_CDPR.aTorqueBuffer", "GVL_CDPR.stGateway", "GVL_CDPR.bMayProceed"} <= names
+
+
+def test_loop_keeps_counting_and_replays_from_row_zero(mock_plc_recording, mock_plc_start,
+                                                       mock_plc_connect):
+    recording = mock_plc_recording(100)
+    mock = mock_plc_start(["--recording", str(recording.path), "--speed", "10", "--loop",
+                           "--no-program"])
+    plc = mock_plc_connect(mock)
+    count = wait_for(lambda: (n := sample_count(plc)) > 250 and n, 20, "250 samples")
+    ring = read_ring(plc)
+    newest = count - 1
+    for k in range(newest - 200, newest + 1):
+        slot = ring[k % RING]
+        if slot[0] == k:  # not yet overwritten
+            np.testing.assert_array_equal(np.float32(slot[2:]),
+                                          recording.torque[k % 100].astype(np.float32))
+    assert mock.process.poll() is None, "a looping mock must not stop at the end"
+
+
+def test_sigterm_stops_promptly_and_frees_the_port(mock_plc_recording, mock_plc_start):
+    recording = mock_plc_recording(3000)
+    mock = mock_plc_start(["--recording", str(recording.path), "--no-program"])
+    started = time.monotonic()
+    mock.process.send_signal(signal.SIGTERM)
+    assert mock.wait(5) == 0
+    assert time.monotonic() - started < 1.0
+    summary = next(line for line in mock.stdout_lines if line.startswith("SUMMARY"))
+    assert "lateness_ms median=" in summary and "overruns=" in summary
+    again = mock_plc_start(["--recording", str(recording.path), "--no-program"], ip=mock.ip)
+    again.process.send_signal(signal.SIGINT)
+    assert again.wait(5) == 0
+
+
+def test_two_mocks_serve_side_by_side(mock_plc_recording, mock_plc_start, mock_plc_connect):
+    first = mock_plc_recording(600, seed=1, name="first.csv")
+    second = mock_plc_recording(600, seed=2, name="second.csv")
+    mocks = [mock_plc_start(["--recording", str(r.path), "--speed", "5", "--no-program"])
+             for r in (first, second)]
+    assert mocks[0].ip != mocks[1].ip
+    plcs = [mock_plc_connect(m) for m in mocks]
+    for plc in plcs:
+        wait_for(lambda plc=plc: sample_count(plc) > 300, 20, "300 samples")
+    for plc, recording in zip(plcs, (first, second), strict=True):
+        ring = read_ring(plc)
+        for k in range(100, 300):
+            assert ring[k][0] == k
+            np.testing.assert_array_equal(np.float32(ring[k][2:]),
+                                          recording.torque[k].astype(np.float32))
+
+
+def test_opcua_reads_equal_ads_reads(mock_plc_recording, mock_plc_start, mock_plc_connect):
+    from asyncua import Client, ua
+
+    from plc_mock.opcua_server import NAMESPACE_URI
+
+    recording = mock_plc_recording(3000)
+    port = 4841 + np.random.default_rng().integers(0, 50)
+    mock = mock_plc_start(["--recording", str(recording.path), "--no-program",
+                           "--opcua-endpoint", "opc.tcp://{ip}:" + str(port)])
+    assert mock.opcua_endpoint is not None
+    plc = mock_plc_connect(mock)
+    status = GATEWAY.pack(41, 17, False, True, 2, 0.5)
+    plc.write_by_name("GVL_CDPR.stGateway", status, pyads.PLCTYPE_BYTE * 16)
+    wait_for(lambda: sample_count(plc) > 20, 10, "20 samples")
+    element = bytes(plc.read_by_name("GVL_CDPR.aTorqueBuffer[10]", pyads.PLCTYPE_BYTE * 28))
+    seq, dc_time, *torques = SAMPLE.unpack(element)
+
+    async def read_opcua() -> dict:
+        async with Client(mock.opcua_endpoint) as client:
+            index = await client.get_namespace_index(NAMESPACE_URI)
+
+            async def value(path: str):
+                return (await client.get_node(f"ns={index};s={path}").read_data_value()).Value
+
+            # The OPC-UA side refreshes every 20 ms: wait until it shows the write.
+            deadline = time.monotonic() + 5
+            while (await value("GVL_CDPR.stGateway.nHeartbeat")).Value != 41:
+                assert time.monotonic() < deadline, "OPC-UA never showed the ADS write"
+                await asyncio.sleep(0.02)
+            before = sample_count(plc)
+            count = (await value("GVL_CDPR.nSampleCount")).Value
+            after = sample_count(plc)
+            return {
+                "count": (before, count, after),
+                "heartbeat": (await value("GVL_CDPR.stGateway.nHeartbeat")).Value,
+                "seq": (await value("GVL_CDPR.stGateway.nEvaluatedSeq")).Value,
+                "safe": (await value("GVL_CDPR.stGateway.bSafeToProceed")).Value,
+                "state": (await value("GVL_CDPR.stGateway.eState")).Value,
+                "distance": await value("GVL_CDPR.stGateway.fRelDistance"),
+                "element": [(await value(f"GVL_CDPR.aTorqueBuffer[10].{m}")).Value
+                            for m in ("nSeq", "nDcTime")],
+                "torque": await value("GVL_CDPR.aTorqueBuffer[10].afTorque"),
+                "at_stop": (await value("GVL_CDPR.bAtStop")).Value,
+                "stop_id": (await value("GVL_CDPR.nStopId")).Value,
+            }
+
+    seen = asyncio.run(read_opcua())
+    before, count, after = seen["count"]
+    assert before - 5 <= count <= after  # at most a refresh period (2 cycles) behind
+    assert (seen["heartbeat"], seen["seq"], seen["safe"], seen["state"]) == (41, 17, True, 2)
+    assert seen["distance"].VariantType == ua.VariantType.Float
+    assert seen["distance"].Value == 0.5
+    assert seen["element"] == [seq, dc_time]
+    assert seen["torque"].VariantType == ua.VariantType.Float
+    assert seen["torque"].Value == pytest.approx(torques, abs=0)
+    assert (seen["at_stop"], seen["stop_id"]) == (True, 1)
+
+
+def _serve_error(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "plc_mock", "serve", *args],
+                          capture_output=True, text=True, timeout=60)
+
+
+def test_bad_arguments_give_one_line_errors(mock_plc_recording, mock_plc_start, tmp_path):
+    missing = _serve_error("--recording", str(tmp_path / "nope.csv"), "--ip", "127.0.0.251")
+    assert missing.returncode != 0
+    assert f"recording {tmp_path / 'nope.csv'} not found" in missing.stderr
+    unknown = _serve_error("--scenario", "no-such-thing", "--ip", "127.0.0.251")
+    assert unknown.returncode != 0
+    assert "unknown scenario 'no-such-thing'" in unknown.stderr and "calm" in unknown.stderr
+    recording = mock_plc_recording(3000)
+    bad_speed = _serve_error("--recording", str(recording.path), "--speed", "0")
+    assert bad_speed.returncode != 0 and "--speed must be a positive number" in bad_speed.stderr
+    bad_ip = _serve_error("--recording", str(recording.path), "--ip", "127.0.0.300")
+    assert bad_ip.returncode != 0 and "is not an IPv4 address" in bad_ip.stderr
+    for result in (missing, unknown, bad_speed, bad_ip):
+        assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+    running = mock_plc_start(["--recording", str(recording.path), "--no-program"])
+    in_use = _serve_error("--recording", str(recording.path), "--no-program", "--ip", running.ip)
+    assert in_use.returncode != 0
+    assert f"cannot serve ADS {running.ip}:48898" in in_use.stderr
+    assert len(in_use.stderr.strip().splitlines()) == 1, in_use.stderr

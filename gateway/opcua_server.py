@@ -36,6 +36,7 @@ from __future__ import annotations
 import datetime
 import ipaddress
 import logging
+import math
 import os
 import socket
 from collections.abc import Callable, Sequence
@@ -297,6 +298,13 @@ async def _refuse_every_certificate(cert: x509.Certificate, app: ua.ApplicationD
 # --------------------------------------------------------------------------- server
 
 
+def _same(a: Any, b: Any) -> bool:
+    """Equal as published; NaN equals NaN (an unevaluated distance stays unevaluated)."""
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    return a == b
+
+
 class FlagServer:
     """The OPC-UA flag server for a set of robots.
 
@@ -323,6 +331,7 @@ class FlagServer:
         self._namespace_index = 0
         # robot -> [(node id, RobotStatus field, variant type)], built at start.
         self._writes: dict[str, list[tuple[ua.NodeId, str, ua.VariantType]]] = {}
+        self._published: dict[str, RobotStatus] = {}
 
     @property
     def namespace_index(self) -> int:
@@ -486,11 +495,15 @@ class FlagServer:
         return value
 
     async def publish(self, robot_name: str, status: RobotStatus) -> None:
-        """Write every variable of one robot from ``status`` (typed variants, one timestamp).
+        """Write one robot's variables from ``status`` (typed variants, one timestamp).
 
-        Writes go straight into the address space (no client round trip) and
-        feed subscriptions. Raises :class:`FlagServerError` for an unknown
-        robot or when the server is not running.
+        Only the variables whose value changed since the last publish are
+        written, so each variable's SourceTimestamp says when it last changed
+        and subscribers get no empty notifications; ``Heartbeat`` changes on
+        every PLC write and is the liveness signal. Writes go straight into
+        the address space (no client round trip). Raises
+        :class:`FlagServerError` for an unknown robot or when the server is
+        not running.
         """
         if self._server is None:
             raise FlagServerError("publish before start (or after stop)")
@@ -499,20 +512,22 @@ class FlagServer:
             raise FlagServerError(
                 f"unknown robot {robot_name!r}; known: {', '.join(self.robot_names)}"
             )
+        previous = self._published.get(robot_name)
         now = datetime.datetime.now(datetime.UTC)
         aspace = self._server.iserver.aspace
         for node_id, field, vtype in writes:
-            value = ua.DataValue(
-                ua.Variant(self._value(status, field), vtype),
-                SourceTimestamp=now,
-                ServerTimestamp=now,
-            )
-            result = await aspace.write_attribute_value(node_id, ua.AttributeIds.Value, value)
+            value = self._value(status, field)
+            if previous is not None and _same(value, self._value(previous, field)):
+                continue
+            data = ua.DataValue(ua.Variant(value, vtype), SourceTimestamp=now, ServerTimestamp=now)
+            result = await aspace.write_attribute_value(node_id, ua.AttributeIds.Value, data)
             if not result.is_good():  # a type slip here is a bug, not a runtime condition
                 raise FlagServerError(f"publishing {node_id.to_string()} failed: {result.name}")
+        self._published[robot_name] = status
 
     async def stop(self) -> None:
         """Close every session and stop listening. Safe to call twice."""
         server, self._server = self._server, None
+        self._published.clear()
         if server is not None:
             await server.stop()

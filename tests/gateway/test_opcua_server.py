@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import os
 import socket
 import stat
@@ -295,6 +296,23 @@ async def test_subscribers_see_a_published_change(insecure: Running) -> None:
         )
         assert await asyncio.wait_for(changes.get(), CLIENT_TIMEOUT_S) is True
         await subscription.delete()
+
+
+async def test_only_changed_variables_get_a_new_timestamp(insecure: Running) -> None:
+    await insecure.server.publish("cdpr1", MONITORING)
+    async with connected(insecure.config.endpoint) as client:
+        idx = await client.get_namespace_index(NAMESPACE_URI)
+        safe = detector_node(client, idx, "cdpr1", "SafeToProceed")
+        heartbeat = detector_node(client, idx, "cdpr1", "Heartbeat")
+        safe_before = (await safe.read_data_value()).SourceTimestamp
+        heartbeat_before = (await heartbeat.read_data_value()).SourceTimestamp
+        await insecure.server.publish(
+            "cdpr1", dataclasses.replace(MONITORING, heartbeat=MONITORING.heartbeat + 1)
+        )
+        assert (await safe.read_data_value()).SourceTimestamp == safe_before
+        after = await heartbeat.read_data_value()
+        assert after.Value.Value == MONITORING.heartbeat + 1
+        assert after.SourceTimestamp > heartbeat_before
 
 
 async def test_publishing_one_robot_leaves_the_other_alone(insecure: Running) -> None:

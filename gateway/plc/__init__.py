@@ -7,6 +7,8 @@ Data flows PLC -> source -> detector -> sinks. Modules:
   accounting, LinkDown/LinkUp) and the sequence tracker behind it.
 - :mod:`gateway.plc.ads_link`: ADS via pyads (AdsLink, AdsSource, AdsSink).
 - :mod:`gateway.plc.opcua_source`: the same batches from TF6100-style OPC-UA nodes.
+- :mod:`gateway.plc.polling`: the poll loop shared by the sources.
+- :mod:`gateway.plc.robot`: one robot's source and sink from its config.
 - :mod:`gateway.plc.errors`: the exception tree.
 
 See docs/PLC_LINK.md.
@@ -21,6 +23,8 @@ from gateway.plc.errors import (
     WriteNotAllowed,
 )
 from gateway.plc.layout import GatewayStatusRecord
+from gateway.plc.opcua_source import OpcUaSource
+from gateway.plc.robot import RobotLink, robot_link
 from gateway.plc.stream import Gap, LinkDown, LinkUp, SampleBatch, SourceEvent
 
 __all__ = [
@@ -32,11 +36,14 @@ __all__ = [
     "GatewayStatusRecord",
     "LinkDown",
     "LinkUp",
+    "OpcUaSource",
     "PlcLinkError",
     "PlcNotRunning",
     "PlcProtocolError",
     "PlcUnreachable",
+    "RobotLink",
     "SampleBatch",
     "SourceEvent",
     "WriteNotAllowed",
+    "robot_link",
 ]

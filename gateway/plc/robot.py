@@ -1,0 +1,43 @@
+"""One robot's PLC link as the runtime uses it: its source and its sink, from its config.
+
+The sink always writes over ADS (INTERFACES.md: one ADS write of
+ST_GatewayStatus); the source reads over ADS or OPC-UA as ``robot.source``
+says. With ``source = "ads"`` both share one :class:`~gateway.plc.ads_link.AdsLink`
+(one connection, one worker thread, one reconnect backoff).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from gateway.config import RobotConfig
+from gateway.plc.ads_link import AdsLink, AdsSink, AdsSource
+from gateway.plc.opcua_source import OpcUaSource
+
+__all__ = ["RobotLink", "robot_link"]
+
+
+@dataclass(frozen=True)
+class RobotLink:
+    """``source.batches()`` feeds the detector; ``sink.write(...)`` answers the PLC."""
+
+    name: str
+    source: AdsSource | OpcUaSource
+    sink: AdsSink
+    ads: AdsLink
+
+    async def aclose(self) -> None:
+        """Close the source and the ADS link (write the final verdict first)."""
+        if isinstance(self.source, OpcUaSource):
+            await self.source.aclose()
+        await self.ads.aclose()
+
+
+def robot_link(robot: RobotConfig) -> RobotLink:
+    """The source and sink of ``robot`` (nothing is connected until first used)."""
+    ads = AdsLink(robot.ams_net_id, robot.ip, robot.ams_port)
+    if robot.source == "opcua":
+        source: AdsSource | OpcUaSource = OpcUaSource(robot.opcua_endpoint, robot.poll_interval_s)
+    else:
+        source = AdsSource(ads, robot.poll_interval_s)
+    return RobotLink(robot.name, source, AdsSink(ads), ads)

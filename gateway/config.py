@@ -39,6 +39,7 @@ from urllib.parse import urlparse
 from pydantic import (
     AfterValidator,
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     ValidationError,
@@ -193,7 +194,14 @@ def _check_finite(value: float) -> float:
 IPv4 = Annotated[str, AfterValidator(_check_ipv4)]
 AmsNetId = Annotated[str, AfterValidator(_check_ams_net_id)]
 OpcTcpUrl = Annotated[str, AfterValidator(_check_opc_tcp_url)]
-FiniteFloat = Annotated[float, AfterValidator(_check_finite)]
+
+
+def _int_to_float(value: Any) -> Any:
+    # `calibration_s = 10` is a TOML integer; strict mode would refuse it (bool stays refused).
+    return float(value) if isinstance(value, int) and not isinstance(value, bool) else value
+
+
+FiniteFloat = Annotated[float, BeforeValidator(_int_to_float), AfterValidator(_check_finite)]
 
 
 def _check_param_value(value: Any) -> bool | int | float | str:
@@ -251,7 +259,7 @@ class OpcUaConfig(_Section):
     users: tuple[OpcUaUser, ...] = ()
     max_sessions: Annotated[int, Field(ge=1, le=100)] = 10
     max_subscriptions: Annotated[int, Field(ge=1, le=1000)] = 20
-    session_timeout_s: Annotated[float, Field(ge=5.0, le=3600.0)] = 120.0
+    session_timeout_s: Annotated[FiniteFloat, Field(ge=5.0, le=3600.0)] = 120.0
 
     @field_validator("certificate", "private_key", "trusted_dir", mode="before")
     @classmethod
@@ -309,12 +317,6 @@ class DetectorConfig(_Section):
     #: shape (identifier keys, finite scalar values); the method refuses names it lacks.
     params: dict[Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")], ParamValue] = {}
 
-    @field_validator("gamma", "calibration_s", mode="before")
-    @classmethod
-    def _int_is_float(cls, value: Any) -> Any:
-        # `calibration_s = 10` is a TOML integer; strict mode would refuse it.
-        return float(value) if isinstance(value, int) and not isinstance(value, bool) else value
-
     @field_validator("params")
     @classmethod
     def _no_shadowing(cls, value: dict[str, Any]) -> dict[str, Any]:
@@ -342,11 +344,6 @@ class RobotConfig(_Section):
     poll_interval_s: Annotated[FiniteFloat, Field(gt=0.0, le=2.5)] = 0.05
     #: How often ST_GatewayStatus is written; the PLC trips after a few missed heartbeats.
     write_interval_s: Annotated[FiniteFloat, Field(gt=0.0, le=1.0)] = 0.1
-
-    @field_validator("poll_interval_s", "write_interval_s", mode="before")
-    @classmethod
-    def _int_is_float(cls, value: Any) -> Any:
-        return float(value) if isinstance(value, int) and not isinstance(value, bool) else value
 
     @model_validator(mode="after")
     def _defaults_and_source(self) -> RobotConfig:

@@ -98,6 +98,19 @@ def test_ams_net_id_defaults_from_ip_and_relative_paths_follow_the_file(tmp_path
     assert config.models.directory == sub / ".." / "var" / "models"
 
 
+def test_integers_are_accepted_for_seconds_and_fractions(tmp_path: Path) -> None:
+    config = load_config(
+        write(
+            tmp_path,
+            "[opcua]\nsession_timeout_s = 60\n[detector]\ncalibration_s = 20\n"
+            "[[robots]]\npoll_interval_s = 1\nwrite_interval_s = 1\n",
+        )
+    )
+    assert config.opcua.session_timeout_s == 60.0
+    assert isinstance(config.detector.calibration_s, float)
+    assert (config.robots[0].poll_interval_s, config.robots[0].write_interval_s) == (1.0, 1.0)
+
+
 def test_config_is_frozen(tmp_path: Path) -> None:
     config = load_config(write(tmp_path, ""))
     with pytest.raises(ValueError):
@@ -160,6 +173,12 @@ BAD_INPUTS = [
     ),
     pytest.param("[detector]\ngamma = 1.5\n", "detector.gamma", "less than 1", id="gamma-range"),
     pytest.param("[detector]\nM = true\n", "detector.M", "valid integer", id="bool-for-int"),
+    pytest.param(
+        "[detector]\ncalibration_s = true\n",
+        "detector.calibration_s",
+        "valid number",
+        id="bool-float",
+    ),
     pytest.param(
         "[detector]\nmethod = 'magic'\n", "detector.method", "'adaptive'", id="bad-method"
     ),

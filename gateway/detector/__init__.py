@@ -1,0 +1,95 @@
+"""Torque anomaly detector of the gateway (pure numerics, no I/O except the
+explicit model save/load).
+
+Methods (``params_for(method)``; docs/DETECTOR.md has the details):
+
+* ``paper``: section 4 of the paper: windows of M samples, GMM with K
+  chosen by BIC, nearest-component Mahalanobis distance, threshold = max
+  calibration distance, moving average over S samples, anomaly when > 1,
+  refit on the last C anomaly-free windows when the average lies in
+  (1 - gamma, 1).
+* ``no-update``: the same without refits (paper, section 5).
+* ``power``: moving average of the torque-vector 2-norm against its
+  calibration maximum (the paper's "power method").
+* ``adaptive`` (default): the paper's distance with a held-out threshold,
+  drift updates only on calm data far from any anomaly, and re-baselining
+  when the signal has been calm for a while during an anomaly (a new
+  equilibrium after a gust rather than wind).
+
+Offline use::
+
+    detector = Detector(params_for("adaptive", calibration_s=rec.calibration_s))
+    verdicts = detector.process(rec.torque)   # structured array, VERDICT_DTYPE
+
+Live protocol (one detector per robot per stop; asyncio caller)::
+
+    detector = Detector(params, refit="async")
+    for batch in batches:                         # any size, e.g. 1..512 samples
+        verdicts = detector.process(batch)        # never blocks on a fit
+        publish(verdicts[-1])                     # safe, anomaly, state, ...
+        request = detector.pending_refit
+        if request is not None and not fitting:
+            fitting = True
+            future = loop.run_in_executor(pool, request.fit)   # worker thread
+        if fitting and future.done():
+            fitting = False
+            try:
+                detector.install(future.result(), request)      # atomic swap
+            except CalibrationError as error:
+                detector.discard_refit(error)
+
+While a refit is pending the detector keeps judging with the old model,
+reports state UPDATING and is not safe; the new model applies from the next
+sample after ``install``. ``RefitRequest.fit`` uses only its own snapshot, so
+it is safe in a thread. With ``refit="sync"`` (offline) the detector does
+this itself right after the triggering sample, so results are reproducible.
+
+Safety: ``safe`` is true only in MONITORING with the moving average <= 1 and
+no fault. CALIBRATING, UPDATING and FAULT are never safe. Non-finite
+samples and frozen feeds (identical samples for ``stuck_s``) give FAULT
+(anomaly raised, not safe) until they have left every window; unusable
+calibration data latches FAULT with the reason in ``Detector.fault_`` until
+``reset()``.
+"""
+
+from gateway.detector.engine import (
+    VERDICT_DTYPE,
+    Detector,
+    DetectorState,
+    RefitRequest,
+    Verdict,
+)
+from gateway.detector.errors import CalibrationError, DetectorError, ModelFileError
+from gateway.detector.model import GmmModel, NormModel, RoughnessModel
+from gateway.detector.modelfile import FORMAT_VERSION, load_detector, save_detector
+from gateway.detector.params import (
+    DEFAULT_METHOD,
+    METHODS,
+    PARAM_HELP,
+    DetectorParams,
+    params_for,
+    parse_assignment,
+)
+
+__all__ = [
+    "CalibrationError",
+    "DEFAULT_METHOD",
+    "Detector",
+    "DetectorError",
+    "DetectorParams",
+    "DetectorState",
+    "FORMAT_VERSION",
+    "GmmModel",
+    "METHODS",
+    "ModelFileError",
+    "NormModel",
+    "PARAM_HELP",
+    "RefitRequest",
+    "RoughnessModel",
+    "VERDICT_DTYPE",
+    "Verdict",
+    "load_detector",
+    "params_for",
+    "parse_assignment",
+    "save_detector",
+]

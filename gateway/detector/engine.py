@@ -1,0 +1,485 @@
+"""The streaming detector: samples in, one verdict per sample out.
+
+:class:`Detector` owns the state machine CALIBRATING -> MONITORING
+(-> UPDATING while a refit is pending) and FAULT, for every method. It is
+causal (the verdict on sample k uses samples <= k only) and its verdicts do
+not depend on how the stream is cut into batches: the moving averages are
+exact integer sums of fixed-point values, and every decision is taken at a
+sample, never at a batch boundary.
+
+The hot path is vectorised: a batch is processed in chunks; for a chunk the
+distances of all windows come from one matrix product with the current
+model, the moving averages from cumulative sums carried across calls; the
+first sample where a refit triggers ends the chunk, the refit runs (or is
+requested), and the next chunk starts after it. No per-sample Python loop.
+
+Refits never block a live sample path. With ``refit="sync"`` (offline,
+the default) the refit is fitted and installed right after the sample that
+triggered it, so results are reproducible. With ``refit="async"`` the
+detector only posts :attr:`Detector.pending_refit` (a :class:`RefitRequest`
+holding a snapshot of the data), keeps judging samples with the old model
+(state UPDATING, not safe) and swaps in the new model when the caller hands
+it back with :meth:`Detector.install`. See the package docstring for the
+live protocol.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+
+from gateway.detector._threads import one_blas_thread
+from gateway.detector.errors import CalibrationError, DetectorError
+from gateway.detector.model import (
+    N_MOTORS,
+    GmmModel,
+    NormModel,
+    RoughnessModel,
+    fit_gmm,
+    fit_norm,
+    fit_roughness,
+    high_pass,
+    quantise,
+    roughness_power,
+    sliding_mean,
+    windows,
+)
+from gateway.detector.params import DetectorParams
+from gateway.status import DetectorState
+
+__all__ = [
+    "DetectorState",
+    "Verdict",
+    "VERDICT_DTYPE",
+    "RefitRequest",
+    "Detector",
+]
+
+#: Longest chunk of the vectorised path; keeps the int64 fixed-point sums exact.
+CHUNK = 32768
+
+
+#: One row per sample; the batch form of :class:`Verdict`.
+VERDICT_DTYPE = np.dtype(
+    [
+        ("index", np.int64),  # sample number since the detector started
+        ("relative_distance", np.float64),  # moving average / threshold; NaN when undefined
+        ("anomaly", np.bool_),
+        ("safe", np.bool_),
+        ("state", np.int8),  # DetectorState
+        ("refits", np.int32),  # model updates so far
+        ("motor_share", np.float32, (N_MOTORS,)),  # share of the squared distance
+    ]
+)
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The detector's verdict on one sample."""
+
+    index: int
+    relative_distance: float
+    anomaly: bool
+    safe: bool
+    state: DetectorState
+    refits: int
+    motor_share: tuple[float, float, float, float]
+
+    @classmethod
+    def from_row(cls, row: np.void) -> Verdict:
+        return cls(
+            index=int(row["index"]),
+            relative_distance=float(row["relative_distance"]),
+            anomaly=bool(row["anomaly"]),
+            safe=bool(row["safe"]),
+            state=DetectorState(int(row["state"])),
+            refits=int(row["refits"]),
+            motor_share=tuple(float(v) for v in row["motor_share"]),
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class RefitRequest:
+    """A snapshot of data to fit a new model on; fit it anywhere with :meth:`fit`."""
+
+    trigger_index: int  # the sample whose verdict asked for it
+    kind: str  # "drift" (update band) or "rebaseline" (calm again after an anomaly)
+    raw_windows: np.ndarray  # (n, 4M) torque windows, N·m, copied: safe to use in a thread
+    params: DetectorParams
+
+    def fit(self) -> GmmModel:
+        """Fit the model (CPU-bound, no shared state: run it in a worker).
+
+        Raises CalibrationError when the snapshot cannot give a model.
+        """
+        p = self.params
+        with one_blas_thread():
+            return fit_gmm(
+                self.raw_windows,
+                k_max=p.K_max,
+                max_iter=p.refit_max_iter,
+                reg_covar=p.reg_covar,
+                random_state=p.random_state,
+                threshold_mode=p.threshold_mode,
+                threshold_scale=p.threshold_scale,
+                what=f"refit data before sample {self.trigger_index}",
+                greedy=True,
+            )
+
+
+def _run_lengths(mask: np.ndarray, carry: int) -> np.ndarray:
+    """Length of the run of True ending at each position (0 where False);
+    ``carry`` is the run length before the first position."""
+    index = np.arange(mask.size)
+    last_false = np.maximum.accumulate(np.where(mask, -1, index))
+    runs = index - last_false
+    return np.where(last_false < 0, runs + carry, runs)
+
+
+class Detector:
+    """Streaming anomaly detector for the four motor torques of a CDPR.
+
+    ``params`` (see :func:`gateway.detector.params_for`) chooses the method.
+    ``refit`` is "sync" (offline: refits installed at a deterministic
+    sample) or "async" (live: see :attr:`pending_refit`, :meth:`install`).
+    ``motor_share=False`` skips the per-motor shares (NaN) for speed.
+    """
+
+    def __init__(
+        self, params: DetectorParams, refit: str = "sync", motor_share: bool = True
+    ) -> None:
+        if refit not in ("sync", "async"):
+            raise ValueError(f"refit must be 'sync' or 'async', got {refit!r}")
+        self.params = params
+        self.refit = refit
+        self.motor_share = motor_share
+        self.reset()
+
+    # ------------------------------------------------------------- public API
+    def reset(self) -> None:
+        """Forget everything and calibrate again on the next samples."""
+        p = self.params
+        self.state_ = DetectorState.CALIBRATING
+        self.model_: GmmModel | NormModel | None = None
+        self.roughness_: RoughnessModel | None = None
+        self.fault_: DetectorError | None = None
+        self.pending_refit: RefitRequest | None = None
+        self.n_seen_ = 0
+        self.refits_ = 0
+        self.refit_log_: list[tuple[int, str]] = []  # (sample index, kind)
+        self._calibration: list[np.ndarray] = []
+        self._calibrated_samples = 0
+        self._tail = np.empty((0, N_MOTORS))
+        self._tail_length = (
+            max(
+                p.calibration_samples,
+                p.M + p.S,
+                p.samples(p.calm_window_s) + p.samples(p.calm_average_s),
+            )
+            + 1
+        )
+        self._ma_history = np.zeros(0, dtype=np.int64)
+        self._rough_history = np.zeros(0, dtype=np.int64)
+        self._clean_windows = np.empty((0, N_MOTORS * p.M))
+        self._calm_run = 0
+        self._same_run = 0
+        self._since_bad = 1 << 40
+        self._last_anomaly = -(1 << 40)
+        self._last_refit = 0
+
+    @property
+    def threshold_(self) -> float:
+        if self.model_ is None:
+            raise DetectorError("the detector is not calibrated yet")
+        return self.model_.threshold
+
+    def process(self, samples: np.ndarray) -> np.ndarray:
+        """Judge ``samples`` (n x 4 torques in N·m, or one sample of 4).
+
+        Returns a structured array of VERDICT_DTYPE, one row per sample.
+        Never raises on bad data: non-finite, frozen or uncalibratable input
+        gives FAULT verdicts (see :attr:`fault_` for a calibration error).
+        Raises ValueError only for a wrong shape.
+        """
+        samples = np.asarray(samples, dtype=np.float64)
+        if samples.ndim == 1:
+            samples = samples[None, :]
+        if samples.ndim != 2 or samples.shape[1] != N_MOTORS:
+            raise ValueError(f"samples must be n x {N_MOTORS} torques, got shape {samples.shape}")
+        out = np.zeros(samples.shape[0], dtype=VERDICT_DTYPE)
+        pos = 0
+        # non-finite samples are expected input (they give FAULT): no warnings
+        with one_blas_thread(), np.errstate(invalid="ignore", divide="ignore"):
+            while pos < samples.shape[0]:
+                if self.state_ == DetectorState.CALIBRATING:
+                    pos += self._calibrate(samples[pos:], out[pos:])
+                elif self.fault_ is not None:
+                    pos += self._latched_fault(samples[pos:], out[pos:])
+                else:
+                    pos += self._monitor(samples[pos : pos + CHUNK], out[pos:])
+        return out
+
+    def process_one(self, sample: np.ndarray) -> Verdict:
+        """Judge one sample (4 torques)."""
+        return Verdict.from_row(self.process(sample)[0])
+
+    def install(self, model: GmmModel, request: RefitRequest | None = None) -> None:
+        """Swap in ``model`` (fitted from :attr:`pending_refit`) before the next
+        sample. ``request`` must be the pending one when given (a stale
+        result is refused with DetectorError)."""
+        if request is not None and request is not self.pending_refit:
+            raise DetectorError(
+                f"refit for sample {request.trigger_index} is not the pending one; discard it"
+            )
+        if self.model_ is None:
+            raise DetectorError("cannot install a refit before calibration")
+        self.model_ = model
+        self.pending_refit = None
+        self.refits_ += 1
+        self._last_refit = self.n_seen_ - 1
+        self._reset_moving_average()
+        if self.state_ == DetectorState.UPDATING:
+            self.state_ = DetectorState.MONITORING
+
+    def discard_refit(self, error: Exception | None = None) -> None:
+        """Drop the pending refit (its fit failed); keep the old model."""
+        self.pending_refit = None
+        if self.state_ == DetectorState.UPDATING:
+            self.state_ = DetectorState.MONITORING
+
+    # --------------------------------------------------------------- internals
+    def _append_tail(self, samples: np.ndarray) -> None:
+        self._tail = np.concatenate((self._tail, samples))[-self._tail_length :]
+
+    def _latched_fault(self, samples: np.ndarray, out: np.ndarray) -> int:
+        n = samples.shape[0]
+        out["index"] = np.arange(self.n_seen_, self.n_seen_ + n)
+        out["relative_distance"] = np.nan
+        out["anomaly"] = True
+        out["safe"] = False
+        out["state"] = DetectorState.FAULT
+        out["refits"] = self.refits_
+        out["motor_share"] = np.nan
+        self.n_seen_ += n
+        return n
+
+    def _calibrate(self, samples: np.ndarray, out: np.ndarray) -> int:
+        """Collect calibration samples; fit once there are C of them."""
+        p = self.params
+        needed = p.calibration_samples - self._calibrated_samples
+        if self.model_ is not None:  # loaded model: only refill the history
+            needed = self._tail_length - 1 - self._calibrated_samples
+        take = min(needed, samples.shape[0])
+        part = samples[:take]
+        self._calibration.append(part.copy())
+        self._calibrated_samples += take
+        out = out[:take]
+        out["index"] = np.arange(self.n_seen_, self.n_seen_ + take)
+        out["relative_distance"] = np.nan
+        out["state"] = DetectorState.CALIBRATING
+        out["refits"] = self.refits_
+        out["motor_share"] = np.nan
+        self.n_seen_ += take
+        if take == needed:
+            data = np.concatenate(self._calibration)
+            self._calibration = []
+            self._append_tail(data)
+            try:
+                if self.model_ is None:
+                    self._fit_calibration(data)
+                self._start_monitoring()
+            except CalibrationError as error:
+                self.fault_ = error
+                self.state_ = DetectorState.FAULT
+                out[-1:]["state"] = DetectorState.FAULT
+                out[-1:]["anomaly"] = True
+        return take
+
+    def _fit_calibration(self, data: np.ndarray) -> None:
+        p = self.params
+        if data.shape[0] < p.S + p.M:
+            raise CalibrationError(
+                f"calibration of {data.shape[0]} samples is shorter than the moving average "
+                f"plus one window (S + M = {p.S + p.M} samples): lengthen calibration_s or lower S"
+            )
+        if p.uses_gmm:
+            self.model_ = fit_gmm(
+                windows(data, p.M),
+                k_max=p.K_max,
+                max_iter=p.max_iter,
+                reg_covar=p.reg_covar,
+                random_state=p.random_state,
+                threshold_mode=p.threshold_mode,
+                threshold_scale=p.threshold_scale,
+            )
+        else:
+            self.model_ = fit_norm(data)
+        if p.method == "adaptive":
+            self.roughness_ = fit_roughness(
+                data, p.samples(p.calm_window_s), p.samples(p.calm_average_s), p.calm_factor
+            )
+        if p.method == "paper":
+            self._clean_windows = windows(data, p.M)[-self._clean_capacity() :].copy()
+
+    def _clean_capacity(self) -> int:
+        p = self.params
+        return p.calibration_samples - p.M + 1
+
+    def _start_monitoring(self) -> None:
+        self.state_ = DetectorState.MONITORING
+        self._last_refit = self.n_seen_ - 1
+        self._calm_run = self._tail.shape[0]  # calibration is calm by definition
+        self._reset_moving_average()
+        if self.roughness_ is not None:
+            p = self.params
+            length = p.samples(p.calm_average_s)
+            z = self.roughness_.standardise(self._tail)
+            power = roughness_power(high_pass(z, p.samples(p.calm_window_s)),
+                                    self.roughness_.precision_cholesky)
+            self._rough_history = quantise(power)[-(length - 1) :] if length > 1 else \
+                np.zeros(0, dtype=np.int64)
+
+    def _reset_moving_average(self) -> None:
+        """Restart the moving average with the current model's relative
+        distances of the last S-1 windows (they are in the past: causal)."""
+        p = self.params
+        w = self.model_.window
+        recent = self._tail[-(p.S - 1 + w - 1) :] if p.S > 1 else self._tail[:0]
+        if p.S == 1:
+            self._ma_history = np.zeros(0, dtype=np.int64)
+            return
+        distance, _ = self.model_.distances(self.model_.standardise(recent), with_share=False)
+        self._ma_history = quantise(distance / self.model_.threshold)
+
+    def _monitor(self, block: np.ndarray, out: np.ndarray) -> int:
+        """Judge a chunk up to and including the first sample that triggers a
+        refit; return how many samples were judged."""
+        p = self.params
+        model = self.model_
+        n = block.shape[0]
+        w = model.window
+        extended = np.concatenate((self._tail, block))
+        # --- distances and the moving average
+        z = model.standardise(extended[extended.shape[0] - n - w + 1 :])
+        distance, share = model.distances(z, with_share=self.motor_share)
+        relative = distance / model.threshold
+        q = quantise(relative)
+        moving = sliding_mean(np.concatenate((self._ma_history, q)), p.S)
+        # --- faults: non-finite samples and frozen feeds, until they left every window
+        nonfinite = ~np.isfinite(block).all(axis=1)
+        previous = extended[extended.shape[0] - n - 1 : extended.shape[0] - 1]
+        same = (block == previous).all(axis=1) if previous.shape[0] == n else np.zeros(n, bool)
+        same_run = _run_lengths(same, self._same_run)
+        bad = nonfinite | (same_run >= p.samples(p.stuck_s))
+        fault_span = max(p.S + w - 1, p.samples(p.calm_window_s) + p.samples(p.calm_average_s))
+        since_bad = _run_lengths(~bad, self._since_bad)
+        fault = since_bad < fault_span
+        anomaly = (moving > 1.0) | fault
+        index = np.arange(self.n_seen_, self.n_seen_ + n)
+        last_anomaly = np.maximum.accumulate(np.where(anomaly, index, self._last_anomaly))
+        since_refit = index - self._last_refit
+        # --- when to refit
+        trigger = np.zeros(n, dtype=bool)
+        kinds = None
+        calm_run = None
+        if p.method == "paper" and self.pending_refit is None:
+            band = (moving > 1.0 - p.gamma) & (moving < 1.0) & ~fault
+            trigger = band & (since_refit >= p.samples(p.refit_holdoff_s))
+        elif p.method == "adaptive":
+            calm_run = self._calm(extended, n, fault)
+            if self.pending_refit is None:
+                c = p.calibration_samples
+                drift = (
+                    (moving > 1.0 - p.gamma)
+                    & ~anomaly
+                    & (calm_run >= c)
+                    & (index - last_anomaly > c + p.samples(p.guard_s))
+                    & (since_refit >= p.samples(p.refit_holdoff_s))
+                )
+                settle = max(p.samples(p.rebaseline_calm_s), c)
+                rebaseline = (moving > 1.0) & ~fault & (calm_run >= settle) & (
+                    since_refit >= settle
+                )
+                trigger = drift | rebaseline
+                kinds = rebaseline
+        hits = np.flatnonzero(trigger)
+        used = int(hits[0]) + 1 if hits.size else n
+        # --- write the verdicts of the judged samples
+        out = out[:used]
+        pending = self.pending_refit is not None
+        state = np.full(used, DetectorState.UPDATING if pending else DetectorState.MONITORING,
+                        dtype=np.int8)
+        state[fault[:used]] = DetectorState.FAULT
+        if hits.size:
+            state[-1] = DetectorState.UPDATING
+        out["index"] = index[:used]
+        out["relative_distance"] = np.where(fault[:used], np.nan, moving[:used])
+        out["anomaly"] = anomaly[:used]
+        out["safe"] = (state == DetectorState.MONITORING) & ~anomaly[:used]
+        out["state"] = state
+        out["refits"] = self.refits_
+        out["motor_share"] = share[:used] if self.motor_share else np.nan
+        # --- carry the state to the next chunk
+        if p.method == "paper":
+            self._keep_clean_windows(extended, n, used, anomaly)
+        self._append_tail(block[:used])
+        self._ma_history = np.concatenate((self._ma_history, q[:used]))[-(p.S - 1) :] \
+            if p.S > 1 else self._ma_history
+        self._same_run = int(same_run[used - 1])
+        self._since_bad = int(since_bad[used - 1])
+        self._last_anomaly = int(last_anomaly[used - 1])
+        if calm_run is not None:
+            self._calm_run = int(calm_run[used - 1])
+            length = p.samples(p.calm_average_s)
+            self._rough_history = self._rough_history_next[: used + length - 1][-(length - 1) :] \
+                if length > 1 else self._rough_history
+        self.n_seen_ += used
+        if hits.size:
+            kind = "rebaseline" if kinds is not None and kinds[hits[0]] else "drift"
+            self._request_refit(kind)
+        return used
+
+    def _calm(self, extended: np.ndarray, n: int, fault: np.ndarray) -> np.ndarray:
+        """Run length of calm samples ending at each sample of the chunk."""
+        p = self.params
+        length = p.samples(p.calm_window_s)
+        average = p.samples(p.calm_average_s)
+        z = self.roughness_.standardise(extended[extended.shape[0] - n - length + 1 :])
+        power = roughness_power(high_pass(z, length), self.roughness_.precision_cholesky)
+        history = np.concatenate((self._rough_history, quantise(power)))
+        self._rough_history_next = history
+        rough = sliding_mean(history, average)
+        calm = (rough <= self.roughness_.threshold) & ~fault & np.isfinite(power)
+        return _run_lengths(calm, self._calm_run)
+
+    def _keep_clean_windows(self, extended: np.ndarray, n: int, used: int,
+                            anomaly: np.ndarray) -> None:
+        """The paper's refit data: the most recent anomaly-free windows."""
+        p = self.params
+        capacity = self._clean_capacity()
+        rows = np.flatnonzero(~anomaly[:used])[-capacity:]
+        if rows.size == 0:
+            return
+        view = sliding_window_view(extended[extended.shape[0] - n - p.M + 1 :], (p.M, N_MOTORS))
+        recent = view[rows, 0].reshape(rows.size, -1)
+        self._clean_windows = np.concatenate((self._clean_windows, recent))[-capacity:]
+
+    def _request_refit(self, kind: str) -> None:
+        p = self.params
+        if p.method == "paper":
+            data = self._clean_windows.copy()
+        else:
+            data = windows(self._tail[-p.calibration_samples :], p.M).copy()
+        request = RefitRequest(self.n_seen_ - 1, kind, data, p)
+        self.refit_log_.append((request.trigger_index, kind))
+        self.pending_refit = request
+        self.state_ = DetectorState.UPDATING
+        if self.refit == "sync":
+            try:
+                model = request.fit()
+            except CalibrationError:
+                self.discard_refit()
+                return
+            self.install(model, request)

@@ -1,0 +1,358 @@
+"""Fitted models of the calm robot: the windowed GMM, the torque norm, and
+the roughness (calm test) of the adaptive method.
+
+Pure numpy / scikit-learn. Every model is a frozen dataclass of arrays so it
+can be built in a worker thread, handed over whole (an atomic swap), saved
+to an ``.npz`` file and compared.
+
+Coordinates: torques are first standardised per motor with the calibration
+mean and standard deviation (``center``, ``scale``), so the covariance
+regularisation ``reg_covar`` is relative to the data variance and the
+numerics do not depend on the torque units. A window ending at sample k is
+``(z[k-M+1], ..., z[k])`` flattened sample-major (motor fastest), 4M values.
+Distances use the precision Cholesky factors of scikit-learn
+(``(x - mu) @ P`` is whitened), never an explicit inverse.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import warnings
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+from scipy import linalg
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.mixture import GaussianMixture
+
+from gateway.detector._threads import one_blas_thread
+from gateway.detector.errors import CalibrationError
+
+__all__ = [
+    "GmmModel",
+    "NormModel",
+    "RoughnessModel",
+    "fit_gmm",
+    "fit_norm",
+    "fit_roughness",
+    "standardiser",
+    "windows",
+    "quantise",
+    "sliding_mean",
+    "high_pass",
+    "roughness_power",
+]
+
+N_MOTORS = 4
+
+
+def standardiser(torque: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]:
+    """Per-motor mean and standard deviation of ``torque`` (n x 4).
+
+    Raises CalibrationError for non-finite or constant signals, naming the motor.
+    """
+    if not np.isfinite(torque).all():
+        bad = np.flatnonzero(~np.isfinite(torque).all(axis=1))
+        raise CalibrationError(
+            f"{what} holds {bad.size} non-finite sample(s) (first at sample {bad[0]}); "
+            "calibrate on a clean stretch of data"
+        )
+    center = torque.mean(axis=0)
+    scale = torque.std(axis=0)
+    tiny = 1e-9 * np.maximum(np.abs(center), 1.0)
+    for motor in np.flatnonzero(scale <= tiny):
+        raise CalibrationError(
+            f"motor {motor + 1} torque is constant over the {what} "
+            f"(value {center[motor]:.6g}, std {scale[motor]:.3g}): the feed looks frozen or "
+            "the drive is off; the detector needs the live signal to model its noise"
+        )
+    return center, scale
+
+
+def windows(z: np.ndarray, m: int) -> np.ndarray:
+    """All windows of ``m`` consecutive rows of ``z`` (n x 4), as (n-m+1) x 4m,
+    the window ending at row k at position k-m+1."""
+    if z.shape[0] < m:
+        return np.empty((0, z.shape[1] * m))
+    return sliding_window_view(z, (m, z.shape[1]))[:, 0].reshape(-1, z.shape[1] * m)
+
+
+@dataclass(frozen=True, eq=False)
+class GmmModel:
+    """Gaussian mixture over windows of standardised torques, with threshold."""
+
+    center: np.ndarray  # (4,) per-motor calibration mean, N·m
+    scale: np.ndarray  # (4,) per-motor calibration std, N·m
+    weights: np.ndarray  # (K,)
+    means: np.ndarray  # (K, 4M)
+    precision_cholesky: np.ndarray  # (K, 4M, 4M): (x - mu) @ P is whitened
+    threshold: float  # d_th, in distance units
+    bic: np.ndarray  # (K_max,) BIC of each K tried (inf where not tried)
+
+    @property
+    def n_components(self) -> int:
+        return int(self.weights.shape[0])
+
+    @property
+    def window(self) -> int:
+        return int(self.means.shape[1] // N_MOTORS)
+
+    def standardise(self, torque: np.ndarray) -> np.ndarray:
+        return (torque - self.center) / self.scale
+
+    def distances(self, z: np.ndarray, with_share: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Distance to the nearest component of every window of ``z``
+        (standardised samples, n x 4), and each motor's share of its
+        squared distance ((n-M+1) x 4, rows sum to 1).
+
+        The share splits ``(x-mu)' Sigma^-1 (x-mu)`` into the terms of each
+        motor's coordinates; negative terms (possible through correlations)
+        are clipped to 0 before normalising.
+        """
+        return self.window_distances(windows(z, self.window), with_share)
+
+    def window_distances(
+        self, x: np.ndarray, with_share: bool = True
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """As :meth:`distances`, for standardised windows ``x`` (n x 4M)."""
+        n, dim = x.shape
+        k = self.n_components
+        # all components in one product: (n, dim) @ (dim, K*dim)
+        stacked = self.precision_cholesky.transpose(1, 0, 2).reshape(dim, k * dim)
+        offsets = np.einsum("kd,kde->ke", self.means, self.precision_cholesky).reshape(-1)
+        y = (x @ stacked - offsets).reshape(n, k, dim)
+        squared = np.einsum("nkd,nkd->nk", y, y)
+        nearest = squared.argmin(axis=1) if k > 1 else np.zeros(n, dtype=np.intp)
+        d2 = squared[np.arange(n), nearest]
+        distance = np.sqrt(d2)
+        if not with_share:
+            return distance, np.empty((n, 0))
+        share = np.empty((n, N_MOTORS))
+        for comp in range(k):
+            rows = np.flatnonzero(nearest == comp)
+            if rows.size == 0:
+                continue
+            centred = x[rows] - self.means[comp]
+            # Sigma^-1 (x - mu) = P (P' (x - mu)) = P y
+            solved = y[rows, comp] @ self.precision_cholesky[comp].T
+            terms = np.clip(centred * solved, 0.0, None)
+            share[rows] = terms.reshape(rows.size, -1, N_MOTORS).sum(axis=1)
+        total = share.sum(axis=1, keepdims=True)
+        share = np.divide(share, total, out=np.full_like(share, 0.25), where=total > 0)
+        return distance, share
+
+
+@dataclass(frozen=True, eq=False)
+class NormModel:
+    """The paper's power method: distance = 2-norm of the torque vector."""
+
+    threshold: float  # max 2-norm over the calibration, N·m
+
+    window = 1
+
+    def standardise(self, torque: np.ndarray) -> np.ndarray:
+        return torque
+
+    def distances(self, z: np.ndarray, with_share: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        squared = z * z
+        d2 = squared.sum(axis=1)
+        distance = np.sqrt(d2)
+        if not with_share:
+            return distance, np.empty((z.shape[0], 0))
+        share = np.divide(squared, d2[:, None], out=np.full_like(squared, 0.25),
+                          where=d2[:, None] > 0)
+        return distance, share
+
+
+@dataclass(frozen=True, eq=False)
+class RoughnessModel:
+    """The adaptive method's calm test: how much the torques move around their
+    own trailing mean, whitened with the calibration's covariance of that
+    deviation. Wind brings turbulence and a ~1 Hz sway, which raise it; a new
+    equilibrium (an offset) does not."""
+
+    center: np.ndarray  # (4,) standardisation of the calibration, N·m
+    scale: np.ndarray  # (4,)
+    precision_cholesky: np.ndarray  # (4, 4) of the high-passed calibration torques
+    threshold: float  # calm while roughness <= threshold
+
+    def standardise(self, torque: np.ndarray) -> np.ndarray:
+        return (torque - self.center) / self.scale
+
+
+_FIT_CACHE: OrderedDict[tuple, GaussianMixture] = OrderedDict()
+_FIT_CACHE_SIZE = 32
+
+
+def _gmm_fit(x: np.ndarray, k: int, max_iter: int, reg_covar: float, seed: int) -> GaussianMixture:
+    """A seeded fit, memoised on the exact data: evaluating several methods on
+    one recording fits the same calibration once (the fit is deterministic,
+    so the cache changes no result)."""
+    key = (hashlib.sha1(np.ascontiguousarray(x).view(np.uint8)).digest(), x.shape, k,
+           max_iter, reg_covar, seed)
+    cached = _FIT_CACHE.get(key)
+    if cached is not None:
+        _FIT_CACHE.move_to_end(key)
+        return cached
+    gmm = GaussianMixture(
+        n_components=k,
+        covariance_type="full",
+        reg_covar=reg_covar,
+        max_iter=max_iter,
+        n_init=1,
+        init_params="k-means++",
+        random_state=seed,
+    )
+    with warnings.catch_warnings(), one_blas_thread():
+        # few EM iterations on refits are deliberate; BIC still ranks the fits
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        gmm.fit(x)
+    _FIT_CACHE[key] = gmm
+    if len(_FIT_CACHE) > _FIT_CACHE_SIZE:
+        _FIT_CACHE.popitem(last=False)
+    return gmm
+
+
+def _max_distance(model: GmmModel, x: np.ndarray) -> float:
+    distance, _ = model.window_distances(x, with_share=False)
+    return float(distance.max())
+
+
+def fit_gmm(
+    raw_windows: np.ndarray,
+    k_max: int,
+    max_iter: int,
+    reg_covar: float,
+    random_state: int,
+    threshold_mode: str = "in-sample",
+    threshold_scale: float = 1.0,
+    what: str = "calibration",
+    greedy: bool = False,
+) -> GmmModel:
+    """Fit the windowed GMM on ``raw_windows`` (n x 4M, torques in N·m, as
+    :func:`windows` builds them).
+
+    K = 1..k_max, lowest BIC kept (``greedy``: stop at the first K whose BIC
+    is not lower than K-1's; used on refits to keep them cheap). Threshold:
+    ``in-sample`` = max distance over the fitted windows (the paper);
+    ``held-out`` = fit K components on each contiguous half of the windows,
+    take the max distance of the other half under it, keep the larger; the
+    model itself is the one fitted on all windows.
+
+    Raises CalibrationError for non-finite, constant or too-short data.
+    """
+    raw_windows = np.asarray(raw_windows, dtype=np.float64)
+    n, dim = raw_windows.shape
+    center, scale = standardiser(raw_windows.reshape(-1, N_MOTORS), what)
+    x = ((raw_windows.reshape(n, -1, N_MOTORS) - center) / scale).reshape(n, dim)
+    needed = 5 * dim
+    if n < needed:
+        raise CalibrationError(
+            f"the {what} gives {n} windows of M={dim // N_MOTORS} samples; at least {needed} "
+            f"(5 x {dim} dimensions) are needed: lengthen calibration_s or lower M"
+        )
+    bic = np.full(k_max, np.inf)
+    best = None
+    for k in range(1, k_max + 1):
+        if k > n // (2 * dim):
+            break
+        gmm = _gmm_fit(x, k, max_iter, reg_covar, random_state)
+        bic[k - 1] = gmm.bic(x)
+        if best is None or bic[k - 1] < bic[best.n_components - 1]:
+            best = gmm
+        elif greedy:
+            break
+    model = GmmModel(
+        center=center,
+        scale=scale,
+        weights=best.weights_.copy(),
+        means=best.means_.copy(),
+        precision_cholesky=best.precisions_cholesky_.copy(),
+        threshold=1.0,
+        bic=bic,
+    )
+    if threshold_mode == "in-sample":
+        threshold = _max_distance(model, x)
+    else:
+        half = n // 2
+        parts = (x[:half], x[half:])
+        threshold = 0.0
+        for fit_part, test_part in (parts, parts[::-1]):
+            gmm = _gmm_fit(fit_part, best.n_components, max_iter, reg_covar, random_state)
+            part_model = GmmModel(
+                center, scale, gmm.weights_, gmm.means_, gmm.precisions_cholesky_, 1.0, bic
+            )
+            threshold = max(threshold, _max_distance(part_model, test_part))
+    threshold *= threshold_scale
+    if not np.isfinite(threshold) or threshold <= 0:
+        raise CalibrationError(f"the {what} gives a degenerate threshold {threshold!r}")
+    return GmmModel(center, scale, model.weights, model.means, model.precision_cholesky,
+                    float(threshold), bic)
+
+
+def fit_norm(torque: np.ndarray, what: str = "calibration") -> NormModel:
+    """The power method's threshold: the max torque 2-norm over ``torque``."""
+    torque = np.asarray(torque, dtype=np.float64)
+    standardiser(torque, what)  # same degenerate-input checks as the GMM
+    return NormModel(threshold=float(np.sqrt((torque * torque).sum(axis=1)).max()))
+
+
+FIXED_POINT = float(2**24)  # resolution of exact sliding sums
+_CLIP = 1.0e6  # |value| above this is clipped before summing (keeps int64 exact)
+
+
+def quantise(values: np.ndarray) -> np.ndarray:
+    """Values as int64 fixed point (2^-24); non-finite values become 0 (the
+    caller tracks them). Integer sums are exact, so a sliding mean does not
+    depend on where the stream was cut into batches."""
+    finite = np.where(np.isfinite(values), values, 0.0)
+    return np.rint(np.clip(finite, -_CLIP, _CLIP) * FIXED_POINT).astype(np.int64)
+
+
+def sliding_mean(quantised: np.ndarray, length: int) -> np.ndarray:
+    """Mean of each run of ``length`` consecutive fixed-point values along
+    axis 0 (the run ending at each row; the first length-1 rows are dropped)."""
+    n = quantised.shape[0]
+    if n < length:
+        return np.empty((0,) + quantised.shape[1:])
+    sums = np.cumsum(quantised, axis=0)
+    out = sums[length - 1:].copy()
+    out[1:] -= sums[: n - length]
+    return out / (FIXED_POINT * length)
+
+
+def high_pass(z: np.ndarray, length: int) -> np.ndarray:
+    """Deviation of each row of ``z`` from the mean of the ``length`` rows
+    ending at it; rows without a full history are dropped."""
+    trailing = sliding_mean(quantise(z), length)
+    return z[length - 1:] - trailing
+
+
+def roughness_power(deviation: np.ndarray, precision_chol: np.ndarray) -> np.ndarray:
+    """Whitened power of each high-passed sample."""
+    whitened = deviation @ precision_chol
+    return np.einsum("nd,nd->n", whitened, whitened)
+
+
+def fit_roughness(torque: np.ndarray, calm_window: int, calm_average: int, factor: float,
+                  what: str = "calibration") -> RoughnessModel:
+    """Calibrate the calm test on calm torques (n x 4, N·m)."""
+    torque = np.asarray(torque, dtype=np.float64)
+    center, scale = standardiser(torque, what)
+    z = (torque - center) / scale
+    if z.shape[0] < calm_window + calm_average + 5 * N_MOTORS:
+        raise CalibrationError(
+            f"the {what} is too short for the calm test ({z.shape[0]} samples, needs >= "
+            f"{calm_window + calm_average + 5 * N_MOTORS}): lengthen calibration_s or "
+            "shorten calm_window_s / calm_average_s"
+        )
+    deviation = high_pass(z, calm_window)
+    cov = np.cov(deviation, rowvar=False)
+    cov += 1e-6 * np.trace(cov) / N_MOTORS * np.eye(N_MOTORS)
+    cov_chol = linalg.cholesky(cov, lower=True)
+    # precision Cholesky P with P P' = cov^-1, via a triangular solve (no inverse)
+    precision_chol = linalg.solve_triangular(cov_chol, np.eye(N_MOTORS), lower=True).T
+    rough = sliding_mean(quantise(roughness_power(deviation, precision_chol)), calm_average)
+    return RoughnessModel(center, scale, precision_chol, float(factor * rough.max()))

@@ -1,0 +1,183 @@
+"""One running PLC: GVL memory, program instances, simulated axes and the task clock.
+
+``Runtime.cycle()`` is one cycle of the PLC task: it calls every scheduled
+program in order, then advances every simulated axis by the cycle time, then the
+clock. Time is simulated: ``now_ms`` is the start of the current cycle (0 for the
+first), so a TON with PT = 300 ms called every cycle from cycle k on gives Q on
+cycle k + 30, whatever the wall-clock speed. ``F_GetSystemTime()`` returns
+``start_filetime_100ns + now_ms * 10_000`` (100 ns units since 1601-01-01).
+"""
+
+from __future__ import annotations
+
+import threading
+import traceback
+from typing import TYPE_CHECKING, Any
+
+from .errors import StError, StRuntimeError
+from .memory import INDEX_GROUP_INPUTS, INDEX_GROUP_MEMORY, INDEX_GROUP_OUTPUTS, Memory
+from .stdlib import SimAxis
+from .tcunit import TcUnitRunner, TestResult
+
+if TYPE_CHECKING:
+    from .memory import SymbolInfo
+    from .project import Project
+
+__all__ = ["Runtime", "GENERATED_FILENAME", "DEFAULT_START_FILETIME_100NS"]
+
+GENERATED_FILENAME = "<st-generated>"
+# 2026-01-01T00:00:00Z as a Windows FILETIME (100 ns since 1601-01-01).
+DEFAULT_START_FILETIME_100NS = 134_115_552_000_000_000
+
+
+class Runtime:
+    """Instantiated project. Build with :meth:`Project.instantiate`."""
+
+    def __init__(self, project: Project, programs: list[str], cycle_ms: int = 10,
+                 start_filetime_100ns: int = DEFAULT_START_FILETIME_100NS) -> None:
+        if cycle_ms <= 0:
+            raise ValueError("cycle_ms must be positive")
+        self.project = project
+        self.cycle_ms = cycle_ms
+        self.cycle_count = 0
+        self.now_ms = 0
+        self.start_filetime_100ns = start_filetime_100ns
+        self.lock = threading.RLock()
+        self.tcunit = TcUnitRunner(self)
+        self._axes: list[SimAxis] = []
+        ns = project.new_namespace(self)
+        self._ns = ns
+        gvls: dict[str, tuple[Any, Any, list[int]]] = {}
+        for gname, (layout, groups) in project.gvl_layouts.items():
+            obj = ns[f"_make_gvl_{gname}"](self)
+            ns[f"_g_{gname}"] = obj
+            gvls[gname] = (layout, obj, groups)
+        self._programs: dict[str, Any] = {}
+        for pname in project.program_names:
+            inst = ns[f"_c_{pname}"](self)
+            ns[f"_p_{pname}"] = inst
+            self._programs[pname.lower()] = inst
+        self._scheduled = []
+        for name in programs:
+            inst = self._programs.get(name.lower())
+            if inst is None:
+                raise StError(f"no PROGRAM {name!r} in {project.root} "
+                              f"(programs: {', '.join(project.program_names) or 'none'})")
+            self._scheduled.append(inst)
+        self.memory = Memory(gvls, self.lock)
+        self.axes: dict[str, SimAxis] = self._name_axes(gvls)
+
+    # --- used by generated code and stdlib ----------------------------------------------
+    def register_axis(self, axis: SimAxis) -> None:
+        self._axes.append(axis)
+
+    def system_time_100ns(self) -> int:
+        return self.start_filetime_100ns + self.now_ms * 10_000
+
+    # --- scheduling ---------------------------------------------------------------------
+    def cycle(self) -> None:
+        """Run one task cycle; raises StRuntimeError naming the ST file:line on failure."""
+        with self.lock:
+            try:
+                for program in self._scheduled:
+                    program()
+            except StError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - mapped to the ST statement below
+                raise StRuntimeError(f"{self._st_location(exc)}: {type(exc).__name__}: {exc} "
+                                     f"(cycle {self.cycle_count})") from exc
+            dt_s = self.cycle_ms / 1000.0
+            for axis in self._axes:
+                axis.step(dt_s)
+            self.cycle_count += 1
+            self.now_ms += self.cycle_ms
+
+    def run_cycles(self, count: int) -> None:
+        for _ in range(count):
+            self.cycle()
+
+    def run_for_ms(self, duration_ms: int) -> None:
+        """Run as many cycles as fit in ``duration_ms`` of simulated time."""
+        self.run_cycles(duration_ms // self.cycle_ms)
+
+    def run_tcunit(self, max_cycles: int = 100_000) -> list[TestResult]:
+        """Cycle until every TcUnit test finished (or ``max_cycles``); returns the results."""
+        for _ in range(max_cycles):
+            self.cycle()
+            if self.tcunit.all_finished:
+                break
+        return self.tcunit.ordered_results()
+
+    def _st_location(self, exc: BaseException) -> str:
+        origin = self.project.origin
+        where = None
+        for frame in traceback.extract_tb(exc.__traceback__):
+            if frame.filename == GENERATED_FILENAME and frame.lineno and \
+                    frame.lineno <= len(origin):
+                where = origin[frame.lineno - 1] or where
+        return str(where) if where is not None else "<ST>"
+
+    # --- inspection ---------------------------------------------------------------------
+    def program(self, name: str) -> Any:
+        """The instance of PROGRAM ``name`` (attributes are its variables)."""
+        found = self._programs.get(name.lower())
+        if found is None:
+            raise KeyError(f"no PROGRAM {name!r}")
+        return found
+
+    def call_function(self, name: str, *args: Any) -> Any:
+        """Call ST FUNCTION ``name`` with its inputs in declared order (Python values)."""
+        info = self.project.c.functions.get(name.lower())
+        if info is None:
+            raise KeyError(f"no FUNCTION {name!r}")
+        with self.lock:
+            return self._ns[f"_f_{info.name}"](*args)
+
+    def gvl(self, name: str) -> Any:
+        return self._ns[f"_g_{self.project.gvl_name(name)}"]
+
+    # --- memory API (see plc_mock.st docstring) ---------------------------------------
+    @property
+    def symbols(self) -> dict[str, SymbolInfo]:
+        return self.memory.symbols
+
+    def resolve(self, path: str) -> SymbolInfo:
+        return self.memory.resolve(path)
+
+    def read_bytes(self, path: str) -> bytes:
+        return self.memory.read_bytes(path)
+
+    def write_bytes(self, path: str, data: bytes) -> None:
+        self.memory.write_bytes(path, data)
+
+    def get(self, path: str) -> Any:
+        return self.memory.get(path)
+
+    def set(self, path: str, value: Any) -> None:
+        self.memory.set(path, value)
+
+    def _name_axes(self, gvls: dict[str, tuple[Any, Any, list[int]]]) -> dict[str, SimAxis]:
+        named: dict[str, SimAxis] = {}
+
+        def visit(path: str, value: Any) -> None:
+            if isinstance(value, SimAxis):
+                value.name = path
+                named[path] = value
+            elif isinstance(value, list):
+                for i, item in enumerate(value):
+                    visit(f"{path}[{i}]", item)
+
+        for gname, (layout, obj, _groups) in gvls.items():
+            for f in layout.fields:
+                value = getattr(obj, f.attr)
+                if isinstance(value, list) and value and isinstance(value[0], SimAxis):
+                    lo = f.type.lo
+                    for i, axis in enumerate(value):
+                        axis.name = f"{gname}.{f.name}[{lo + i}]"
+                        named[axis.name] = axis
+                else:
+                    visit(f"{gname}.{f.name}", value)
+        return named
+
+
+_ = (INDEX_GROUP_MEMORY, INDEX_GROUP_INPUTS, INDEX_GROUP_OUTPUTS)

@@ -33,9 +33,7 @@ def simulate(scenario_name: str, out_path: Path, hours: float | None, seed: int)
     """Simulate a recording of the CDPR at rest under a fan schedule."""
     import time
 
-    from gateway.recordings import write_labels, write_recording
     from plc_mock.scenarios import UnknownScenarioError, get_scenario
-    from plc_mock.simulator import simulate as simulate_recording
 
     try:
         scenario = get_scenario(scenario_name)
@@ -53,6 +51,9 @@ def simulate(scenario_name: str, out_path: Path, hours: float | None, seed: int)
     if not folder.is_dir() or not os.access(folder, os.W_OK):
         raise click.BadParameter(f"cannot write {out_path}: folder {folder} does not exist "
                                  "or is not writable", param_hint="--out")
+    from gateway.recordings import write_labels, write_recording
+    from plc_mock.simulator import simulate as simulate_recording
+
     started = time.perf_counter()
     try:
         recording = simulate_recording(scenario, seed=seed, hours=hours)

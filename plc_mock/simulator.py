@@ -126,9 +126,9 @@ class CdprParameters:
     """Mean air speed at the sail for fan levels 1, 2, 3, m/s."""
     wind_azimuth_deg: float = 20.0
     """Wind direction in the horizontal plane, degrees from +x towards +y."""
-    fan_spin_up_s: float = 3.0
+    fan_spin_up_s: float = 1.5
     """Time constant of the fan's speed rising to a higher level, s."""
-    fan_spin_down_s: float = 6.0
+    fan_spin_down_s: float = 4.0
     """Time constant of the fan coasting down to a lower level or off, s."""
     turbulence_intensity: float = 0.20
     """Standard deviation of the along-wind speed over its mean, 1."""
@@ -153,13 +153,13 @@ class CdprParameters:
     """Time constant of the platform settling to its new split after the fan stops, s."""
 
     # --- thermal drift of the motors (gain, fraction of torque) ---
-    drift_common_rms: float = 0.004
+    drift_common_rms: float = 0.0015
     """RMS of the gain drift shared by all motors (ambient, supply), fraction of torque."""
-    drift_per_motor_rms: float = 0.0015
+    drift_per_motor_rms: float = 0.0008
     """RMS of each motor's own gain drift, fraction of torque."""
     drift_components: int = 3
     """Number of slow sinusoids summed per drift signal."""
-    drift_period_range_h: tuple[float, float] = (2.0, 12.0)
+    drift_period_range_h: tuple[float, float] = (6.0, 24.0)
     """Range of the drift sinusoids' periods (log-uniform), h."""
 
     # --- drive noise ---

@@ -96,7 +96,7 @@ class CycleSummary:
 
     def text(self) -> str:
         line = (
-            f"cycles={self.cycles} wall_s={self.wall_s:.3f} speed={self.speed_achieved:.3g}x"
+            f"cycles={self.cycles} wall_s={self.wall_s:.3f} speed={self.speed_achieved:.2f}x"
             f" (requested {self.speed_requested:g}x)"
             f" lateness_ms median={self.lateness_median_ms:.3f}"
             f" p99={self.lateness_p99_ms:.3f} max={self.lateness_max_ms:.3f}"
@@ -105,7 +105,7 @@ class CycleSummary:
         )
         if self.fell_behind:
             line += (f"\nWARNING: too slow for --speed {self.speed_requested:g}: fell behind the"
-                     f" schedule {self.reanchors} time(s); reached {self.speed_achieved:.3g}x")
+                     f" schedule {self.reanchors} time(s); reached {self.speed_achieved:.2f}x")
         return line
 
 

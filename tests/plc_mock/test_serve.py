@@ -59,7 +59,7 @@ def collect_samples(plc: pyads.Connection, mock, rows: int, timeout_s: float) ->
             if mock.process.poll() is not None:
                 break  # the recording ended and the mock exited
             raise
-        for k in range(max(0, count - RING), count):
+        for k in range(max(0, count - RING), min(count, rows)):
             slot = ring[k % RING]
             if slot[0] == k:
                 samples[k] = slot
@@ -276,3 +276,16 @@ def test_bad_arguments_give_one_line_errors(mock_plc_recording, mock_plc_start, 
     assert in_use.returncode != 0
     assert f"cannot serve ADS {running.ip}:48898" in in_use.stderr
     assert len(in_use.stderr.strip().splitlines()) == 1, in_use.stderr
+
+
+def test_scenario_is_simulated_on_the_fly_like_simulate(mock_plc_start, mock_plc_connect):
+    from plc_mock.cli import _SIMULATED_START
+    from plc_mock.simulator import simulate
+
+    expected = simulate("gust-cycles", seed=3, hours=0.01).torque_nm
+    mock = mock_plc_start(["--scenario", "gust-cycles", "--hours", "0.01", "--seed", "3",
+                           "--speed", "10", "--no-program"])
+    plc = mock_plc_connect(mock)
+    samples = collect_samples(plc, mock, 700, timeout_s=20)
+    assert sorted(samples) == list(range(700)), "gaps in the samples read back"
+    assert_rows_match(samples, expected, dc_time_100ns(_SIMULATED_START))

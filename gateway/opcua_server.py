@@ -234,8 +234,12 @@ def _ensure_server_certificate(config: OpcUaConfig) -> None:
         raise FlagServerError(
             f"opcua.certificate {cert_path} expired on {cert.not_valid_after_utc:%Y-%m-%d}"
         )
-    san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
-    if config.application_uri not in san.get_values_for_type(x509.UniformResourceIdentifier):
+    try:
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        uris = san.get_values_for_type(x509.UniformResourceIdentifier)
+    except x509.ExtensionNotFound:
+        uris = []
+    if config.application_uri not in uris:
         raise FlagServerError(
             f"opcua.certificate {cert_path} is not made for "
             f"opcua.application_uri {config.application_uri!r}"
@@ -250,10 +254,13 @@ def _create_server_certificate(config: OpcUaConfig) -> None:
     ]
     host = _endpoint_host(config.endpoint)
     try:
-        alt_names.append(x509.IPAddress(ipaddress.ip_address(host)))
+        address = ipaddress.ip_address(host)
     except ValueError:
         if host != hostname:
             alt_names.append(x509.DNSName(host))
+    else:
+        if not address.is_unspecified:  # 0.0.0.0 names no host
+            alt_names.append(x509.IPAddress(address))
     key = cert_gen.generate_private_key()
     cert = cert_gen.generate_self_signed_app_certificate(
         key,

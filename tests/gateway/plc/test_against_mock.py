@@ -21,6 +21,7 @@ from gateway.plc import (
     Gap,
     LinkDown,
     LinkUp,
+    PlcProtocolError,
     PlcUnreachable,
     SampleBatch,
 )
@@ -78,24 +79,37 @@ async def collect(events, until_s: float) -> list[SampleBatch]:
             return batches
 
 
-async def test_ads_reads_every_row_and_the_verdict_reads_back(recording):
+async def test_ads_and_opcua_read_every_row_and_the_verdict_reads_back(recording):
     with start(recording, "--opcua-endpoint", OPCUA) as mock:
         link = AdsLink(mock.ams_net_id, mock.ip, mock.ams_port)
         source, sink = AdsSource(link), AdsSink(link)
-        events = source.batches()
+        ua_source = OpcUaSource(mock.opcua_endpoint, poll_interval_s=0.05)
+        events, ua_events = source.batches(), ua_source.batches()
         try:
-            batches = await collect(events, READ_S)
-            seq = assert_rows_match(batches, recording)
-            assert len(seq) > 100 * float(SPEED) * READ_S / 2
-            assert sum(b.lost for b in batches) == 0
-            assert [b.gaps for b in batches if b.gaps] == [Gap.START]
-            assert all(b.at_stop and b.stop_id == 1 for b in batches)
+            # Both sources at once: the mock serves several clients, as a CX does.
+            batches, ua_batches = await asyncio.gather(
+                collect(events, READ_S), collect(ua_events, READ_S)
+            )
+            for got in (batches, ua_batches):
+                seq = assert_rows_match(got, recording)
+                assert len(seq) > 100 * float(SPEED) * READ_S / 2
+                assert sum(b.lost for b in got) == 0
+                assert [b.gaps for b in got if b.gaps] == [Gap.START]
+                assert all(b.at_stop and b.stop_id == 1 for b in got)
 
+            seq = np.concatenate([b.seq for b in batches])
             status = RobotStatus(anomaly=True, safe_to_proceed=False, relative_distance=1.75,
                                  state=DetectorState.MONITORING)
             written = await sink.write(status, evaluated_seq=int(seq[-1]))
+
+            wrong_namespace = OpcUaSource(mock.opcua_endpoint, namespace_uri="urn:not-a-plc")
+            with pytest.raises(PlcProtocolError, match="namespace 'urn:not-a-plc' not served"):
+                await wrong_namespace.poll()
+            assert not wrong_namespace.connected
         finally:
             await events.aclose()
+            await ua_events.aclose()
+            await ua_source.aclose()
             await link.aclose()
         # Read back through the mock's other side, its TF6100-style OPC-UA nodes.
         async with Client(mock.opcua_endpoint) as client:
@@ -148,17 +162,13 @@ async def test_killed_mock_is_unreachable_within_a_second_and_reconnect_counts_t
         mock.stop()
 
 
-async def test_opcua_source_reads_every_row(recording):
-    with start(recording, "--opcua-endpoint", OPCUA):
-        source = OpcUaSource(OPCUA, poll_interval_s=0.05)
-        events = source.batches()
-        try:
-            batches = await collect(events, READ_S)
-        finally:
-            await events.aclose()
-            await source.aclose()
-    seq = assert_rows_match(batches, recording)
-    assert len(seq) > 100 * float(SPEED) * READ_S / 2
-    assert sum(b.lost for b in batches) == 0
-    assert [b.gaps for b in batches if b.gaps] == [Gap.START]
-    assert all(b.at_stop and b.stop_id == 1 for b in batches)
+async def test_opcua_source_without_a_server_is_unreachable_and_backs_off():
+    source = OpcUaSource("opc.tcp://127.0.0.78:4878", request_timeout_s=0.5,
+                         backoff=Backoff(1.0, 2.0, seed=0))
+    started = time.monotonic()
+    with pytest.raises(PlcUnreachable, match="connect"):
+        await source.poll()
+    assert time.monotonic() - started < 2.0
+    with pytest.raises(PlcUnreachable, match="next reconnect in"):
+        await source.poll()
+    await source.aclose()

@@ -605,3 +605,16 @@ async def test_insecure_read_with_an_empty_trust_store_refuses_every_certificate
         async with connected(config.endpoint) as client:  # None, anonymous: still reads
             idx = await client.get_namespace_index(NAMESPACE_URI)
             assert await detector_node(client, idx, "cdpr1", "State").read_value() == "OFFLINE"
+
+
+async def test_certificate_for_another_application_uri_is_refused(pki: Pki, tmp_path: Path) -> None:
+    config = secure_config(pki, certificate=tmp_path / "c.der", private_key=tmp_path / "k.pem")
+    opcua_server_module._ensure_server_certificate(config)
+    moved = secure_config(
+        pki,
+        certificate=tmp_path / "c.der",
+        private_key=tmp_path / "k.pem",
+        application_uri="urn:cdpr-gateway:other",
+    )
+    with pytest.raises(FlagServerError, match="is not made for"):
+        opcua_server_module._ensure_server_certificate(moved)

@@ -44,6 +44,7 @@ __all__ = [
     "ServeConfig",
     "dc_time_100ns",
     "load_runtime",
+    "place_platform_at_stop_1",
     "serve",
 ]
 
@@ -219,6 +220,22 @@ def load_runtime(project_dir: Path, run_program: bool, dc_start_100ns: int):
                                start_filetime_100ns=dc_start_100ns)
 
 
+def place_platform_at_stop_1(runtime) -> None:
+    """Replay: the platform rests at stop 1 from power-up (INTERFACES.md section 3).
+
+    Puts the four simulated axes at the cable lengths of stop 1 as the ST
+    program itself computes them (``MAIN.fbToolpath``'s stop table and
+    ``F_CableLength``), so FB_CdprToolpath powers up "already resting on
+    stop 1" instead of approaching it.
+    """
+    toolpath = runtime.program("MAIN").fbToolpath
+    # ST arrays are lists whose index 0 holds the lower bound (stop 1).
+    x_m, y_m, z_m = toolpath.afStopX[0], toolpath.afStopY[0], toolpath.afStopZ[0]
+    for cable in range(1, 5):
+        length_mm = runtime.call_function("F_CableLength", x_m, y_m, z_m, cable)
+        runtime.axes[f"GVL_IO.aAxis[{cable}]"].position = length_mm
+
+
 def serve(config: ServeConfig, feed: TorqueFeed, dc_start_100ns: int, stop: threading.Event,
           announce: Callable[[str], None] = print) -> CycleSummary:
     """Run the mock PLC until the feed ends, ``config.cycles`` ran, or ``stop`` is set
@@ -234,6 +251,8 @@ def serve(config: ServeConfig, feed: TorqueFeed, dc_start_100ns: int, stop: thre
     sys.setswitchinterval(0.0005)
     runtime = load_runtime(config.project_dir, config.run_program, dc_start_100ns)
     lock = runtime.lock
+    if config.run_program:
+        place_platform_at_stop_1(runtime)
     replay = Replay(runtime, feed, lambda k: dc_start_100ns + k * DC_TICKS_PER_CYCLE,
                     run_program=config.run_program)
     handler = PlcAdsHandler(SymbolTable(runtime), lock, ams_net_id=config.ams_net_id)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import click
 
 from gateway.demo import demo_command
+from gateway.evaluate import evaluate_command
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -20,3 +21,4 @@ def main() -> None:
 
 
 main.add_command(demo_command)
+main.add_command(evaluate_command)

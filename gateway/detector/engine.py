@@ -184,6 +184,8 @@ class Detector:
         self._rough_history = np.zeros(0, dtype=np.int64)
         self._clean_windows = np.empty((0, N_MOTORS * p.M))
         self._calm_run = 0
+        self._band_run = 0
+        self._settled_run = 0
         self._same_run = 0
         self._since_bad = 1 << 40
         self._last_anomaly = -(1 << 40)
@@ -383,7 +385,7 @@ class Detector:
         # --- when to refit
         trigger = np.zeros(n, dtype=bool)
         kinds = None
-        calm_run = None
+        calm_run = band_run = None
         if p.method == "paper" and self.pending_refit is None:
             band = (moving > 1.0 - p.gamma) & (moving < 1.0) & ~fault
             trigger = band & (since_refit >= p.samples(p.refit_holdoff_s))
@@ -391,17 +393,25 @@ class Detector:
             calm_run = self._calm(extended, n, fault)
             if self.pending_refit is None:
                 c = p.calibration_samples
+                in_band = (moving > 1.0 - p.gamma) & ~anomaly
+                band_run = _run_lengths(in_band, self._band_run)
                 drift = (
-                    (moving > 1.0 - p.gamma)
-                    & ~anomaly
+                    (band_run >= p.samples(p.drift_confirm_s))
                     & (calm_run >= c)
                     & (index - last_anomaly > c + p.samples(p.guard_s))
                     & (since_refit >= p.samples(p.refit_holdoff_s))
                 )
+                # calm while the average is raised (in the band or above) for
+                # long enough: a new equilibrium, not wind. Counting only while
+                # raised matters: the calm test lags an onset by its own
+                # windows, so a calm run that began in normal time says nothing
+                # about the anomaly; counting across dips below 1 matters too,
+                # or an offset that leaves the average flickering around 1
+                # would never re-baseline
                 settle = max(p.samples(p.rebaseline_calm_s), c)
-                rebaseline = (moving > 1.0) & ~fault & (calm_run >= settle) & (
-                    since_refit >= settle
-                )
+                raised_calm = (moving > 1.0 - p.gamma) & ~fault & (calm_run > 0)
+                settled_run = _run_lengths(raised_calm, self._settled_run)
+                rebaseline = (moving > 1.0) & (settled_run >= settle) & (since_refit >= settle)
                 trigger = drift | rebaseline
                 kinds = rebaseline
         hits = np.flatnonzero(trigger)
@@ -430,6 +440,9 @@ class Detector:
         self._same_run = int(same_run[used - 1])
         self._since_bad = int(since_bad[used - 1])
         self._last_anomaly = int(last_anomaly[used - 1])
+        if band_run is not None:
+            self._band_run = int(band_run[used - 1])
+            self._settled_run = int(settled_run[used - 1])
         if calm_run is not None:
             self._calm_run = int(calm_run[used - 1])
             length = p.samples(p.calm_average_s)

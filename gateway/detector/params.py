@@ -52,6 +52,7 @@ class DetectorParams:
     calm_factor: float = 1.5  # calm while roughness <= calm_factor x calibration maximum
     rebaseline_calm_s: float = 20.0  # calm this long during an anomaly -> re-baseline
     guard_s: float = 30.0  # no drift update on data closer than this to an anomaly
+    drift_confirm_s: float = 5.0  # in the update band this long before a drift update
     # which behaviours are on; set by the method, not meant for --set
     method: str = field(default="adaptive")
 
@@ -96,7 +97,7 @@ class DetectorParams:
         ):
             if not getattr(self, name) > 0:
                 problems.append(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("refit_holdoff_s", "rebaseline_calm_s", "guard_s"):
+        for name in ("refit_holdoff_s", "rebaseline_calm_s", "guard_s", "drift_confirm_s"):
             if getattr(self, name) < 0:
                 problems.append(f"{name} must be >= 0, got {getattr(self, name)}")
         if problems:
@@ -126,6 +127,7 @@ PARAM_HELP: dict[str, str] = {
     "calm_factor": "adaptive: calm while roughness <= factor x calibration max",
     "rebaseline_calm_s": "adaptive: calm this long during an anomaly -> re-baseline",
     "guard_s": "adaptive: no drift update within this long of an anomaly",
+    "drift_confirm_s": "adaptive: in the update band this long before a drift update",
 }
 
 #: Per-method defaults that differ from the dataclass defaults. The adaptive

@@ -252,7 +252,7 @@ class Project:
             else:
                 self.c.types[low] = fb
             fbs[low] = (fb, pou)
-        for low, (fb, pou) in fbs.items():
+        for fb, pou in fbs.values():
             node = pou.node
             if isinstance(node, tf.FunctionBlock):
                 if node.implements is not None:
@@ -263,7 +263,7 @@ class Project:
                     if not isinstance(base, FbType):
                         raise StCompileError(f"{pou.where}: EXTENDS unknown FB {base_name}")
                     fb.base = base
-        for low, (fb, pou) in fbs.items():
+        for fb, pou in fbs.values():
             for d in self._var_blocks(pou.node.declarations, pou.where, fb):
                 if d.direction == "inst":
                     raise StCompileError(f"{d.where}: VAR_INST outside a METHOD")
@@ -413,7 +413,7 @@ class Project:
                 base = base.base
             if base.name != "FB_TestSuite":
                 continue
-            for mnode, mimpl, _ in pou.methods.values():
+            for _node, mimpl, _ in pou.methods.values():
                 for st in (mimpl.statements if mimpl else []):
                     if isinstance(st, tf.FunctionCallStatement) and \
                             str(getattr(st.name, "name", "")).upper() == "TEST":

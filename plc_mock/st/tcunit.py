@@ -179,7 +179,7 @@ def _message(ex: Any, x: Any) -> str:
 
 
 def _assert_equals(ex: Any, fname: str, positional: list, named: dict) -> Any:
-    from .compiler import BOOL, X, ExprCompiler
+    from .compiler import BOOL, ExprCompiler, X
     from .types import ElementaryType, EnumType
 
     args = _named_args(ex, fname, positional, named, ["expected", "actual", "message"])
@@ -200,7 +200,7 @@ def _assert_equals(ex: Any, fname: str, positional: list, named: dict) -> Any:
 
 
 def _assert_near(ex: Any, fname: str, positional: list, named: dict) -> Any:
-    from .compiler import BOOL, X, ExprCompiler
+    from .compiler import BOOL, ExprCompiler, X
 
     args = _named_args(ex, fname, positional, named, ["expected", "actual", "delta", "message"])
     for key in ("expected", "actual", "delta"):

@@ -16,6 +16,8 @@ Variants, each timed per call with ``time.perf_counter`` in the calling thread:
 - ``poll``: ``AdsSource.poll()`` end to end (asyncio -> worker thread ->
   read state + sum read -> decode -> gap accounting).
 - ``write``: ``AdsSink.write()`` of ST_GatewayStatus by handle.
+- ``cpu``: process CPU share while one robot's source and sink run as the
+  runtime drives them (the mock PLC, another process, is not counted).
 
 ``python -m benchmarks plc_link``.
 """
@@ -34,6 +36,7 @@ import numpy as np
 IP = "127.0.0.79"
 CALLS_PER_RUN = 300
 RUNS = 3
+CPU_WINDOW_S = 10.0
 
 
 def _serve_testserver(ip: str) -> None:
@@ -181,11 +184,46 @@ async def _gateway_calls() -> dict:
         await link.aclose()
 
 
+async def _link_cpu(duration_s: float = CPU_WINDOW_S) -> dict:
+    """CPU share of this process while one robot's link runs as the runtime drives it:
+    AdsSource.batches() at 50 ms and an AdsSink.write() every 100 ms."""
+    from gateway.plc import AdsLink, AdsSink, AdsSource, SampleBatch
+    from gateway.status import RobotStatus
+
+    link = AdsLink(f"{IP}.1.1", IP, request_timeout_s=2.0)
+    source, sink = AdsSource(link), AdsSink(link)
+    samples = 0
+
+    async def read() -> None:
+        nonlocal samples
+        async for event in source.batches():
+            if isinstance(event, SampleBatch):
+                samples += len(event)
+
+    async def write() -> None:
+        while True:
+            await sink.write(RobotStatus(), evaluated_seq=samples)
+            await asyncio.sleep(0.1)
+
+    tasks = [asyncio.create_task(read()), asyncio.create_task(write())]
+    await asyncio.sleep(1.0)  # connected and settled
+    wall0, cpu0, samples0 = time.perf_counter(), time.process_time(), samples
+    await asyncio.sleep(duration_s)
+    wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    for task in tasks:
+        task.cancel()
+    await asyncio.gather(*tasks, return_exceptions=True)
+    await link.aclose()
+    return {"cpu_pct_of_one_core": round(100 * cpu / wall, 2), "window_s": round(wall, 1),
+            "samples_per_s": round((samples - samples0) / wall, 1)}
+
+
 def run() -> dict:
     with _Target() as target:
         figures = _raw_variants()
         figures.update(asyncio.run(_gateway_calls()))
-    return {"target": target.description, "latency": figures}
+        cpu = asyncio.run(_link_cpu())
+    return {"target": target.description, "latency": figures, "cpu": cpu}
 
 
 def markdown(result: dict) -> str:
@@ -206,6 +244,11 @@ Median over {RUNS} runs of {CALLS_PER_RUN} calls of each run's median and p99.
 nStopId; `two_reads` = nSampleCount then aTorqueBuffer; `poll` = `AdsSource.poll()`
 (ReadState + sum read + decode + gap accounting, through the worker thread);
 `write` = `AdsSink.write()` of ST_GatewayStatus (16 B, by handle).
+
+One robot's link as the runtime drives it (batches every 50 ms, a write every
+100 ms, PLC at {result['cpu']['samples_per_s']} samples/s):
+**{result["cpu"]["cpu_pct_of_one_core"]} %
+of one core** for the gateway process over {result['cpu']['window_s']} s (detector not included).
 `python -m benchmarks plc_link`"""
 
 

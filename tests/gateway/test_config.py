@@ -307,3 +307,25 @@ def test_password_hash_round_trip_and_salt() -> None:
     assert hash_password("correct horse") != OPERATOR_HASH  # salted
     with pytest.raises(ValueError):
         hash_password("")
+
+
+def test_check_command_reports_the_shipped_and_a_broken_file(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    ok = subprocess.run(
+        [sys.executable, "-m", "gateway.config", "check", str(REPO / "config" / "demo.toml")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert ok.returncode == 0, ok.stderr
+    broken = write(tmp_path, "[[robots]]\nams_port = 0\n")
+    bad = subprocess.run(
+        [sys.executable, "-m", "gateway.config", "check", str(broken)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert bad.returncode == 1
+    assert f"{broken}: robots[0].ams_port: " in bad.stderr

@@ -618,3 +618,16 @@ async def test_certificate_for_another_application_uri_is_refused(pki: Pki, tmp_
     )
     with pytest.raises(FlagServerError, match="is not made for"):
         opcua_server_module._ensure_server_certificate(moved)
+
+
+async def test_a_taken_port_is_a_clear_error(insecure: Running) -> None:
+    with pytest.raises(FlagServerError, match="cannot listen"):
+        await FlagServer(insecure.config, ["cdpr1"]).start()
+
+
+async def test_public_surface() -> None:
+    import gateway.status as status_module
+
+    for module in (opcua_server_module, status_module):
+        for name in module.__all__:
+            assert hasattr(module, name), f"{module.__name__}.{name}"

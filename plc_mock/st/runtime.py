@@ -167,16 +167,21 @@ class Runtime:
                 for i, item in enumerate(value):
                     visit(f"{path}[{i}]", item)
 
-        for gname, (layout, obj, _groups) in gvls.items():
-            for f in layout.fields:
-                value = getattr(obj, f.attr)
+        def visit_fields(prefix: str, fields: list[tuple[str, Any, Any]]) -> None:
+            for name, ftype, value in fields:
                 if isinstance(value, list) and value and isinstance(value[0], SimAxis):
-                    lo = f.type.lo
                     for i, axis in enumerate(value):
-                        axis.name = f"{gname}.{f.name}[{lo + i}]"
+                        axis.name = f"{prefix}.{name}[{ftype.lo + i}]"
                         named[axis.name] = axis
                 else:
-                    visit(f"{gname}.{f.name}", value)
+                    visit(f"{prefix}.{name}", value)
+
+        for gname, (layout, obj, _groups) in gvls.items():
+            visit_fields(gname, [(f.name, f.type, getattr(obj, f.attr)) for f in layout.fields])
+        for fb in self.project.c.programs.values():
+            inst = self._programs[fb.name.lower()]
+            visit_fields(fb.name, [(d.name, d.type, getattr(inst, d.attr))
+                                   for d in fb.vars.values() if d.direction != "temp"])
         return named
 
 

@@ -9,11 +9,12 @@ exactly like the generated function blocks. Timers read ``rt.now_ms``, the start
 time of the current task cycle, as TwinCAT's TON reads the task's time.
 
 Simulated axis (``SimAxis``, the value of an ``AXIS_REF``): position in the
-axis unit (here mm of cable), velocity in unit/s. A move follows a trapezoidal
-profile: the commanded velocity ramps at ``Acceleration`` to at most
-``Velocity`` and brakes at ``Deceleration`` so as to stop on the target
-(``v <= sqrt(2 * dec * distance)``); the axis integrates once per cycle, after
-the programs ran. Error ids are the executor's own (documented in docs/PLC.md).
+axis unit (here mm of cable), velocity in unit/s. A move follows an exact
+trapezoidal profile planned when it starts: ramp at ``Acceleration`` to at
+most ``Velocity``, cruise, brake at ``Deceleration`` to stop on the target (a
+triangle when the move is short; an axis moving away from the target, or too
+fast to stop in time, first brakes to rest). The profile is sampled once per
+cycle, after the programs ran. Error ids are the executor's own (docs/PLC.md).
 """
 
 from __future__ import annotations
@@ -189,10 +190,9 @@ class SimAxis:
         self.mode = "idle"          # idle | move | halt
         self.owner: Any = None      # the MC_* instance whose command is active
         self.target = 0.0
-        self.v_max = 0.0
-        self.acc = 0.0
-        self.dec = 0.0
         self.peak_velocity = 0.0    # largest |velocity| seen: lets tests check the limits
+        self._segments: list[tuple[float, float, float, float, float]] = []
+        self._t = 0.0               # time since the active command started, s
         rt.register_axis(self)
 
     @property
@@ -206,45 +206,103 @@ class SimAxis:
     def inject_fault(self, error_id: int = ERR_AXIS_FAULT) -> None:
         """Simulate a drive fault: the axis stops dead and every command errors."""
         self.error_id = error_id
+        self._stop_dead()
+
+    def _stop_dead(self) -> None:
         self.mode = "idle"
         self.velocity = 0.0
+        self._segments = []
 
     def command(self, owner: Any, mode: str, target: float = 0.0, v_max: float = 0.0,
                 acc: float = 0.0, dec: float = 0.0) -> None:
+        """Start a move to ``target`` or a halt, from the present position and velocity."""
         self.owner = owner
         self.mode = mode
-        self.target = target
-        self.v_max = v_max
-        self.acc = acc
-        self.dec = dec
+        self.target = target if mode == "move" else self.position
+        self._t = 0.0
+        if mode == "halt":
+            self._segments = _brake(0.0, self.position, self.velocity, dec)
+            self.target = _end_position(self._segments, self.position)
+        else:
+            self._segments = _trapezoid(self.position, self.velocity, target, v_max, acc, dec)
 
     def step(self, dt_s: float) -> None:
         if not self.powered or self.error_id:
-            self.velocity = 0.0
-            self.mode = "idle"
+            self._stop_dead()
             return
-        v = self.velocity
-        if self.mode == "move":
-            remaining = self.target - self.position
-            braking_v = math.sqrt(2.0 * self.dec * abs(remaining))
-            wanted = math.copysign(min(self.v_max, braking_v), remaining)
-            if abs(remaining) <= max(abs(v) * dt_s, 1e-9) and abs(v) <= self.dec * dt_s + 1e-9:
-                self.position = self.target
-                self.velocity = 0.0
-                self.mode = "idle"
+        if self.mode == "idle":
+            self.velocity = 0.0
+            return
+        self._t += dt_s
+        for t0, duration, p0, v0, a in self._segments:
+            if self._t < t0 + duration:
+                tau = self._t - t0
+                self.position = p0 + v0 * tau + 0.5 * a * tau * tau
+                self.velocity = v0 + a * tau
+                self.peak_velocity = max(self.peak_velocity, abs(self.velocity))
                 return
-            limit = (self.acc if abs(wanted) > abs(v) and wanted * v >= 0 else self.dec) * dt_s
-            v += max(-limit, min(limit, wanted - v))
-        elif self.mode == "halt":
-            limit = self.dec * dt_s
-            v = 0.0 if abs(v) <= limit else v - math.copysign(limit, v)
-            if v == 0.0:
-                self.mode = "idle"
-        else:
-            v = 0.0
-        self.position += 0.5 * (self.velocity + v) * dt_s
-        self.velocity = v
-        self.peak_velocity = max(self.peak_velocity, abs(v))
+        self.position = self.target
+        self.velocity = 0.0
+        self.mode = "idle"
+
+
+def _end_position(segments: list[tuple], default: float) -> float:
+    if not segments:
+        return default
+    _, duration, p0, v0, a = segments[-1]
+    return p0 + v0 * duration + 0.5 * a * duration * duration
+
+
+def _brake(t0: float, p0: float, v0: float, dec: float) -> list[tuple]:
+    """One segment from velocity v0 to standstill at ``dec``."""
+    if v0 == 0.0:
+        return []
+    a = -math.copysign(dec, v0)
+    return [(t0, abs(v0) / dec, p0, v0, a)]
+
+
+def _trapezoid(p0: float, v0: float, target: float, v_max: float, acc: float,
+               dec: float) -> list[tuple]:
+    """Segments (t_start, duration, p_start, v_start, a) of a trapezoidal move to ``target``.
+
+    Starting with velocity away from the target, or too fast to stop in time, the axis first
+    brakes to standstill at ``dec`` and then moves from rest.
+    """
+    segments: list[tuple] = []
+    t = 0.0
+    distance = target - p0
+    direction = 1.0 if distance > 0 else -1.0
+    u0 = v0 * direction                       # speed towards the target
+    if u0 < 0 or u0 * u0 / (2 * dec) > abs(distance) + 1e-12:
+        segments = _brake(0.0, p0, v0, dec)
+        if segments:
+            _, duration, _, _, a = segments[0]
+            t = duration
+            p0 = p0 + v0 * duration + 0.5 * a * duration * duration
+        distance = target - p0
+        direction = 1.0 if distance > 0 else -1.0
+        u0 = 0.0
+    length = abs(distance)
+    if length == 0.0 and u0 == 0.0:
+        return segments
+    peak = min(v_max, math.sqrt((2 * acc * dec * length + dec * u0 * u0) / (acc + dec)))
+    peak = max(peak, 0.0)
+    a1 = acc if peak >= u0 else -dec
+    d1 = (peak * peak - u0 * u0) / (2 * a1) if peak != u0 else 0.0
+    d3 = peak * peak / (2 * dec)
+    d2 = max(length - d1 - d3, 0.0)
+    pos = p0
+    for duration, v_start, a in (
+        ((peak - u0) / a1 if peak != u0 else 0.0, u0, a1),
+        (d2 / peak if peak > 0 else 0.0, peak, 0.0),
+        (peak / dec, peak, -dec),
+    ):
+        if duration <= 0.0:
+            continue
+        segments.append((t, duration, pos, v_start * direction, a * direction))
+        pos += direction * (v_start * duration + 0.5 * a * duration * duration)
+        t += duration
+    return segments
 
 
 class MC_Power(_Fb):

@@ -1,0 +1,192 @@
+"""Toolpath + gate (MAIN) in simulated time, with a scripted gateway writing ST_GatewayStatus
+as raw bytes, exactly as the real gateway does over ADS.
+
+The observations come from the simulated plant (axis commands), not from the gate's own
+variables, and each check is also run against deliberately broken copies of FB_AnomalyGate
+(made from the real file by text substitution) to show that it detects them.
+"""
+
+from __future__ import annotations
+
+import shutil
+import struct
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+from plc_mock.st import load_project
+
+TWINCAT_ST = Path(__file__).resolve().parents[2] / "twincat_st"
+GATE_FILE = Path("CDPR/POUs/FB_AnomalyGate.TcPOU")
+RELEASE_LINE = "bMayProceed := bAtStop AND NOT bFault AND bVerdictSafe AND tonSafe.Q;"
+STATUS = struct.Struct("<II??hf")          # ST_GatewayStatus, pack_mode 1, 16 bytes
+MONITORING, FAULT = 2, 4
+HEARTBEAT_LOST, STALE_VERDICT = 10, 11
+WRITE_PERIOD_CYCLES = 10                  # the gateway writes every 100 ms
+MIN_SAFE_MS = 2000                         # GVL_Config.tMinSafeTime default
+HEARTBEAT_TIMEOUT_MS = 300
+
+
+@dataclass
+class Run:
+    """One MAIN run with a scripted gateway; records what the plant saw."""
+
+    plc: object
+    anomaly: Callable[[int], bool] = lambda t_ms: False
+    gateway_alive: Callable[[int], bool] = lambda t_ms: True
+    detector_stalled: Callable[[int], bool] = lambda t_ms: False
+    heartbeat: int = 0
+    evaluated_seq: int = 0
+    last_write: tuple = (0, 0, False, False, 0, 0.0)
+    move_starts_ms: list[int] = field(default_factory=list)
+    unsafe_at_start: list[str] = field(default_factory=list)
+    last_unsafe_ms: int = -10**9
+
+    def __post_init__(self) -> None:
+        for i, axis in enumerate(self.plc.axes.values(), start=1):
+            axis.position = self.plc.call_function("F_CableLength", 0.0, 0.0, 0.7, i)
+        self.plc.set("GVL_IO.afActTorque", [0.72, 0.50, 0.68, 0.57])
+
+    def step(self) -> None:
+        plc = self.plc
+        t = plc.now_ms
+        if plc.cycle_count % WRITE_PERIOD_CYCLES == 0 and self.gateway_alive(t):
+            self.heartbeat = self.heartbeat % 0xFFFFFFFF + 1
+            if not self.detector_stalled(t):
+                self.evaluated_seq = max(plc.get("GVL_CDPR.nSampleCount") - 1, 0)
+            bad = self.anomaly(t)
+            self.last_write = (self.heartbeat, self.evaluated_seq, bad, not bad, MONITORING, 0.5)
+            plc.write_bytes("GVL_CDPR.stGateway", STATUS.pack(*self.last_write))
+        verdict_unsafe = self.last_write[2] or not self.last_write[3]
+        if verdict_unsafe or not self.gateway_alive(t) or self.detector_stalled(t):
+            self.last_unsafe_ms = t
+        modes = [axis.mode for axis in plc.axes.values()]
+        plc.cycle()
+        started = [a.mode == "move" and m != "move" for a, m in
+                   zip(plc.axes.values(), modes, strict=True)]
+        if any(started):
+            self.move_starts_ms.append(t)
+            if t - self.last_unsafe_ms < MIN_SAFE_MS:
+                self.unsafe_at_start.append(f"move at {t} ms, {t - self.last_unsafe_ms} ms after "
+                                            "the last unsafe moment")
+
+    def run_until_ms(self, end_ms: int) -> None:
+        while self.plc.now_ms < end_ms:
+            self.step()
+
+
+def _anomaly_windows(t_ms: int) -> bool:
+    # Gusts of 3 to 7 s, every 11 s: some fall on stops, some on moves.
+    return (t_ms % 11_000) < 3_000 + (t_ms // 11_000 % 3) * 2_000
+
+
+# --- the checks (each takes a project so it can run on mutated sources) ------------------------
+def check_never_starts_a_move_while_unsafe(project) -> None:
+    run = Run(project.instantiate(), anomaly=_anomaly_windows)
+    run.run_until_ms(120_000)
+    assert len(run.move_starts_ms) >= 8, f"only {len(run.move_starts_ms)} moves in 120 s"
+    assert not run.unsafe_at_start, run.unsafe_at_start[:3]
+
+
+def check_resumes_after_the_hold_clears(project) -> None:
+    # Anomaly from 0.5 s to 20 s while the platform rests on stop 1.
+    run = Run(project.instantiate(), anomaly=lambda t: 500 <= t < 20_000)
+    run.run_until_ms(30_000)
+    assert run.move_starts_ms, "never moved on after the anomaly cleared"
+    first = run.move_starts_ms[0]
+    assert first >= 20_000 + MIN_SAFE_MS, f"moved at {first} ms, during the hold"
+    # Verdict written every 100 ms: the safe one arrives <= 100 ms after the anomaly ends.
+    assert first <= 20_000 + 100 + MIN_SAFE_MS + 20, f"resumed late, at {first} ms"
+
+
+def check_heartbeat_loss_trips_within_the_timeout(project) -> None:
+    run = Run(project.instantiate(), gateway_alive=lambda t: t < 10_000)
+    run.run_until_ms(10_000 + 2_000)
+    reasons = run.plc.get("GVL_CDPR.eGateReason")
+    assert reasons == HEARTBEAT_LOST, f"eGateReason {reasons} 2 s after the gateway died"
+    # The last write happened at or before 9.99 s; find when the gate tripped.
+    run2 = Run(project.instantiate(), gateway_alive=lambda t: t < 10_000)
+    run2.run_until_ms(10_000)
+    last_write_ms = (run2.plc.now_ms - 1) // 100 * 100
+    while run2.plc.get("GVL_CDPR.eGateReason") != HEARTBEAT_LOST:
+        assert run2.plc.now_ms < 12_000, "no trip within 2 s"
+        run2.step()
+    tripped_ms = run2.plc.now_ms - 10
+    assert tripped_ms - last_write_ms <= WRITE_PERIOD_CYCLES * 10 + HEARTBEAT_TIMEOUT_MS + 10
+    assert not run2.plc.get("GVL_CDPR.bMayProceed")
+
+
+def check_stale_verdict_trips(project) -> None:
+    run = Run(project.instantiate(), detector_stalled=lambda t: t >= 5_000)
+    run.run_until_ms(5_000)
+    while run.plc.get("GVL_CDPR.eGateReason") != STALE_VERDICT:
+        assert run.plc.now_ms < 5_000 + 1_000, "a stalled detector was not detected within 1 s"
+        run.step()
+    assert not run.plc.get("GVL_CDPR.bMayProceed")
+    assert not [t for t in run.move_starts_ms if t >= 5_000]
+
+
+def check_fault_latches_and_resets(project) -> None:
+    # The gateway is down from 3 s to 4 s, then healthy again.
+    run = Run(project.instantiate(), gateway_alive=lambda t: not 3_000 <= t < 4_000)
+    run.run_until_ms(15_000)
+    plc = run.plc
+    assert plc.get("GVL_CDPR.eGateReason") == HEARTBEAT_LOST, "fault did not latch"
+    assert not [t for t in run.move_starts_ms if t >= 3_300], "moved while latched"
+    plc.set("GVL_IO.bReset", True)
+    run.step()
+    plc.set("GVL_IO.bReset", False)
+    run.run_until_ms(25_000)
+    assert plc.get("GVL_CDPR.eGateReason") != HEARTBEAT_LOST, "reset did not clear the fault"
+    later = [t for t in run.move_starts_ms if t >= 15_000]
+    assert later and later[0] >= 15_000 + MIN_SAFE_MS, f"no resume, or too early: {later[:1]}"
+
+
+CHECKS = [check_never_starts_a_move_while_unsafe, check_resumes_after_the_hold_clears,
+          check_heartbeat_loss_trips_within_the_timeout, check_stale_verdict_trips,
+          check_fault_latches_and_resets]
+
+
+@pytest.mark.parametrize("check", CHECKS, ids=[c.__name__[6:] for c in CHECKS])
+def test_behaviour(project, check):
+    check(project)
+
+
+# --- mutations: the same checks must catch a broken gate ------------------------------------
+def _mutated(tmp_path: Path, old: str, new: str):
+    root = tmp_path / "twincat_st"
+    shutil.copytree(TWINCAT_ST, root, ignore=shutil.ignore_patterns("Tests"))
+    gate = root / GATE_FILE
+    text = gate.read_text(encoding="utf-8")
+    assert text.count(old) == 1, f"mutation target {old!r} not found once in {GATE_FILE}"
+    gate.write_text(text.replace(old, new), encoding="utf-8")
+    return load_project(root)
+
+
+MUTANTS = {
+    "always_proceeds": (RELEASE_LINE, "bMayProceed := TRUE;",
+                        [check_never_starts_a_move_while_unsafe, check_stale_verdict_trips]),
+    "never_proceeds": (RELEASE_LINE, "bMayProceed := FALSE;",
+                       [check_resumes_after_the_hold_clears, check_fault_latches_and_resets]),
+    "ignores_min_safe_time": ("AND tonSafe.Q;", ";",
+                              [check_never_starts_a_move_while_unsafe,
+                               check_resumes_after_the_hold_clears]),
+    "heartbeat_never_lost": ("bHeartbeatLost := tonHeartbeat.Q;", "bHeartbeatLost := FALSE;",
+                             [check_heartbeat_loss_trips_within_the_timeout,
+                              check_fault_latches_and_resets]),
+    "never_stale": ("bStale := bHeartbeatSeen AND", "bStale := FALSE AND",
+                    [check_stale_verdict_trips]),
+    "fault_does_not_latch": ("ELSIF rtReset.Q AND bHealthy THEN", "ELSIF TRUE THEN",
+                             [check_fault_latches_and_resets]),
+}
+
+
+@pytest.mark.parametrize("mutant", list(MUTANTS))
+def test_checks_detect_a_broken_gate(tmp_path, mutant):
+    old, new, checks = MUTANTS[mutant]
+    broken = _mutated(tmp_path, old, new)
+    for check in checks:
+        with pytest.raises(AssertionError):
+            check(broken)

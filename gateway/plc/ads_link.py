@@ -5,10 +5,11 @@ thread that runs every blocking pyads call (one AMS port has one pending
 request at a time, so calls are serialised there), the resolved symbols and
 the reconnect backoff. On top of it:
 
-- :class:`AdsSource` polls every ``poll_interval_s`` with ONE ADS sum read of
-  the symbol version, ``nSampleCount``, ``aTorqueBuffer``, ``bAtStop`` and
-  ``nStopId`` (one request: all five values from the same PLC cycle), checks
-  the ADS state (``is_open`` lies) and yields :class:`~gateway.plc.stream.SampleBatch`
+- :class:`AdsSource` polls every ``poll_interval_s``: ADS ReadState (must be
+  RUN; ``is_open`` lies), ONE ADS sum read of ``nSampleCount``,
+  ``aTorqueBuffer``, ``bAtStop`` and ``nStopId`` (one request: all four from
+  the same PLC cycle), then the symbol version (unchanged = the addresses
+  read still meant those symbols). It yields :class:`~gateway.plc.stream.SampleBatch`
   values with exact gap accounting, and link events when the link breaks and
   comes back.
 - :class:`AdsSink` writes ``ST_GatewayStatus`` in ONE ADS write by handle,
@@ -70,7 +71,6 @@ from gateway.status import DetectorState, RobotStatus
 __all__ = ["AdsLink", "AdsSink", "AdsSource", "Backoff"]
 
 ADS_STATE_RUN = constants.ADSSTATE_RUN
-_SYMBOL_VERSION_SIZE = 1  # USINT at ADSIGRP_SYM_VERSION / 0, bumped by every online change
 _POLLED_SYMBOLS = (SAMPLE_COUNT, TORQUE_BUFFER, AT_STOP, STOP_ID)  # sum-read order
 # ADS device errors that mean "this server has no symbol version": service not
 # supported, invalid index group / offset, symbol not found.
@@ -123,8 +123,6 @@ class _Session:
             self.check_running()
             requests = []
             self.symbol_version = self._read_symbol_version(link.check_symbol_version)
-            if self.symbol_version is not None:
-                requests.append((constants.ADSIGRP_SYM_VERSION, 0, _SYMBOL_VERSION_SIZE))
             for name in _POLLED_SYMBOLS:
                 entry = self._symbol_entry(name)
                 requests.append((entry.iGroup, entry.iOffs, SYMBOL_SIZES[name]))
@@ -132,7 +130,6 @@ class _Session:
             for slot, (group, offset, size) in zip(self._sum_request, requests, strict=True):
                 slot.iGroup, slot.iOffset, slot.size = group, offset, size
             self._sizes = [size for _, _, size in requests]
-            self._has_version = self.symbol_version is not None
             self.handles: dict[str, int] = {}
             for name in sorted(WRITABLE_SYMBOLS):
                 self._symbol_entry(name)  # size check before we ever write
@@ -191,15 +188,16 @@ class _Session:
         if errors.any():
             raise PlcProtocolError(f"sum read: ADS error codes per symbol {errors.tolist()}")
         offsets = np.cumsum([4 * n, *self._sizes])
-        values = [data[offsets[i] : offsets[i + 1]] for i in range(n)]
-        if self._has_version:
-            version = values.pop(0)[0]
+        count, ring, at_stop, stop_id = (data[offsets[i] : offsets[i + 1]] for i in range(n))
+        if self.symbol_version is not None:
+            # Read after the data: unchanged means the addresses just read still
+            # belonged to the symbols resolved at connect.
+            version = self._read_symbol_version(True)
             if version != self.symbol_version:
                 raise PlcProtocolError(
                     f"PLC symbol version changed {self.symbol_version} -> {version} "
                     "(online change): symbols must be resolved again"
                 )
-        count, ring, at_stop, stop_id = values
         return _Snapshot(
             sample_count=int.from_bytes(count, "little"),
             ring=decode_ring(ring),
@@ -232,7 +230,7 @@ class AdsLink:
     within one poll plus this. ``local_ams_net_id`` sets this process's AMS Net
     ID (Linux AdsLib router, process-wide; the PLC needs a route to it).
     ``check_symbol_version``: True requires the PLC's symbol version
-    (ADSIGRP_SYM_VERSION, read in every poll: a change means an online change),
+    (ADSIGRP_SYM_VERSION, read after every sum read: a change means an online change),
     None (default) uses it when the server serves it (TwinCAT always does;
     the mock PLC may not), False never reads it (for servers that drop the
     connection on unknown index groups, like the stock pyads test server).
@@ -308,7 +306,7 @@ class AdsLink:
     async def read_snapshot(self) -> _Snapshot:
         """One sum read of the polled symbols after an ADS state check."""
         session = self._require_session()
-        return await self._checked(f"{self}: read", session.read_snapshot)
+        return await self._checked(f"{self}: read", session, session.read_snapshot)
 
     async def write_symbol(self, name: str, data: bytes) -> None:
         """Write ``data`` to a whitelisted symbol in one ADS write by handle.
@@ -323,7 +321,7 @@ class AdsLink:
         if len(data) != SYMBOL_SIZES[name]:
             raise ValueError(f"{name}: {len(data)} bytes given, symbol has {SYMBOL_SIZES[name]}")
         session = self._require_session()
-        await self._checked(f"{self}: write {name}", session.write, name, data)
+        await self._checked(f"{self}: write {name}", session, session.write, name, data)
 
     async def close(self) -> None:
         """Close the connection (the link can connect again later)."""
@@ -335,22 +333,23 @@ class AdsLink:
     async def aclose(self) -> None:
         """Close the connection and stop the worker thread for good."""
         await self.close()
-        self._executor.shutdown(wait=True)
+        self._executor.shutdown(wait=False)  # close() above drained the queue
 
     def _require_session(self) -> _Session:
         if self._session is None:
             raise PlcUnreachable(f"{self}: not connected") from self._last_error
         return self._session
 
-    async def _checked(self, doing: str, fn, *args):
-        """Run ``fn`` in the worker; on any link error drop the session, then re-raise."""
+    async def _checked(self, doing: str, session: _Session, fn, *args):
+        """Run ``fn`` of ``session`` in the worker; on a link error drop that session
+        (not a newer one another task may have opened meanwhile), then re-raise."""
         try:
             result = await self._in_worker(doing, fn, *args)
         except PlcLinkError as error:
-            session, self._session = self._session, None
-            if session is not None:
-                await asyncio.get_running_loop().run_in_executor(self._executor, session.close)
-            self._note_failure(error)
+            if self._session is session:
+                self._session = None
+                self._note_failure(error)
+            await asyncio.get_running_loop().run_in_executor(self._executor, session.close)
             raise
         self.backoff.reset()  # a real exchange worked: the next outage starts small
         return result

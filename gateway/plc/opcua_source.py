@@ -56,6 +56,7 @@ TF6100_NAMESPACE_URI = "urn:BeckhoffAutomation:Ua:PLC1"
 
 _HALF_RANGE = UDINT_MODULUS // 2
 _SLOT_FIELDS = ("nSeq", "nDcTime", "afTorque")
+_SESSION_TIMEOUT_MS = 60_000  # the server drops our session this long after we vanish
 
 
 class _LatestValues:
@@ -126,6 +127,7 @@ class OpcUaSource:
                 f"{self}: link down, next reconnect in {self.seconds_until_retry():.2f} s"
             ) from self._last_error
         client = Client(self.endpoint, timeout=self.request_timeout_s)
+        client.session_timeout = _SESSION_TIMEOUT_MS
         try:
             await asyncio.wait_for(client.connect(), self.request_timeout_s * 2)
             namespaces = await client.get_namespace_array()

@@ -87,9 +87,10 @@ async def test_ads_and_opcua_read_every_row_and_the_verdict_reads_back(recording
         events, ua_events = source.batches(), ua_source.batches()
         try:
             # Both sources at once: the mock serves several clients, as a CX does.
-            batches, ua_batches = await asyncio.gather(
-                collect(events, READ_S), collect(ua_events, READ_S)
-            )
+            async with asyncio.TaskGroup() as group:  # one failing cancels the other
+                ads_task = group.create_task(collect(events, READ_S))
+                ua_task = group.create_task(collect(ua_events, READ_S))
+            batches, ua_batches = ads_task.result(), ua_task.result()
             for got in (batches, ua_batches):
                 seq = assert_rows_match(got, recording)
                 assert len(seq) > 100 * float(SPEED) * READ_S / 2

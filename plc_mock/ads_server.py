@@ -13,8 +13,9 @@ What a client gets (AMS port 851, the TwinCAT 3 PLC runtime):
 * read / write by the executor's index group (``0x4040`` PLC memory,
   ``0xF020`` inputs) and byte offset; by handle (``0xF003`` get handle,
   ``0xF005`` value by handle, ``0xF006`` release); by name (``0xF004``);
-  symbol info (``0xF009``); symbol upload (``0xF00F`` / ``0xF00B``, so
-  ``Connection.get_all_symbols()`` works); sum read / write / read-write
+  symbol info (``0xF009``); symbol version (``0xF008``, always 1); symbol
+  upload (``0xF00F`` / ``0xF00B``, so ``Connection.get_all_symbols()``
+  works); sum read / write / read-write
   (``0xF080`` / ``0xF081`` / ``0xF082``);
 * ReadState (RUN), ReadDeviceInfo ("Plc30 App" 3.1.4024, like TwinCAT 3);
 * names are case-insensitive, as in TwinCAT.
@@ -22,8 +23,9 @@ What a client gets (AMS port 851, the TwinCAT 3 PLC runtime):
 Errors are ADS device errors in the response's result field:
 ``0x710`` (1808) symbol not found, ``0x702`` / ``0x703`` invalid index
 group / offset, ``0x705`` (1797) wrong size, ``0x704`` (1796) write refused
-(only ``GVL_CDPR.stGateway`` and its members accept writes: what a
-gateway may write; the mock itself feeds the inputs), ``0x701`` (1793) service not supported (device
+(only ``GVL_CDPR.stGateway`` with its members, what a gateway writes, and
+``GVL_IO.bReset``, the operator's reset button, accept writes; the mock
+itself feeds the other inputs), ``0x701`` (1793) service not supported (device
 notifications, write control). Requests for an AMS port other than 851 /
 10000 get the AMS error 6 (target port not found), requests for another
 AMS Net ID the AMS error 7 (target machine not found).
@@ -83,8 +85,12 @@ AMS_ERR_MACHINE_NOT_FOUND = 0x7
 ADSIGRP_SUMUP_READWRITE = 0xF082
 ADSIGRP_SYM_VALBYNAME = 0xF004
 
-# The symbols a gateway may write (INTERFACES.md section 3: gateway -> PLC).
-WRITABLE_SYMBOLS = ("GVL_CDPR.stGateway",)
+SYMBOL_VERSION = 1
+
+# What a client may write: the gateway's status (INTERFACES.md section 3,
+# gateway -> PLC) and the operator's reset button (clears latched gate faults;
+# tests of fault recovery press it). Everything else is the PLC's own.
+WRITABLE_SYMBOLS = ("GVL_CDPR.stGateway", "GVL_IO.bReset")
 
 
 class SymbolLike(Protocol):
@@ -311,6 +317,9 @@ class PlcAdsHandler(AdvancedHandler):
             return self._with_length(info + b"\0" * 16)  # TwinCAT adds datatype counts
         if group == constants.ADSIGRP_SYM_UPLOAD:
             return self._with_length(self._upload()[:length])
+        if group == constants.ADSIGRP_SYM_VERSION:
+            # TwinCAT bumps this byte on an online change; the mock never has one.
+            return self._with_length(bytes([SYMBOL_VERSION])[:length])
         return self._with_length(self.read_address(group, offset, length))
 
     def _command_write(self, data: bytes) -> bytes:

@@ -109,7 +109,8 @@ def serve(recording_path: Path | None, scenario_name: str | None, speed: float, 
 
     from plc_mock.plc import BindError, ServeConfig, dc_time_100ns
     from plc_mock.plc import serve as serve_mock
-    from plc_mock.replay import TorqueFeed, chunks_of_scenario
+    from plc_mock.replay import TorqueFeed, TorqueSourceError, chunks_of_scenario
+    from plc_mock.st import StError
 
     if (recording_path is None) == (scenario_name is None):
         raise click.UsageError("give exactly one of --recording REC.csv or --scenario NAME")
@@ -161,5 +162,9 @@ def serve(recording_path: Path | None, scenario_name: str | None, speed: float, 
         summary = serve_mock(config, feed, dc_time_100ns(started_at), stop,
                              announce=lambda line: click.echo(line))
     except BindError as error:
+        raise click.ClickException(str(error)) from None
+    except StError as error:  # the ST sources do not load, or a cycle failed in ST code
+        raise click.ClickException(f"ST program: {error}") from None
+    except TorqueSourceError as error:
         raise click.ClickException(str(error)) from None
     click.echo(f"SUMMARY {summary.text()}")

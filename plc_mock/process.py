@@ -66,6 +66,12 @@ class MockProcess:
     ready: ReadyInfo
     stdout_lines: list[str] = field(default_factory=list)
     stderr_lines: list[str] = field(default_factory=list)
+    pumps: tuple[threading.Thread, ...] = ()
+
+    def _drain(self) -> None:
+        # After exit, let the readers take the last lines (the SUMMARY).
+        for pump in self.pumps:
+            pump.join(5)
 
     @property
     def ip(self) -> str:
@@ -92,11 +98,14 @@ class MockProcess:
             except subprocess.TimeoutExpired:
                 self.process.kill()
                 self.process.wait(timeout_s)
+        self._drain()
         return self.process.returncode
 
     def wait(self, timeout_s: float) -> int:
         """Wait for the mock to exit by itself (raises subprocess.TimeoutExpired)."""
-        return self.process.wait(timeout_s)
+        code = self.process.wait(timeout_s)
+        self._drain()
+        return code
 
     def output(self) -> str:
         return "".join(self.stdout_lines) + "".join(self.stderr_lines)
@@ -132,15 +141,20 @@ def start_mock(args: Sequence[str], timeout_s: float = 30.0,
     stdout_lines: list[str] = []
     stderr_lines: list[str] = []
     ready = threading.Event()
-    threading.Thread(target=_pump, args=(process.stdout, stdout_lines, ready), daemon=True).start()
-    threading.Thread(target=_pump, args=(process.stderr, stderr_lines), daemon=True).start()
+    pumps = (threading.Thread(target=_pump, args=(process.stdout, stdout_lines, ready),
+                              daemon=True),
+             threading.Thread(target=_pump, args=(process.stderr, stderr_lines), daemon=True))
+    for pump in pumps:
+        pump.start()
     ready.wait(timeout_s)
     ready_lines = [line for line in stdout_lines if line.startswith("READY")]
     if not ready_lines:
         if process.poll() is None:
             process.kill()
         process.wait(5)
+        for pump in pumps:
+            pump.join(5)
         raise MockStartError(
             f"cdpr-plc-mock serve {' '.join(args)} did not become ready"
             f" (exit code {process.returncode}):\n" + "".join(stdout_lines + stderr_lines))
-    return MockProcess(process, parse_ready(ready_lines[0]), stdout_lines, stderr_lines)
+    return MockProcess(process, parse_ready(ready_lines[0]), stdout_lines, stderr_lines, pumps)

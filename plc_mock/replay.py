@@ -23,7 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ProgramInputs", "Replay", "TorqueFeed", "RING_LENGTH", "TORQUE_SAMPLE"]
+__all__ = ["ProgramInputs", "Replay", "TorqueFeed", "TorqueSourceError", "RING_LENGTH",
+           "TORQUE_SAMPLE", "chunks_of_scenario"]
 
 # ST_TorqueSample (INTERFACES.md section 3, pack_mode 1): nSeq UDINT, nDcTime
 # ULINT, afTorque ARRAY[1..4] OF REAL. Checked against the ST sources' layout
@@ -31,6 +32,10 @@ __all__ = ["ProgramInputs", "Replay", "TorqueFeed", "RING_LENGTH", "TORQUE_SAMPL
 TORQUE_SAMPLE = struct.Struct("<IQ4f")
 RING_LENGTH = 512
 DC_TICKS_PER_CYCLE = 100_000  # 10 ms in 100 ns units
+
+
+class TorqueSourceError(RuntimeError):
+    """The recording or simulation behind a ``TorqueFeed`` failed mid-run."""
 
 
 class TorqueFeed:
@@ -80,7 +85,7 @@ class TorqueFeed:
             if item is self._END:
                 self._queue.put(self._END)  # stay at the end
                 if self._error is not None:
-                    raise RuntimeError(f"torque source failed: {self._error}") from self._error
+                    raise TorqueSourceError(f"torque source failed: {self._error}") from self._error
                 return None
             self._current, self._position = item, 0
         row = self._current[self._position:self._position + 16]

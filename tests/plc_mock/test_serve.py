@@ -75,16 +75,27 @@ def assert_rows_match(samples: dict[int, tuple], torque: np.ndarray, dc_start: i
                                       err_msg=f"torques of sample {k}")
 
 
-def test_ring_holds_every_row_in_order_across_wraparound(mock_plc_recording, mock_plc_start,
-                                                         mock_plc_connect):
+@pytest.mark.parametrize("mode", [["--no-program"], []], ids=["no-program", "program"])
+def test_ring_holds_every_row_in_order_across_wraparound(mode, mock_plc_recording,
+                                                         mock_plc_start, mock_plc_connect):
     recording = mock_plc_recording(1300)
-    mock = mock_plc_start(["--recording", str(recording.path), "--speed", "10", "--no-program"])
+    mock = mock_plc_start(["--recording", str(recording.path), "--speed", "10", *mode])
     plc = mock_plc_connect(mock)
     samples = collect_samples(plc, mock, 1300, timeout_s=30)
     assert sorted(samples) == list(range(1300)), "gaps in the samples read back"
     assert_rows_match(samples, recording.torque, dc_time_100ns(recording.start))
     assert mock.wait(10) == 0
     assert "SUMMARY cycles=1300" in mock.output()
+
+
+def test_too_slow_for_the_speed_says_so(mock_plc_recording, mock_plc_start):
+    recording = mock_plc_recording(3000)
+    mock = mock_plc_start(["--recording", str(recording.path), "--speed", "100000",
+                           "--linger", "0"])
+    assert mock.wait(30) == 0
+    assert "WARNING: plc-mock too slow for --speed 100000" in "".join(mock.stderr_lines)
+    summary = "".join(mock.stdout_lines)
+    assert "SUMMARY cycles=3000" in summary and "WARNING: too slow for --speed 100000" in summary
 
 
 def test_struct_layouts_match_interfaces(mock_plc_recording, mock_plc_start, mock_plc_connect):

@@ -214,7 +214,7 @@ class _Assignment(click.ParamType):
     "M, S, gamma, K_max (the paper's)", "calibration_s", "random_state", "max_iter",
     "refit_max_iter", "reg_covar", "refit_holdoff_s", "stuck_s", "threshold_mode",
     "threshold_scale", "calm_window_s", "calm_average_s", "calm_factor", "rebaseline_calm_s",
-    "guard_s (see docs/DETECTOR.md)"]))
+    "guard_s", "drift_confirm_s (see docs/DETECTOR.md)"]))
 @click.argument("recording", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.option("--labels", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="True anomaly intervals. Default: REC.log beside REC.csv when it exists "
@@ -224,7 +224,8 @@ class _Assignment(click.ParamType):
               help="Method(s) to run; repeatable; 'all' = all four. Default: adaptive.")
 @click.option("--set", "assignments", multiple=True, type=_Assignment(),
               help="Override a detector parameter, NAME=VALUE; repeatable.")
-@click.option("--json", "json_out", metavar="PATH|-", help="Write the results as JSON ('-': stdout).")
+@click.option("--json", "json_out", metavar="PATH|-",
+              help="Write the results as JSON ('-': stdout).")
 @click.option("--plot", "plot_out", type=click.Path(dir_okay=False, path_type=Path),
               help="Write a PNG of the relative distance, threshold, refits and anomaly bands.")
 @click.option("--no-cache", is_flag=True, help="Parse the recording text even if a parsed copy "

@@ -33,7 +33,8 @@ FORMAT = "cdpr-gateway-detector"
 FORMAT_VERSION = 1
 
 _COUNTERS = (
-    "n_seen_", "refits_", "_calm_run", "_band_run", "_settled_run", "_same_run", "_since_bad", "_last_anomaly", "_last_refit",
+    "n_seen_", "refits_", "_calm_run", "_band_run", "_settled_run", "_same_run", "_since_bad",
+    "_last_anomaly", "_last_refit",
 )
 
 

@@ -48,7 +48,8 @@ def batch_verdicts():
 
 
 @pytest.mark.parametrize("method", METHODS)
-@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=8, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(cuts=st.lists(st.integers(min_value=1, max_value=SIGNAL.shape[0] - 1), max_size=12))
 def test_streaming_equals_batch(method, cuts, batch_verdicts):
     d = detector(method)

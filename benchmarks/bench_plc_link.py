@@ -10,8 +10,9 @@ Variants, each timed per call with ``time.perf_counter`` in the calling thread:
 - ``sum_read``: one ADS sum read (ADSIGRP_SUMUP_READ) of nSampleCount,
   aTorqueBuffer, bAtStop, nStopId (and the symbol version when served):
   what the gateway does.
-- ``two_reads``: nSampleCount first, then aTorqueBuffer (two requests; bAtStop
-  and nStopId would need more).
+- ``two_reads``: nSampleCount first, then aTorqueBuffer (two requests).
+- ``four_reads``: the same plus bAtStop and nStopId, what a poll without sum
+  read really needs.
 - ``read_state``: the ADS ReadState liveness check done before each sum read.
 - ``poll``: ``AdsSource.poll()`` end to end (asyncio -> worker thread ->
   read state + sum read -> decode -> gap accounting).
@@ -145,7 +146,14 @@ def _raw_variants() -> dict:
             connection.read(count.iGroup, count.iOffs, pyads.PLCTYPE_UDINT)
             connection.read(ring.iGroup, ring.iOffs, ring_type, return_ctypes=True)
 
-        variants = {"sum_read": sum_read, "two_reads": two_reads,
+        at_stop, stop_id = entries[AT_STOP], entries[STOP_ID]
+
+        def four_reads():
+            two_reads()
+            connection.read(at_stop.iGroup, at_stop.iOffs, pyads.PLCTYPE_BOOL)
+            connection.read(stop_id.iGroup, stop_id.iOffs, pyads.PLCTYPE_UINT)
+
+        variants = {"sum_read": sum_read, "two_reads": two_reads, "four_reads": four_reads,
                     "read_state": connection.read_state}
         result = {}
         for name, fn in variants.items():
@@ -231,6 +239,7 @@ def markdown(result: dict) -> str:
         f"| {name} | {f['median_ms']:.3f} | {f['p99_ms']:.3f} |"
         for name, f in result["latency"].items()
     )
+    cpu = result["cpu"]
     return f"""## PLC link (ADS)
 
 Target: {result['target']}, loopback TCP; {result['machine']}, {result['measured_on']}.
@@ -241,14 +250,14 @@ Median over {RUNS} runs of {CALLS_PER_RUN} calls of each run's median and p99.
 {rows}
 
 `sum_read` = one ADS sum read of nSampleCount, aTorqueBuffer (14 336 B), bAtStop,
-nStopId; `two_reads` = nSampleCount then aTorqueBuffer; `poll` = `AdsSource.poll()`
-(ReadState + sum read + decode + gap accounting, through the worker thread);
+nStopId; `two_reads` = nSampleCount then aTorqueBuffer; `four_reads` = the same plus
+bAtStop and nStopId; `poll` = `AdsSource.poll()` (ReadState + sum read + symbol
+version + decode + gap accounting, through the worker thread);
 `write` = `AdsSink.write()` of ST_GatewayStatus (16 B, by handle).
 
 One robot's link as the runtime drives it (batches every 50 ms, a write every
-100 ms, PLC at {result['cpu']['samples_per_s']} samples/s):
-**{result["cpu"]["cpu_pct_of_one_core"]} %
-of one core** for the gateway process over {result['cpu']['window_s']} s (detector not included).
+100 ms, PLC at {cpu['samples_per_s']} samples/s): **{cpu['cpu_pct_of_one_core']} % of one core**
+for the gateway process over {cpu['window_s']} s (detector not included).
 `python -m benchmarks plc_link`"""
 
 

@@ -19,6 +19,7 @@ import keyword
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass
+from itertools import chain
 from typing import Any
 
 __all__ = [
@@ -253,6 +254,8 @@ class ArrayType(StType):
     def flatten(self, value: list, out: list) -> None:
         if self._scalar_elem:
             out.extend(value)
+        elif isinstance(self.elem, StructType) and self.elem._fast_flatten is not None:
+            out.extend(chain.from_iterable(map(self.elem._fast_flatten, value)))
         else:
             flatten = self.elem.flatten
             for item in value:
@@ -335,6 +338,7 @@ class StructType(StType):
         self.layout_fields = [f for f in self.fields if f.type.size is not None]
         self.cls = _make_struct_class(self)
         self._fmt = self._build_fmt()
+        self._fast_flatten = _make_fast_flatten(self)
 
     def _build_fmt(self) -> str:
         parts, pos = [], 0
@@ -355,6 +359,9 @@ class StructType(StType):
         return self._fmt
 
     def flatten(self, value: Any, out: list) -> None:
+        if self._fast_flatten is not None:
+            out.extend(self._fast_flatten(value))
+            return
         for f in self.layout_fields:
             t = f.type
             if isinstance(t, (ElementaryType, EnumType)) and getattr(t, "kind", "") != "string":
@@ -420,6 +427,28 @@ def assign_value(stype: StType, target: Any, source: Any) -> None:
             target[:] = source
     else:
         raise TypeError(f"cannot assign a {stype.name} by value")
+
+
+def _is_plain_scalar(t: StType) -> bool:
+    return isinstance(t, EnumType) or (isinstance(t, ElementaryType) and t.kind != "string")
+
+
+def _make_fast_flatten(stype: StructType) -> Callable[[Any], tuple] | None:
+    """A generated ``value -> tuple`` for structs of scalars and scalar arrays (the ring
+    buffer's ST_TorqueSample): one tuple display instead of a loop over fields."""
+    parts = []
+    for f in stype.layout_fields:
+        if _is_plain_scalar(f.type):
+            parts.append(f"v.{f.attr}")
+        elif isinstance(f.type, ArrayType) and _is_plain_scalar(f.type.elem):
+            parts.append(f"*v.{f.attr}")
+        else:
+            return None
+    if not parts:
+        return None
+    namespace: dict[str, Any] = {}
+    exec(f"def flatten(v):\n    return ({', '.join(parts)},)\n", namespace)  # noqa: S102
+    return namespace["flatten"]
 
 
 def _make_struct_class(stype: StructType) -> type:

@@ -162,7 +162,8 @@ def test_halt_aborts_a_move_and_unpowered_moves_fail(tmp_path):
         mv(Axis := ax, Execute := pw.Status, Position := 500.0, Velocity := 50.0,
            Acceleration := 100.0);
         h(Axis := ax, Execute := bHalt, Deceleration := 100.0);
-        mv2(Axis := ax2, Execute := TRUE, Position := 1.0, Velocity := 1.0, Acceleration := 1.0);""")
+        mv2(Axis := ax2, Execute := TRUE, Position := 1.0, Velocity := 1.0,
+            Acceleration := 1.0);""")
     plc.run_cycles(100)
     assert p.mv.Busy and p.mv2.Error and p.mv2.ErrorID != 0   # ax2 was never powered
     p.bHalt = True

@@ -154,6 +154,34 @@ def test_behaviour(project, check):
     check(project)
 
 
+def test_axis_error_halts_every_axis_and_the_redo_waits_for_reset_and_gate(project):
+    run = Run(project.instantiate())
+    plc = run.plc
+    toolpath = plc.program("MAIN").fbToolpath
+    run.run_until_ms(4_000)
+    assert run.move_starts_ms, "the platform never left stop 1"
+    while not any(a.mode == "move" for a in plc.axes.values()):
+        run.step()
+    run.run_until_ms(plc.now_ms + 300)                   # well into the move
+    plc.axes["GVL_IO.aAxis[2]"].inject_fault()
+    run.run_until_ms(plc.now_ms + 3_000)
+    assert toolpath.bError and toolpath.nErrorId != 0
+    assert all(a.standstill for a in plc.axes.values()), "an axis kept moving after the error"
+    assert not plc.get("GVL_CDPR.bAtStop"), "a halted platform is not at a stop"
+    starts_before_reset = len(run.move_starts_ms)
+    run.run_until_ms(plc.now_ms + 5_000)
+    assert len(run.move_starts_ms) == starts_before_reset, "moved again without a reset"
+    plc.set("GVL_IO.bReset", True)
+    run.step()
+    plc.set("GVL_IO.bReset", False)
+    reset_ms = plc.now_ms
+    run.run_until_ms(reset_ms + 6_000)
+    redo = [t for t in run.move_starts_ms if t >= reset_ms]
+    assert redo, "the interrupted move was never redone"
+    assert redo[0] >= reset_ms + MIN_SAFE_MS - 10, "redo started before the gate released"
+    assert not run.unsafe_at_start
+
+
 # --- mutations: the same checks must catch a broken gate ------------------------------------
 def _mutated(tmp_path: Path, old: str, new: str):
     root = tmp_path / "twincat_st"

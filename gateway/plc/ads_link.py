@@ -186,7 +186,12 @@ class _Session:
         n = len(self._sizes)
         errors = np.frombuffer(data, dtype="<u4", count=n)
         if errors.any():
-            raise PlcProtocolError(f"sum read: ADS error codes per symbol {errors.tolist()}")
+            refused = ", ".join(
+                f"{name}: ADS error {int(code):#x}"
+                for name, code in zip(_POLLED_SYMBOLS, errors, strict=True)
+                if code
+            )
+            raise PlcProtocolError(f"sum read refused: {refused}")
         offsets = np.cumsum([4 * n, *self._sizes])
         count, ring, at_stop, stop_id = (data[offsets[i] : offsets[i + 1]] for i in range(n))
         if self.symbol_version is not None:

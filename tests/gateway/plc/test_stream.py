@@ -147,3 +147,20 @@ def test_sequence_wraps_at_2_pow_32_without_a_gap():
     assert batch.gaps == Gap.NONE and batch.lost == 0
     assert batch.seq.tolist() == [2**32 - 2, 2**32 - 1, 0, 1, 2, 3]
     assert batch.seq.dtype == np.uint32
+
+
+def test_opcua_source_reads_exactly_the_slots_the_tracker_needs():
+    from gateway.plc.opcua_source import OpcUaSource
+
+    source = OpcUaSource("opc.tcp://127.0.0.1:1")  # never connected: slot planning only
+    assert source._slots_to_read(3) == [0, 1, 2]  # first poll: everything there is
+    assert source._slots_to_read(1000) == [k % 512 for k in range(488, 1000)]
+    ring = Ring()
+    ring.produce(100)
+    ring.take(source._tracker)
+    # Steady state: from our last sample (the restart check) to the newest.
+    assert source._slots_to_read(105) == [99, 100, 101, 102, 103, 104]
+    # Overrun: the newest full ring only.
+    assert source._slots_to_read(100 + 600) == [k % 512 for k in range(700 - 512, 700)]
+    # Count went backwards (restart): what the new run has.
+    assert source._slots_to_read(4) == [0, 1, 2, 3]

@@ -54,8 +54,9 @@ def write_recording(
     ``np.round(torque, torque_decimals)`` and ``np.round(time_s, time_decimals)``.
     ``position``/``velocity`` (n, 4), when given, are written with
     ``motion_decimals``; when None the fields are left out. ``start_datetime``
-    (naive, the clock time of ``time_s == 0``) fills each line's
-    ``starttimeE``; when None that field is left out. ``duration_s`` (the
+    (naive, the clock time of the first sample, as ``read_recording`` returns
+    it) fills each line's ``starttimeE`` (plus the line's time since the first
+    sample, to the microsecond); when None that field is left out. ``duration_s`` (the
     ``Tiempo`` header) defaults to the last time plus one sample period,
     rounded to whole seconds.
 
@@ -103,7 +104,8 @@ def write_recording(
             count = rows.stop - rows.start
             pieces = [_literal("#", count), _fixed_point(np.arange(rows.start, rows.stop), 0)]
             if start_datetime is not None:
-                offset_us = np.rint(written_time_s[rows] * 1e6).astype("timedelta64[us]")
+                offset_s = written_time_s[rows] - written_time_s[0]
+                offset_us = np.rint(offset_s * 1e6).astype("timedelta64[us]")
                 pieces += [_literal(", starttimeE: ", count), _datetimes(start_us + offset_us)]
             pieces += [
                 _literal(", starttime: ", count),

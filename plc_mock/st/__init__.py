@@ -24,6 +24,12 @@ API (what the ADS/OPC-UA servers and the tests use)::
     plc.resolve("GVL_CDPR.aTorqueBuffer[3].nSeq")    # SymbolInfo of any sub-path
     plc.program("MAIN").fbGate.bHold                 # program instances, for tests
     plc.axes                                         # {"GVL_IO.aAxis[1]": SimAxis, ...}
+    plc.call_function("F_CableLength", 0.0, 0.0, 0.7, 1)   # an ST FUNCTION, from Python
+    project.instantiate(programs=["PRG_TEST"]).run_tcunit()  # TcUnit results
+
+Modules: ``types`` (values, layout, codec), ``memory`` (symbols, bytes),
+``compiler``/``codegen`` (blark dataclasses -> Python), ``stdlib`` (TON..F_TRIG,
+MC_* on ``SimAxis``), ``tcunit``, ``runtime`` (one PLC), ``project`` (loading).
 
 Memory model: globals are Python values (see ``types``); bytes are produced and
 consumed on demand in the declared layout (pack_mode honoured, little-endian:

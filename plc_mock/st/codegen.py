@@ -14,7 +14,6 @@ from typing import Any
 from blark import transform as tf
 
 from .compiler import (
-    BOOL,
     Compiler,
     ExprCompiler,
     FbType,
@@ -281,7 +280,7 @@ def emit_method(c: Compiler, fb: FbType, m: MethodInfo) -> None:
     if m.return_type is not None:
         ret = VarDecl(m.name, "ret", m.return_type, None, where)
         locals_[m.name.lower()] = ret
-    scope = Scope(c, fb, locals_, callable_name=m.name)
+    scope = Scope(c, fb, locals_)
     # VAR_INST live on the instance under a per-method prefix.
     inst_fb = FbType(f"{fb.name}.{m.name}", "function_block")
     inst_fb.base = fb
@@ -307,7 +306,7 @@ def emit_function(c: Compiler, fn: FunctionInfo) -> None:
     locals_ = {d.name.lower(): d for d in fn.inputs + fn.temps}
     ret = VarDecl(fn.name, "ret", fn.return_type, None, where)
     locals_[fn.name.lower()] = ret
-    scope = Scope(c, None, locals_, callable_name=fn.name)
+    scope = Scope(c, None, locals_)
     args = ", ".join(f"v_{d.attr}" for d in fn.inputs)
     out.emit(0, f"def _f_{fn.name}({args}):", where)
     _temp_inits(c, scope, fn.temps, 1)
@@ -330,5 +329,3 @@ def emit_gvl_factory(c: Compiler, name: str, decls: list[VarDecl], where: Where)
         out.emit(1, f"g.{d.attr} = {c.new_value_code(d.type, d.init, d.where, scope)}", d.where)
     out.emit(1, "return g", where)
 
-
-_ = BOOL  # re-exported for symmetry with compiler; keeps imports explicit

@@ -36,7 +36,8 @@ from .types import (
     string_type,
 )
 
-__all__ = ["FbType", "VarDecl", "Compiler", "Where", "LIT_INT", "LIT_REAL"]
+__all__ = ["FbType", "VarDecl", "MethodInfo", "FunctionInfo", "Compiler", "ExprCompiler", "Where",
+           "LIT_INT", "LIT_REAL"]
 
 LIT_INT = ElementaryType("ANY_INT", "q", 8, "int", 0, True)
 LIT_REAL = ElementaryType("ANY_REAL", "d", 8, "real", 0, True)
@@ -203,12 +204,11 @@ class Scope:
     """Name resolution inside one POU body (or a GVL initialiser)."""
 
     def __init__(self, compiler: Compiler, fb: FbType | None, locals_: dict[str, VarDecl],
-                 self_code: str = "self", callable_name: str | None = None) -> None:
+                 self_code: str = "self") -> None:
         self.c = compiler
         self.fb = fb
         self.locals = locals_
         self.self_code = self_code
-        self.callable_name = callable_name   # method/function name (its return variable)
         self.tmp = 0
 
     def new_tmp(self) -> str:
@@ -1160,7 +1160,3 @@ _BUILTIN_FUNCTIONS: dict[str, Callable] = {
     "f_getsystemtime": _system_time,
 }
 
-
-@dataclass
-class LoopFrame:
-    increment: list[str] = field(default_factory=list)

@@ -15,7 +15,7 @@ import traceback
 from typing import TYPE_CHECKING, Any
 
 from .errors import StError, StRuntimeError
-from .memory import INDEX_GROUP_INPUTS, INDEX_GROUP_MEMORY, INDEX_GROUP_OUTPUTS, Memory
+from .memory import Memory
 from .stdlib import SimAxis
 from .tcunit import TcUnitRunner, TestResult
 
@@ -184,5 +184,3 @@ class Runtime:
                                    for d in fb.vars.values() if d.direction != "temp"])
         return named
 
-
-_ = (INDEX_GROUP_MEMORY, INDEX_GROUP_INPUTS, INDEX_GROUP_OUTPUTS)

@@ -183,8 +183,8 @@ def test_unsupported_construct_names_file_line_and_construct(tmp_path):
 
 def test_unsupported_statement_names_its_line(tmp_path):
     with pytest.raises(UnsupportedConstruct) as info:
-        program(tmp_path, "n : INT; r : REFERENCE TO INT;", "n := 1;\nn := 2;\nr REF= n;")
-    assert "src/P.TcPOU:" in str(info.value)
+        program(tmp_path, "n : INT;", "n := 1;\nn := 2;\nJMP lbl;\nlbl: n := 3;")
+    assert str(info.value) == "src/P.TcPOU:11: unsupported construct JumpStatement"
 
 
 def test_runtime_error_points_at_the_st_statement(tmp_path):

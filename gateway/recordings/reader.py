@@ -2,15 +2,17 @@
 
 The file is read in blocks of whole lines (a few MB each). Each block is
 parsed with numpy (``_fast``); the few lines that parser is not sure of are
-parsed one by one (``_lines``), which also makes every error message. Memory
-stays at about twice the output arrays (one copy while blocks are joined)
-plus one block, whatever the size of the text.
+parsed one by one (``_lines``), which also makes every error message. The
+output arrays are sized once from the file size and the first block's bytes
+per line, so memory stays near one copy of them plus one block, whatever the
+size of the text.
 """
 
 from __future__ import annotations
 
 import datetime as dt
 import hashlib
+import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -102,25 +104,59 @@ def _parse(path: Path, hasher) -> cache.CachedValues:
     with open(path, "rb") as handle:
         header, first_record, line_number = _read_header(path, handle, hasher)
         start = _lines.start_datetime(path, line_number, _lines.decode(first_record))
-        times, torques = [], []
+        file_bytes = os.fstat(handle.fileno()).st_size
+        output = _Output()
         last_time = (-np.inf, 0)  # (time_s, line) of the previous block's last record
         for block in _blocks(handle, first_record, line_number, hasher):
             time_s, torque, record_line = _parse_block(path, block)
             _check_increasing(path, block, time_s, record_line, last_time)
             if time_s.shape[0]:
-                times.append(time_s)
-                torques.append(torque)
+                # Size the output once from the first block's bytes per line.
+                output.append(time_s, torque, expected=file_bytes * time_s.shape[0]
+                              // max(block.length, 1))
                 last_time = (float(time_s[-1]), int(record_line[-1]))
-    if not times:
+    if not output.count:
         raise RecordingError(path, None, "no records (no line with starttime and Data)")
+    time_s, torque = output.arrays()
     return cache.CachedValues(
-        time_s=np.concatenate(times),
-        torque=np.concatenate(torques),
+        time_s=time_s,
+        torque=torque,
         calibration_s=header["calibration_s"],
         duration_s=header["duration_s"],
         sync_s=header.get("sync_s", 0.0),
         start_datetime=None if start is None else start.isoformat(),
     )
+
+
+class _Output:
+    """The output arrays, allocated once for the expected count (grown if need be), so
+    that peak memory stays near one copy of them rather than two."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.time_s = np.empty(0)
+        self.torque = np.empty((0, 4))
+
+    def append(self, time_s: np.ndarray, torque: np.ndarray, expected: int) -> None:
+        needed = self.count + time_s.shape[0]
+        if needed > self.time_s.shape[0]:
+            capacity = max(needed, self.count + (self.count >> 3), int(expected * 1.02) + 64)
+            self.time_s = _grown(self.time_s, self.count, (capacity,))
+            self.torque = _grown(self.torque, self.count, (capacity, 4))
+        self.time_s[self.count : needed] = time_s
+        self.torque[self.count : needed] = torque
+        self.count = needed
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        if self.count == self.time_s.shape[0]:
+            return self.time_s, self.torque
+        return self.time_s[: self.count], self.torque[: self.count]  # views: <= 2% slack
+
+
+def _grown(array: np.ndarray, used: int, shape: tuple[int, ...]) -> np.ndarray:
+    bigger = np.empty(shape)
+    bigger[:used] = array[:used]
+    return bigger
 
 
 def _read_header(path: Path, handle: BinaryIO, hasher) -> tuple[dict[str, float], bytes, int]:

@@ -105,6 +105,7 @@ def serve(recording_path: Path | None, scenario_name: str | None, speed: float, 
     at 100 samples/s. Prints a READY line when serving and a summary on exit."""
     import ipaddress
     import signal
+    import sys
     import threading
 
     from plc_mock.plc import BindError, ServeConfig, dc_time_100ns
@@ -168,3 +169,9 @@ def serve(recording_path: Path | None, scenario_name: str | None, speed: float, 
     except TorqueSourceError as error:
         raise click.ClickException(str(error)) from None
     click.echo(f"SUMMARY {summary.text()}")
+    # Both servers are closed and the port is free; skip interpreter teardown,
+    # which takes most of a second here (measured 0.7-1.1 s) and would make
+    # SIGTERM -> exit slower than the promised 1 s.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)

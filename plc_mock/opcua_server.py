@@ -187,6 +187,9 @@ class MockOpcUaServer:
             except TimeoutError:
                 pass
             current = self._snapshot()  # one short hold of the cycle lock
+            # Symbols are written in declaration order, and INTERFACES.md declares
+            # aTorqueBuffer before nSampleCount: a client never sees a count newer
+            # than the ring slots it then reads (the same rule as the sampler's).
             for storage, members in by_storage.items():
                 new, old = current[storage], previous[storage]
                 if new == old:

@@ -152,6 +152,8 @@ def test_only_the_gateway_status_is_writable(mock_plc_recording, mock_plc_start,
     assert unknown.value.err_code == 0x710
     plc.write_by_name("GVL_CDPR.stGateway.nHeartbeat", 5, pyads.PLCTYPE_UDINT)
     assert plc.read_by_name("GVL_CDPR.stGateway.nHeartbeat", pyads.PLCTYPE_UDINT) == 5
+    plc.write_by_name("GVL_IO.bReset", True, pyads.PLCTYPE_BOOL)  # the operator's button
+    assert plc.read_by_name("GVL_IO.bReset", pyads.PLCTYPE_BOOL) is True
     assert plc.read_state()[0] == pyads.ADSSTATE_RUN
     names = {symbol.name for symbol in plc.get_all_symbols()}
     assert {"GVL_CDPR.aTorqueBuffer", "GVL_CDPR.stGateway", "GVL_CDPR.bMayProceed"} <= names
@@ -203,6 +205,31 @@ def test_two_mocks_serve_side_by_side(mock_plc_recording, mock_plc_start, mock_p
             assert ring[k][0] == k
             np.testing.assert_array_equal(np.float32(ring[k][2:]),
                                           recording.torque[k].astype(np.float32))
+
+
+_OTHER_CLIENT = """
+import sys, pyads
+plc = pyads.Connection(sys.argv[1], 851, sys.argv[2])
+plc.open()
+counts = [plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT) for _ in range(200)]
+assert counts == sorted(counts) and counts[-1] > counts[0], counts
+print(counts[-1])
+"""
+
+
+def test_several_clients_at_once(mock_plc_recording, mock_plc_start, mock_plc_connect):
+    recording = mock_plc_recording(3000)
+    mock = mock_plc_start(["--recording", str(recording.path), "--no-program"])
+    others = [subprocess.Popen([sys.executable, "-c", _OTHER_CLIENT, mock.ams_net_id, mock.ip],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+              for _ in range(2)]
+    plc = mock_plc_connect(mock)
+    mine = [sample_count(plc) for _ in range(200)]
+    assert mine == sorted(mine)
+    for other in others:
+        out, err = other.communicate(timeout=30)
+        assert other.returncode == 0, err
+        assert int(out) > 0
 
 
 def test_opcua_reads_equal_ads_reads(mock_plc_recording, mock_plc_start, mock_plc_connect):

@@ -745,8 +745,12 @@ class ExprCompiler:
         signed = t.signed
         if op in ("+", "-", "*"):
             code = f"({a.code} {op} {b.code})"
+            # A sum of two <= 16-bit values cannot leave DINT: the store's wrap is enough.
             if t is not LIT_INT:
-                code = wrap_code(code, t)
+                if op != "*" and _small(a) and _small(b):
+                    t = DINT          # unwrapped: typed DINT so that a narrower store wraps
+                else:
+                    code = wrap_code(code, t)
             fn = {"+": lambda x, y: x + y, "-": lambda x, y: x - y,
                   "*": lambda x, y: x * y}[op]
             return self._fold(code, t, a, b, fn)
@@ -994,6 +998,12 @@ class ExprCompiler:
         if isinstance(dest.type, FbType) or dest.type is AXIS_REF:
             raise self.error(f"cannot assign a {dest.type.name} instance")
         return [f"{dest.code} = {self.coerce(value, dest.type, 'assignment')}"]
+
+
+def _small(x: X) -> bool:
+    if x.const is not None:
+        return isinstance(x.const, int) and abs(x.const) < 1 << 16
+    return x.type is not LIT_INT and x.type.bits <= 16
 
 
 def _f32(value: float) -> float:

@@ -31,7 +31,6 @@ from typing import Protocol
 import numpy as np
 
 from plc_mock.ads_server import AMS_PORT_PLC, MockAdsServer, PlcAdsHandler, SymbolTable
-from plc_mock.opcua_server import MockOpcUaServer, nodes_from_memory
 from plc_mock.replay import DC_TICKS_PER_CYCLE, Replay, TorqueFeed
 
 __all__ = [
@@ -267,6 +266,9 @@ def serve(config: ServeConfig, feed: TorqueFeed, dc_start_100ns: int, stop: thre
         ready = (f"READY ads={config.ip}:{config.ads_port}"
                  f" ams={config.ams_net_id}:{AMS_PORT_PLC}")
         if config.opcua_endpoint:
+            # Imported only when asked for: asyncua alone takes ~0.7 s to import.
+            from plc_mock.opcua_server import MockOpcUaServer, nodes_from_memory
+
             objects, leaves = nodes_from_memory(runtime)
             opcua = MockOpcUaServer(config.opcua_endpoint, objects, leaves, runtime, lock)
             try:

@@ -183,8 +183,10 @@ class OpcUaSource:
             for slot in slots
             for field in _SLOT_FIELDS
         ]
+        # Never an empty Read: it is also this poll's liveness check.
+        liveness = [] if nodes else [self._client.get_node(self._node(SAMPLE_COUNT))]
         try:
-            read = await self._client.read_values(nodes) if nodes else []
+            read = await self._client.read_values(nodes or liveness)
         except Exception as error:
             mapped = _map_error(error, f"{self}: read {len(nodes)} nodes")
             await self._drop(mapped)

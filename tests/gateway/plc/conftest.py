@@ -96,6 +96,9 @@ class FakePlc:
         return np.stack([seq % 1000 / 8 + m for m in range(4)], axis=1).astype(np.float32)
 
     def start(self) -> FakePlc:
+        # AdsTestServer only listens once its thread runs; listen now, so a
+        # client connecting right after start() is not refused.
+        self.server.server.listen(5)
         self.server.start()
         return self
 

@@ -58,7 +58,7 @@ __all__ = [
 ]
 
 #: Longest chunk of the vectorised path; keeps the int64 fixed-point sums exact.
-CHUNK = 32768
+CHUNK = 8192
 
 
 #: One row per sample; the batch form of :class:`Verdict`.
@@ -369,6 +369,11 @@ class Detector:
         relative = distance / model.threshold
         q = quantise(relative)
         moving = sliding_mean(np.concatenate((self._ma_history, q)), p.S)
+        if 1 < p.fast_S < p.S:
+            # the adaptive method's quick look: a short average catches the
+            # onset of a gust sooner; the verdict's distance is the larger
+            history = self._ma_history[self._ma_history.shape[0] - p.fast_S + 1 :]
+            moving = np.maximum(moving, sliding_mean(np.concatenate((history, q)), p.fast_S))
         # --- faults: non-finite samples and frozen feeds, until they left every window
         nonfinite = ~np.isfinite(block).all(axis=1)
         previous = extended[extended.shape[0] - n - 1 : extended.shape[0] - 1]

@@ -40,7 +40,7 @@ class DetectorParams:
     sample_rate_hz: float = 100.0
     random_state: int = 0  # seed of every GMM fit (reproducible verdicts)
     max_iter: int = 100  # EM iterations of the calibration fit
-    refit_max_iter: int = 20  # EM iterations of a model update
+    refit_max_iter: int = 10  # EM iterations of a model update (K > 1 trials only need to lose)
     reg_covar: float = 1e-6  # covariance regularisation, relative to the data variance
     refit_holdoff_s: float = 60.0  # least time between two model updates
     stuck_s: float = 1.0  # identical torque vectors for this long = frozen feed = FAULT
@@ -53,6 +53,7 @@ class DetectorParams:
     rebaseline_calm_s: float = 20.0  # calm this long during an anomaly -> re-baseline
     guard_s: float = 30.0  # no drift update on data closer than this to an anomaly
     drift_confirm_s: float = 5.0  # in the update band this long before a drift update
+    fast_S: int = 0  # also flag when the average of the last fast_S samples > 1 (0: off)
     # which behaviours are on; set by the method, not meant for --set
     method: str = field(default="adaptive")
 
@@ -76,6 +77,8 @@ class DetectorParams:
         problems = []
         if self.method not in METHODS:
             problems.append(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        if self.fast_S < 0:
+            problems.append(f"fast_S must be >= 0, got {self.fast_S}")
         for name in ("M", "S", "K_max", "max_iter", "refit_max_iter"):
             if getattr(self, name) < 1:
                 problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -116,7 +119,7 @@ PARAM_HELP: dict[str, str] = {
     "calibration_s": "calibration length in s (default: the recording's Calibracion header)",
     "random_state": "seed of the GMM fits (0)",
     "max_iter": "EM iterations of the calibration fit (100)",
-    "refit_max_iter": "EM iterations of a model update (20)",
+    "refit_max_iter": "EM iterations of a model update (10)",
     "reg_covar": "covariance regularisation relative to the data variance (1e-6)",
     "refit_holdoff_s": "least time between model updates in s (60)",
     "stuck_s": "identical samples for this long mean a frozen feed: FAULT (1.0)",
@@ -128,6 +131,7 @@ PARAM_HELP: dict[str, str] = {
     "rebaseline_calm_s": "adaptive: calm this long during an anomaly -> re-baseline",
     "guard_s": "adaptive: no drift update within this long of an anomaly",
     "drift_confirm_s": "adaptive: in the update band this long before a drift update",
+    "fast_S": "adaptive: also flag when the mean of the last fast_S samples > 1 (0 = off)",
 }
 
 #: Per-method defaults that differ from the dataclass defaults. The adaptive

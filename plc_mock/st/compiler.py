@@ -904,6 +904,10 @@ class ExprCompiler:
                 lines.append(f"{dest.code} = {value.code}")
             else:
                 lines.extend(self.assign_lines(dest, value))
+        missing = [d.name for d in _all_vars(fb) if d.direction == "inout"
+                   and d.name.lower() not in named]
+        if missing:
+            raise self.error(f"call of {fb.name} must assign VAR_IN_OUT {', '.join(missing)}")
         lines.append(f"{tmp}()")
         for pname, dest_node, inverted in outputs:
             decl = fb.lookup(pname)
@@ -998,6 +1002,15 @@ class ExprCompiler:
         if isinstance(dest.type, FbType) or dest.type is AXIS_REF:
             raise self.error(f"cannot assign a {dest.type.name} instance")
         return [f"{dest.code} = {self.coerce(value, dest.type, 'assignment')}"]
+
+
+def _all_vars(fb: FbType) -> list[VarDecl]:
+    found: list[VarDecl] = []
+    t: FbType | None = fb
+    while t is not None:
+        found.extend(t.vars.values())
+        t = t.base
+    return found
 
 
 def _small(x: X) -> bool:

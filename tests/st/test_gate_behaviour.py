@@ -154,6 +154,38 @@ def test_behaviour(project, check):
     check(project)
 
 
+def _gate_after(project, writes: list[tuple], cycles_between: int = 10):
+    """Run MAIN with the given stGateway writes, one every ``cycles_between`` cycles
+    (an ``nEvaluatedSeq`` of None means: up to date)."""
+    plc = project.instantiate()
+    for heartbeat, seq, *rest in writes:
+        if seq is None:
+            seq = max(plc.get("GVL_CDPR.nSampleCount") - 1, 0)
+        plc.write_bytes("GVL_CDPR.stGateway", STATUS.pack(heartbeat, seq, *rest))
+        plc.run_cycles(cycles_between)
+    return plc
+
+
+def test_heartbeat_wrap_is_not_a_loss(project):
+    near_wrap = [0xFFFFFFFE, 0xFFFFFFFF, 1, 2, 3, 4, 5]
+    plc = _gate_after(project, [(hb, None, False, True, MONITORING, 0.1) for hb in near_wrap])
+    gate = plc.program("MAIN").fbGate
+    assert not gate.bFault, f"fault {gate.eReason} across the heartbeat wrap"
+
+
+def test_heartbeat_back_to_zero_is_a_loss(project):
+    plc = _gate_after(project, [(1, None, False, True, MONITORING, 0.1),
+                                (2, None, False, True, MONITORING, 0.1)] +
+                      [(0, None, False, True, MONITORING, 0.1)] * 5)
+    assert plc.get("GVL_CDPR.eGateReason") == HEARTBEAT_LOST
+
+
+def test_unknown_detector_state_is_a_gateway_fault(project):
+    plc = _gate_after(project, [(1, 0, False, True, 7, 0.1)], cycles_between=2)
+    assert plc.get("GVL_CDPR.eGateReason") == 12          # GATEWAY_FAULT
+    assert not plc.get("GVL_CDPR.bMayProceed")
+
+
 def test_axis_error_halts_every_axis_and_the_redo_waits_for_reset_and_gate(project):
     run = Run(project.instantiate())
     plc = run.plc

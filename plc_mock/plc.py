@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import array
 import datetime as dt
+import gc
 import sys
 import threading
 import time
@@ -277,6 +278,11 @@ def serve(config: ServeConfig, feed: TorqueFeed, dc_start_100ns: int, stop: thre
                 raise BindError(f"OPC-UA {config.opcua_endpoint}",
                                 error.strerror or str(error)) from None
             ready += f" opcua={config.opcua_endpoint} ns={opcua.namespace_index}"
+        # Everything built so far (ST memory, OPC-UA address space) lives until
+        # exit; freezing it keeps the garbage collector's full passes, which
+        # stop every thread, from walking it (they took ~150 ms with OPC-UA).
+        gc.collect()
+        gc.freeze()
         announce(ready)
         task = PlcTask(replay, lock, speed=config.speed)
         summary = task.run(stop, config.cycles)

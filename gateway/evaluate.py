@@ -210,11 +210,18 @@ class _Assignment(click.ParamType):
             self.fail(str(error), param, ctx)
 
 
-@click.command("evaluate", epilog="Detector parameters for --set: " + "; ".join([
-    "M, S, gamma, K_max (the paper's)", "calibration_s", "random_state", "max_iter",
-    "refit_max_iter", "reg_covar", "refit_holdoff_s", "stuck_s", "threshold_mode",
-    "threshold_scale", "calm_window_s", "calm_average_s", "calm_factor", "rebaseline_calm_s",
-    "guard_s", "drift_confirm_s (see docs/DETECTOR.md)"]))
+class _EvaluateCommand(click.Command):
+    """Lists the detector parameters in --help, imported only when shown
+    (the detector's imports are too heavy for every CLI start)."""
+
+    def format_epilog(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        from gateway.detector import PARAM_HELP
+
+        with formatter.section("Detector parameters (--set NAME=VALUE, see docs/DETECTOR.md)"):
+            formatter.write_dl(list(PARAM_HELP.items()))
+
+
+@click.command("evaluate", cls=_EvaluateCommand)
 @click.argument("recording", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.option("--labels", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="True anomaly intervals. Default: REC.log beside REC.csv when it exists "

@@ -116,6 +116,8 @@ def test_struct_layouts_match_interfaces(mock_plc_recording, mock_plc_start, moc
     assert (seq, dc_time) == (2, dc_time_100ns(recording.start) + 2 * 100_000)
     np.testing.assert_array_equal(np.float32(values), recording.torque[2].astype(np.float32))
     assert plc.read_by_name("GVL_CDPR.aTorqueBuffer[2].nSeq", pyads.PLCTYPE_UDINT) == 2
+    ring = symbol_entry(plc, "GVL_CDPR.aTorqueBuffer")  # the same bytes by index group/offset
+    assert bytes(plc.read(ring.iGroup, ring.iOffs + 2 * 28, pyads.PLCTYPE_BYTE * 28)) == raw
     # ST_GatewayStatus: one 16-byte write, members read back one by one.
     status = GATEWAY.pack(7, 123, True, False, 3, 0.75)
     assert len(status) == 16
@@ -154,6 +156,15 @@ def test_only_the_gateway_status_is_writable(mock_plc_recording, mock_plc_start,
     assert plc.read_by_name("GVL_CDPR.stGateway.nHeartbeat", pyads.PLCTYPE_UDINT) == 5
     plc.write_by_name("GVL_IO.bReset", True, pyads.PLCTYPE_BOOL)  # the operator's button
     assert plc.read_by_name("GVL_IO.bReset", pyads.PLCTYPE_BOOL) is True
+    # Sum write: each sub-write answered on its own; sum read: one snapshot.
+    errors = plc.write_list_by_name({"GVL_CDPR.stGateway.nEvaluatedSeq": 9,
+                                     "GVL_CDPR.nStopId": 3})
+    assert errors == {"GVL_CDPR.stGateway.nEvaluatedSeq": "no error",
+                      "GVL_CDPR.nStopId": "reading/writing not permitted"}
+    values = plc.read_list_by_name(["GVL_CDPR.stGateway.nEvaluatedSeq", "GVL_CDPR.nStopId",
+                                    "GVL_CDPR.bAtStop"])
+    assert values == {"GVL_CDPR.stGateway.nEvaluatedSeq": 9, "GVL_CDPR.nStopId": 1,
+                      "GVL_CDPR.bAtStop": True}
     assert plc.read_state()[0] == pyads.ADSSTATE_RUN
     names = {symbol.name for symbol in plc.get_all_symbols()}
     assert {"GVL_CDPR.aTorqueBuffer", "GVL_CDPR.stGateway", "GVL_CDPR.bMayProceed"} <= names

@@ -18,7 +18,7 @@ SAMPLE = struct.Struct("<IQ4f")  # ST_TorqueSample: nSeq, nDcTime, afTorque[1..4
 STATUS = struct.Struct("<IIBBhf")  # ST_GatewayStatus
 RING = 512
 MONITORING = 2
-GATE_NONE, GATE_OFFLINE, GATE_ANOMALY, GATE_HEARTBEAT_LOST = 0, 2, 4, 10
+GATE_NONE, GATE_OFFLINE, GATE_ANOMALY, GATE_HEARTBEAT_LOST = 0, 2, 4, 10  # E_GateReason
 WINDOW_S = 10.0
 
 
@@ -43,7 +43,7 @@ def test_independent_client_reads_every_sample_at_100_hz_and_drives_the_gate(
     counts: list[tuple[float, int]] = []
     # Phases of the gateway's behaviour, in seconds from the first read.
     phases = [(3.5, "healthy"), (5.5, "anomaly"), (8.5, "healthy-again"),
-              (WINDOW_S + 0.5, "silent")]
+              (WINDOW_S + 0.5, "silent"), (WINDOW_S + 4.0, "reset")]
     start = time.monotonic()
     while (now := time.monotonic() - start) < phases[-1][0]:
         phase = next(name for until, name in phases if now < until)
@@ -61,6 +61,9 @@ def test_independent_client_reads_every_sample_at_100_hz_and_drives_the_gate(
                                  1.4 if anomaly else 0.3)
             plc.write_by_name("GVL_CDPR.stGateway", status, pyads.PLCTYPE_BYTE * 16)
             last_write = now
+            # The operator presses reset (a rising edge) once the gateway is back.
+            plc.write_by_name("GVL_IO.bReset", phase == "reset" and heartbeat % 4 == 0,
+                              pyads.PLCTYPE_BOOL)
         may_proceed = plc.read_by_name("GVL_CDPR.bMayProceed", pyads.PLCTYPE_BOOL)
         reason = plc.read_by_name("GVL_CDPR.eGateReason", pyads.PLCTYPE_INT)
         seen.append((time.monotonic() - start, phase, may_proceed, reason))
@@ -94,3 +97,5 @@ def test_independent_client_reads_every_sample_at_100_hz_and_drives_the_gate(
     silent = during("silent", after_s=0.6)  # heartbeat timeout 300 ms, plus margin
     assert silent and not any(m for _, m, _ in silent), "proceeded without a heartbeat"
     assert silent[-1][2] == GATE_HEARTBEAT_LOST
+    # The fault latched; a reset edge with a healthy gateway clears it.
+    assert any(m and r == GATE_NONE for _, m, r in during("reset")), "reset did not clear it"

@@ -819,8 +819,13 @@ class ExprCompiler:
             if str(name_node.name.name).lower() == "tcunit" and mname.lower() == "run" \
                     and not name_node.elements[:-1]:
                 return X("_tc.run()", BOOL)
-            owner = (self.expr(owner_node) if owner_node.elements
-                     else self.expr(name_node.name))
+            head = name_node.name
+            if owner_node.elements:
+                owner = self.expr(owner_node)
+            elif head.dereferenced and str(head.name).lower() == "this" and self.s.fb:
+                owner = X(self.s.self_code, self.s.fb)
+            else:
+                owner = self.expr(head)
             if isinstance(owner.type, FbType):
                 method = owner.type.lookup_method(mname)
                 if method is not None:

@@ -103,6 +103,44 @@ def test_control_flow(tmp_path):
     assert (p.n, p.k, p.w, p.s) == (1 + 3 + 7 + 9, 7, 12, 2)
 
 
+def test_extends_methods_functions_strings_and_2d_arrays(tmp_path):
+    root = tmp_path / "src"
+    root.mkdir()
+    (root / "FB_A.TcPOU").write_text(XML_POU.format(
+        name="FB_A", decl="FUNCTION_BLOCK FB_A\nVAR_INPUT\n n : INT;\nEND_VAR\n"
+                          "VAR_OUTPUT\n m : INT;\nEND_VAR", impl="m := n * 2;"))
+    method = """<Method Name="Twice" Id="{00000000-0000-0000-0000-000000000009}">
+      <Declaration><![CDATA[METHOD Twice : INT
+VAR_INPUT
+    k : INT;
+END_VAR]]></Declaration>
+      <Implementation>
+        <ST><![CDATA[Twice := 2 * k;]]></ST>
+      </Implementation>
+    </Method>
+  </POU>"""
+    (root / "FB_B.TcPOU").write_text(XML_POU.format(
+        name="FB_B", decl="FUNCTION_BLOCK FB_B EXTENDS FB_A",
+        impl="m := n * 3 + THIS^.Twice(k := n);").replace("</POU>", method))
+    (root / "F_Sq.TcPOU").write_text(XML_POU.format(
+        name="F_Sq", decl="FUNCTION F_Sq : LREAL\nVAR_INPUT\n x : LREAL;\nEND_VAR",
+        impl="F_Sq := x * x;"))
+    plc, p = program(tmp_path, """
+        a2 : ARRAY[1..2, 0..2] OF INT; s : STRING(20) := 'hi'; s2 : STRING; b : BOOL;
+        c : BOOL := TRUE; fb : FB_B; x : LREAL; y : INT;""", """
+        a2[2, 1] := 7;
+        s2 := CONCAT(s, ' there');
+        b S= TRUE;
+        c R= TRUE;
+        fb(n := 5);
+        x := F_Sq(x := 3.0) + LIMIT(0.0, 5.0, 3.0) + MAX(1.0, 2.0);
+        y := SEL(b, 1, 2) + TRUNC(2.7) + MIN(4, 9);""")
+    plc.cycle()
+    assert p.a2 == [[0, 0, 0], [0, 7, 0]] and p.s2 == "hi there"
+    assert (p.b, p.c, p.fb.m, p.x, p.y) == (True, False, 25, 14.0, 8)
+    assert plc.call_function("F_Sq", 4.0) == 16.0
+
+
 # --- standard FBs ----------------------------------------------------------------------------
 def test_timers_and_triggers_in_simulated_time(tmp_path):
     plc, p = program(tmp_path, """

@@ -48,18 +48,20 @@ def reference_parse(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.array(times), np.array(torques, dtype=np.float64)
 
 
-def synthetic_recording(path: Path, hours: float, seed: int = 0) -> float:
-    """Write ``hours`` of random torques like the authors' files; return the write time."""
+def synthetic_recording(path: Path, hours: float, seed: int = 0) -> dict:
+    """Write ``hours`` of random torques like the authors' files; return the write's
+    wall and CPU seconds."""
     n = int(round(hours * SAMPLES_PER_HOUR))
     rng = np.random.default_rng(seed)
     time_s = np.arange(n) / 100
     torque = np.round(0.6 + 0.05 * rng.standard_normal((n, 4)), 4)
     position = 1180.7 + 0.001 * rng.standard_normal((n, 4))
     velocity = 0.01 * rng.standard_normal((n, 4))
-    started = time.perf_counter()
+    cpu_started, wall_started = time.process_time(), time.perf_counter()
     write_recording(path, time_s, torque, 10.0, start_datetime=dt.datetime(2025, 3, 14, 8),
                     position=position, velocity=velocity)
-    return time.perf_counter() - started
+    return {"wall_s": time.perf_counter() - wall_started,
+            "cpu_s": time.process_time() - cpu_started}
 
 
 def timed(function, runs: int) -> dict:
@@ -136,12 +138,12 @@ def run() -> dict:
         os.environ["CDPR_CACHE_DIR"] = str(scratch / "cache")
         try:
             one_hour = scratch / "one_hour.csv"
-            result: dict = {"write_1h_s": synthetic_recording(one_hour, 1.0)}
+            result: dict = {"write_1h": synthetic_recording(one_hour, 1.0)}
             result["one_hour"] = measure_file(one_hour, scratch / "cache", 3, 5)
             result["hash_mb_per_s"] = hash_speeds(one_hour)
             if os.environ.get("CDPR_BENCH_LONG") == "1":
                 twelve = scratch / "twelve_hours.csv"
-                result["write_12h_s"] = synthetic_recording(twelve, 12.0)
+                result["write_12h"] = synthetic_recording(twelve, 12.0)
                 one_hour.unlink()
                 result["twelve_hours"] = measure_file(twelve, scratch / "cache", 0, 3)
         finally:
@@ -175,7 +177,8 @@ def markdown(result: dict) -> str:
         f"| {one['reader_warm_cache']['cpu_s']:.3f} "
         f"| {one['reference']['wall_s'] / one['reader_warm_cache']['wall_s']:.0f}x / "
         f"{one['reference']['cpu_s'] / one['reader_warm_cache']['cpu_s']:.0f}x |",
-        f"| `write_recording` (1 h) | {result['write_1h_s']:.2f} | | |",
+        f"| `write_recording` (1 h, all fields) | {result['write_1h']['wall_s']:.2f} "
+        f"| {result['write_1h']['cpu_s']:.2f} | |",
         "",
         f"Reader and reference give identical arrays: **{one['identical_to_reference']}**. "
         f"Peak RSS of a process reading the file: {one['peak_rss']['read_mb']:.0f} MB, "
@@ -193,7 +196,8 @@ def markdown(result: dict) -> str:
             "",
             f"12 h file ({twelve['samples']:,} lines, {twelve['bytes'] / 1e6:.0f} MB, "
             "`CDPR_BENCH_LONG=1`): "
-            f"write {result['write_12h_s']:.1f} s; read without cache "
+            f"write {result['write_12h']['wall_s']:.1f} s wall / "
+            f"{result['write_12h']['cpu_s']:.1f} s CPU; read without cache "
             f"{twelve['reader_no_cache']['wall_s']:.2f} s wall / "
             f"{twelve['reader_no_cache']['cpu_s']:.2f} s CPU; warm cache "
             f"{twelve['reader_warm_cache']['wall_s']:.2f} s; peak RSS "

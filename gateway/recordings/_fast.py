@@ -90,9 +90,12 @@ def parse_block(buffer: np.ndarray, length: int) -> BlockValues:
         raise ValueError("parse_block needs PAD readable bytes after the block")
     padded = buffer
     text = buffer[:length]
-    # The one pass over every byte: newlines and the probe letters of the two keys
-    # ('r' of "starttime", 'D' of "Data"; about three per line).
-    marks = np.flatnonzero((text == ord("\n")) | (text == ord("r")) | (text == ord("D")))
+    # The one pass over every byte: newlines, the probe letters of the two keys ('r' of
+    # "starttime", 'D' of "Data"; about three per line), and non-ASCII bytes: lines with
+    # those go to the line parser, whose idea of a word character is Unicode's.
+    marks = np.flatnonzero(
+        (text == ord("\n")) | (text == ord("r")) | (text == ord("D")) | (text >= 128)
+    )
     marked = text[marks]
     line_end = marks[marked == ord("\n")]
     lines = line_end.shape[0]
@@ -113,6 +116,7 @@ def parse_block(buffer: np.ndarray, length: int) -> BlockValues:
     torque[data_line[data_ok]] = data_values[data_ok]
     parsed[time_line[time_ok]] = True
     parsed &= once
+    parsed[np.searchsorted(line_end, marks[marked >= 128])] = False
     parsed[data_line[~data_ok]] = False
     parsed[np.isnan(torque[:, 0])] = False
     return BlockValues(line_end, parsed, time_s, torque)

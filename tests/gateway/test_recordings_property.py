@@ -70,6 +70,9 @@ def record_lines(draw):
         line += ", Position: (1180.702, 1180.701, 1180.702, 1180.701)"
     if draw(st.integers(0, 9)) == 0:
         line = line.replace("Data", draw(st.sampled_from(["data", "XData", "Data_"])))
+    if draw(st.integers(0, 9)) == 0:  # non-ASCII next to a key: Unicode word or not
+        key = draw(st.sampled_from(["Data", "starttime"]))
+        line = line.replace(key, draw(st.sampled_from(["é", "·", "ñ"])) + key, 1)
     return line
 
 

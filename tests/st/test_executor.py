@@ -297,3 +297,53 @@ def test_memory_api_refuses_bad_paths_sizes_and_values(project):
     with pytest.raises(SymbolError, match="out of range"):
         plc.set("GVL_CDPR.nStopId", 70000)
     assert plc.get("gvl_cdpr.stgateway.nheartbeat") == 0      # names are case-insensitive
+
+
+# --- integer semantics against a two's-complement reference --------------------------------
+_INT_TYPES = {"SINT": (8, True), "INT": (16, True), "DINT": (32, True), "LINT": (64, True),
+              "USINT": (8, False), "UINT": (16, False), "UDINT": (32, False),
+              "ULINT": (64, False)}
+
+
+def _wrap(value: int, bits: int, signed: bool) -> int:
+    value &= (1 << bits) - 1
+    return value - (1 << bits) if signed and value >> (bits - 1) else value
+
+
+def _trunc_div(a: int, b: int) -> int:
+    q = abs(a) // abs(b)
+    return q if (a >= 0) == (b >= 0) else -q
+
+
+@pytest.fixture(scope="module")
+def arithmetic(tmp_path_factory):
+    decls, body = [], []
+    for t in _INT_TYPES:
+        decls.append(f"a{t}, b{t}, s{t}, d{t}, p{t}, q{t}, r{t} : {t};")
+        body.append(f"s{t} := a{t} + b{t}; d{t} := a{t} - b{t}; p{t} := a{t} * b{t};")
+        body.append(f"IF b{t} <> 0 THEN q{t} := a{t} / b{t}; r{t} := a{t} MOD b{t}; END_IF")
+    return program(tmp_path_factory.mktemp("arith"), "\n".join(decls), "\n".join(body))
+
+
+@pytest.mark.parametrize("type_name", list(_INT_TYPES))
+def test_integer_arithmetic_matches_twos_complement(arithmetic, type_name):
+    hypothesis = pytest.importorskip("hypothesis")
+    st = hypothesis.strategies
+    plc, p = arithmetic
+    bits, signed = _INT_TYPES[type_name]
+    lo, hi = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if signed else (0, (1 << bits) - 1)
+
+    @hypothesis.settings(max_examples=150, deadline=None)
+    @hypothesis.given(st.integers(lo, hi), st.integers(lo, hi))
+    def check(a, b):
+        setattr(p, f"a{type_name}", a)
+        setattr(p, f"b{type_name}", b)
+        plc.cycle()
+        assert getattr(p, f"s{type_name}") == _wrap(a + b, bits, signed)
+        assert getattr(p, f"d{type_name}") == _wrap(a - b, bits, signed)
+        assert getattr(p, f"p{type_name}") == _wrap(a * b, bits, signed)
+        if b != 0:
+            assert getattr(p, f"q{type_name}") == _wrap(_trunc_div(a, b), bits, signed)
+            assert getattr(p, f"r{type_name}") == _wrap(a - b * _trunc_div(a, b), bits, signed)
+
+    check()

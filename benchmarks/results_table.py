@@ -6,7 +6,9 @@ simulated paper-01 ... paper-14 presets, beside the paper's Table 1.
 Recordings are simulated in memory (``plc_mock.simulator.simulate``; the
 same arrays ``cdpr-plc-mock simulate`` writes) and evaluated with
 ``gateway.evaluate.evaluate_recording``, the code behind ``cdpr-gateway
-evaluate``. Default: each preset's full length, seed 1. The adaptive
+evaluate``. Default: each preset's full length, seed 1. With ``--methods``/``--set``
+(ablations, e.g. ``--hours 2 --seed 100 --methods adaptive --set
+drift_confirm_s=0``) it only prints a summary line per method. The adaptive
 method's parameters were tuned on seed 100 at 2 h (docs/DETECTOR.md), so
 seed 1 is data it was not tuned on. Writes benchmarks/results_table.json and
 the section between the ``<!-- results:table -->`` markers of docs/RESULTS.md.
@@ -47,7 +49,8 @@ PAPER_TABLE_1 = {
 METHODS = ("power", "no-update", "paper", "adaptive")
 
 
-def run(hours: float | None, seed: int, tests: list[int]) -> dict:
+def run(hours: float | None, seed: int, tests: list[int], methods: tuple[str, ...] = METHODS,
+        overrides: dict | None = None) -> dict:
     from gateway.evaluate import evaluate_recording
     from plc_mock.simulator import simulate
 
@@ -56,7 +59,7 @@ def run(hours: float | None, seed: int, tests: list[int]) -> dict:
         started = time.perf_counter()
         rec = simulate(f"paper-{test:02d}", seed=seed, hours=hours)
         results = evaluate_recording(rec.time_s, rec.torque_nm, rec.calibration_s,
-                                     list(rec.labels), METHODS)
+                                     list(rec.labels), methods, overrides)
         row = {"test": test, "hours": rec.duration_s / 3600.0, "events": len(rec.labels),
                "methods": {}}
         for r in results:
@@ -77,7 +80,21 @@ def run(hours: float | None, seed: int, tests: list[int]) -> dict:
               + ", ".join(f"{m} {v['tp_pct']}/{v['tn_pct']}" for m, v in row["methods"].items()),
               flush=True)
         del rec, results
-    return {"seed": seed, "hours": hours, "rows": rows}
+    return {"seed": seed, "hours": hours, "rows": rows, "overrides": overrides or {}}
+
+
+def summary(result: dict, method: str) -> str:
+    """One line: TP avg (min), TN avg (min), worst latency, refits, events."""
+    rows = [r["methods"][method] for r in result["rows"]]
+    tp = [r["tp_pct"] for r in rows if r["tp_pct"] is not None]
+    tn = [r["tn_pct"] for r in rows if r["tn_pct"] is not None]
+    latency = max((r["max_latency_s"] for r in rows if r["max_latency_s"] is not None),
+                  default=None)
+    detected = sum(r["events_detected"] for r in rows)
+    events = sum(r["events"] for r in result["rows"])
+    return (f"{method} {result['overrides']}: TP {np.mean(tp):.2f} ({min(tp):.2f}) "
+            f"TN {np.mean(tn):.2f} ({min(tn):.2f}) worst latency {_f(latency, 2)} s "
+            f"refits {sum(r['refits'] for r in rows)} events {detected}/{events}")
 
 
 def _f(value: float | None, digits: int = 1) -> str:
@@ -146,15 +163,30 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--hours", type=float, default=None)
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--tests", default="1-14", help="e.g. 1-14 or 2,5,7")
+    parser.add_argument("--methods", default=",".join(METHODS))
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="detector parameter override (ablations)")
+    parser.add_argument("--print-only", action="store_true",
+                        help="print a summary; do not write docs/RESULTS.md")
     args = parser.parse_args(argv)
+    from gateway.detector import parse_assignment
+
+    overrides = dict(parse_assignment(a) for a in args.set)
+    methods = tuple(args.methods.split(","))
     if "-" in args.tests:
         a, b = args.tests.split("-")
         tests = list(range(int(a), int(b) + 1))
     else:
         tests = [int(t) for t in args.tests.split(",")]
-    result = run(args.hours, args.seed, tests)
+    result = run(args.hours, args.seed, tests, methods, overrides)
+    if args.print_only or methods != METHODS or overrides:
+        for method in methods:
+            print(summary(result, method))
+        return 0
     write(result)
     print(markdown(result))
+    for method in methods:
+        print(summary(result, method))
     return 0
 
 

@@ -1,0 +1,164 @@
+"""Detector and ``cdpr-gateway evaluate`` throughput on simulated recordings.
+
+    .venv/bin/python -m benchmarks detector          (1 h)
+    CDPR_BENCH_LONG=1 .venv/bin/python -m benchmarks detector   (1 h and 12 h)
+
+For each recording (``cdpr-plc-mock simulate --scenario paper-09 --seed 11``):
+parse time (text, and from the binary cache), detector-only and
+detector+scoring time per method (samples/s, x real time), the wall time of
+the whole ``cdpr-gateway evaluate REC --method all`` in a fresh process
+(interpreter start, imports and parsing included; cold = ``--no-cache``,
+warm = cached parse) with that process's peak memory. Medians of 3 runs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+RUNS = 3
+METHODS = ("adaptive", "paper", "no-update", "power")
+BIN = Path(sys.executable).parent
+
+_CHILD = """
+import resource, sys, time
+started = time.perf_counter()
+from gateway.cli import main
+try:
+    main(sys.argv[1:], standalone_mode=False)
+finally:
+    sys.stderr.write("%f %d\\n" % (time.perf_counter() - started,
+                     resource.getrusage(resource.RUSAGE_SELF).ru_maxrss))
+"""
+
+
+def _median(values: list[float]) -> float:
+    return float(statistics.median(values))
+
+
+def _timed(fn, runs: int = RUNS) -> tuple[float, object]:
+    times, result = [], None
+    for _ in range(runs):
+        started = time.perf_counter()
+        result = fn()
+        times.append(time.perf_counter() - started)
+    return _median(times), result
+
+
+def _evaluate_process(path: Path, extra: list[str], env: dict) -> tuple[float, float, float]:
+    """(wall s of the whole process, in-process s, peak RSS MiB) of one evaluate."""
+    started = time.perf_counter()
+    done = subprocess.run(
+        [sys.executable, "-c", _CHILD, "evaluate", str(path), "--method", "all",
+         "--json", os.devnull, *extra],
+        capture_output=True, text=True, env=env, timeout=600, check=True,
+    )
+    wall = time.perf_counter() - started
+    inner_s, rss_kib = done.stderr.strip().splitlines()[-1].split()
+    return wall, float(inner_s), int(rss_kib) / 1024.0
+
+
+def _one(hours: float, workdir: Path) -> dict:
+    from gateway.detector import Detector, params_for
+    from gateway.recordings import read_labels, read_recording
+    from gateway.scoring import score_flags
+
+    path = workdir / f"bench_{hours:g}h.csv"
+    subprocess.run([str(BIN / "cdpr-plc-mock"), "simulate", "--scenario", "paper-09",
+                    "--hours", str(hours), "--seed", "11", "--out", str(path)],
+                   check=True, capture_output=True, timeout=1200)
+    env = {**os.environ, "CDPR_CACHE_DIR": str(workdir / "cache")}
+    os.environ["CDPR_CACHE_DIR"] = env["CDPR_CACHE_DIR"]
+    parse_s, rec = _timed(lambda: read_recording(path, use_cache=False))
+    cached_s, _ = _timed(lambda: read_recording(path, use_cache=True))
+    labels = read_labels(path.with_suffix(".log"))
+    n = rec.torque.shape[0]
+    duration_s = n / 100.0
+    methods = {}
+    for method in METHODS:
+        params = params_for(method, calibration_s=rec.calibration_s)
+
+        def detect(params=params):
+            detector = Detector(params, motor_share=False)
+            return detector, detector.process(rec.torque)
+
+        detect_s, (detector, verdicts) = _timed(detect)
+        score_s, _ = _timed(lambda verdicts=verdicts: score_flags(
+            rec.time_s, verdicts["anomaly"], labels, rec.calibration_s))
+        methods[method] = {
+            "detector_s": round(detect_s, 4),
+            "scoring_s": round(score_s, 4),
+            "samples_per_s": round(n / detect_s),
+            "x_real_time": round(duration_s / (detect_s + score_s)),
+            "refits": detector.refits_,
+        }
+    share_s, _ = _timed(lambda: Detector(params_for("adaptive", calibration_s=rec.calibration_s),
+                                         motor_share=True).process(rec.torque))
+    cold = [_evaluate_process(path, ["--no-cache"], env) for _ in range(RUNS)]
+    warm = [_evaluate_process(path, [], env) for _ in range(RUNS)]
+    return {
+        "hours": hours,
+        "samples": n,
+        "parse_s": round(parse_s, 3),
+        "parse_cached_s": round(cached_s, 4),
+        "methods": methods,
+        "adaptive_with_motor_share_s": round(share_s, 4),
+        "evaluate_all_cold_wall_s": round(_median([c[0] for c in cold]), 3),
+        "evaluate_all_warm_wall_s": round(_median([w[0] for w in warm]), 3),
+        "evaluate_all_warm_in_process_s": round(_median([w[1] for w in warm]), 3),
+        "evaluate_all_peak_rss_mib": round(max(c[2] for c in cold + warm), 1),
+    }
+
+
+def run() -> dict:
+    hours = [1.0] + ([12.0] if os.environ.get("CDPR_BENCH_LONG") == "1" else [])
+    with tempfile.TemporaryDirectory(prefix="cdpr-bench-detector-") as tmp:
+        results = [_one(h, Path(tmp)) for h in hours]
+    return {"recordings": results, "runs": RUNS}
+
+
+def markdown(result: dict) -> str:
+    lines = [
+        "## Detector and `cdpr-gateway evaluate`",
+        "",
+        f"Measured on {result.get('machine', '?')}, {result.get('measured_on', '?')}; "
+        "`.venv/bin/python -m benchmarks detector` (`CDPR_BENCH_LONG=1` adds 12 h). "
+        f"Simulated `paper-09` seed 11; medians of {result['runs']} runs. The authors' script "
+        "needs about 87 s per recorded hour (41 x real time).",
+        "",
+    ]
+    for rec in result["recordings"]:
+        lines += [
+            f"### {rec['hours']:g} h recording ({rec['samples']} samples)",
+            "",
+            "| method | detector s | scoring s | samples/s | x real time (detector+scoring) "
+            "| refits |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]
+        for name, m in rec["methods"].items():
+            lines.append(f"| {name} | {m['detector_s']:.3f} | {m['scoring_s']:.3f} | "
+                         f"{m['samples_per_s']:,} | {m['x_real_time']:,} | {m['refits']} |")
+        lines += [
+            "",
+            f"- parse the text: {rec['parse_s']:.2f} s; from the binary cache: "
+            f"{rec['parse_cached_s']:.3f} s",
+            f"- adaptive with per-motor shares (the live configuration): "
+            f"{rec['adaptive_with_motor_share_s']:.3f} s",
+            f"- `cdpr-gateway evaluate REC --method all`, whole process: "
+            f"{rec['evaluate_all_cold_wall_s']:.2f} s with `--no-cache`, "
+            f"{rec['evaluate_all_warm_wall_s']:.2f} s with the cached parse "
+            f"({rec['evaluate_all_warm_in_process_s']:.2f} s of it after interpreter start); "
+            f"peak memory {rec['evaluate_all_peak_rss_mib']:.0f} MiB",
+            "",
+        ]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(json.dumps(run(), indent=1))

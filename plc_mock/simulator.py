@@ -71,6 +71,7 @@ __all__ = [
 ]
 
 _CHUNK_SAMPLES = 1 << 18  # 43.7 min at 100 Hz: large enough for speed, small enough for memory
+_DRIFT_GRID_S = 1.0  # time step at which the slow thermal drift is evaluated, s
 
 
 @dataclass(frozen=True)
@@ -528,9 +529,14 @@ def iter_chunks(
                    + friction(t)[:, None] * null_pattern)
 
         # Motors: torque with thermal gain drift.
-        angle = t[:, None, None] * omegas[None] + phases[None]  # (n, 5, K)
-        drift = np.einsum("nik,ik->ni", np.sin(angle), amplitudes) - drift_start
-        gain = 1.0 + drift[:, :1] + drift[:, 1:]
+        # The drift (periods of hours) is evaluated once a second on a grid tied
+        # to absolute time and interpolated: exact to ~1e-9 of the torque, 100x cheaper.
+        first_s = math.floor(t[0] / _DRIFT_GRID_S) * _DRIFT_GRID_S
+        grid_s = np.arange(first_s, t[-1] + _DRIFT_GRID_S, _DRIFT_GRID_S)
+        angle = grid_s[:, None, None] * omegas[None] + phases[None]  # (grid, 5, K)
+        drift_grid = np.einsum("gik,ik->gi", np.sin(angle), amplitudes) - drift_start
+        gain_grid = 1.0 + drift_grid[:, :1] + drift_grid[:, 1:]
+        gain = np.column_stack([np.interp(t, grid_s, gain_grid[:, i]) for i in range(4)])
         torque = tension * p.winch_radius_m * gain
 
         # Drives: common supply ripple + broadband, then per-drive noise.
@@ -547,8 +553,10 @@ def iter_chunks(
             torque = np.round(torque / p.drive_torque_step_nm) * p.drive_torque_step_nm
         torque = np.round(torque, p.record_decimals)
 
-        position = rest_length_mm + p.position_noise_mm * rng_enc.standard_normal((n, 4))
-        velocity = p.velocity_noise_mm_s * rng_enc.standard_normal((n, 4))
+        # Cosmetic columns: single-precision noise is plenty and twice as fast.
+        position = rest_length_mm + p.position_noise_mm * rng_enc.standard_normal(
+            (n, 4), dtype=np.float32)
+        velocity = p.velocity_noise_mm_s * rng_enc.standard_normal((n, 4), dtype=np.float32)
         level_index = np.searchsorted(level_times, t, side="right") - 1
         yield SimulatedChunk(start, t, torque, np.round(position, 3), np.round(velocity, 3),
                              levels[level_index])

@@ -219,3 +219,17 @@ def test_bad_arguments_are_refused_with_the_reason() -> None:
         FanInterval(5.0, 5.0, 1)
     with pytest.raises(ValueError, match="sway_damping_ratio"):
         CdprParameters(sway_damping_ratio=0.0)
+
+
+def test_level_1_wind_stands_out_to_a_multivariate_distance_but_hides_in_the_norm() -> None:
+    parameters = replace(CdprParameters(), drift_common_rms=0.0, drift_per_motor_rms=0.0)
+    calm = simulate_schedule((), 300.0, 10.0, seed=1, parameters=parameters).torque_nm
+    covariance = np.cov(calm.T)
+    shift = tension_change_n(parameters, _steady_force_n(parameters, 1)) * WINCH_RADIUS_M
+    # One sample of steady level-1 wind is many noise sigmas away from calm...
+    assert np.sqrt(shift @ np.linalg.solve(covariance, shift)) > 5.0
+    # ...while the 2-norm moves by less than its own 1-second moving-average noise.
+    static = PAPER_TENSIONS_N * WINCH_RADIUS_M
+    norm_change = abs(np.linalg.norm(static + shift) - np.linalg.norm(static))
+    norm_ma = np.convolve(np.linalg.norm(calm, axis=1), np.ones(100) / 100, mode="valid")
+    assert norm_change < 0.5 * norm_ma.std()

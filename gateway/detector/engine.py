@@ -396,27 +396,26 @@ class Detector:
             trigger = band & (since_refit >= p.samples(p.refit_holdoff_s))
         elif p.method == "adaptive":
             calm_run = self._calm(extended, n, fault)
+            c = p.calibration_samples
+            in_band = (moving > 1.0 - p.gamma) & ~anomaly
+            band_run = _run_lengths(in_band, self._band_run)
+            drift = (
+                (band_run >= p.samples(p.drift_confirm_s))
+                & (calm_run >= c)
+                & (index - last_anomaly > c + p.samples(p.guard_s))
+                & (since_refit >= p.samples(p.refit_holdoff_s))
+            )
+            # calm while the average is raised (in the band or above) for long
+            # enough: a new equilibrium, not wind. Counting only while raised
+            # matters: the calm test lags an onset by its own windows, so a calm
+            # run that began in normal time says nothing about the anomaly;
+            # counting across dips below 1 matters too, or an offset that leaves
+            # the average flickering around 1 would never re-baseline
+            settle = max(p.samples(p.rebaseline_calm_s), c)
+            raised_calm = (moving > 1.0 - p.gamma) & ~fault & (calm_run > 0)
+            settled_run = _run_lengths(raised_calm, self._settled_run)
+            rebaseline = (moving > 1.0) & (settled_run >= settle) & (since_refit >= settle)
             if self.pending_refit is None:
-                c = p.calibration_samples
-                in_band = (moving > 1.0 - p.gamma) & ~anomaly
-                band_run = _run_lengths(in_band, self._band_run)
-                drift = (
-                    (band_run >= p.samples(p.drift_confirm_s))
-                    & (calm_run >= c)
-                    & (index - last_anomaly > c + p.samples(p.guard_s))
-                    & (since_refit >= p.samples(p.refit_holdoff_s))
-                )
-                # calm while the average is raised (in the band or above) for
-                # long enough: a new equilibrium, not wind. Counting only while
-                # raised matters: the calm test lags an onset by its own
-                # windows, so a calm run that began in normal time says nothing
-                # about the anomaly; counting across dips below 1 matters too,
-                # or an offset that leaves the average flickering around 1
-                # would never re-baseline
-                settle = max(p.samples(p.rebaseline_calm_s), c)
-                raised_calm = (moving > 1.0 - p.gamma) & ~fault & (calm_run > 0)
-                settled_run = _run_lengths(raised_calm, self._settled_run)
-                rebaseline = (moving > 1.0) & (settled_run >= settle) & (since_refit >= settle)
                 trigger = drift | rebaseline
                 kinds = rebaseline
         hits = np.flatnonzero(trigger)

@@ -3,10 +3,11 @@
 Entries are uncompressed ``.npz`` files under ``$CDPR_CACHE_DIR`` (default
 ``~/.cache/cdpr-gateway``), named ``recording-v<FORMAT>-<sha256>.npz``. The
 key is the content, not the name or mtime, so a copied or touched file still
-hits and an edited one never does. SHA-256 because it measured fastest of
-hashlib's hashes here (about 1.2 GB/s with SHA extensions; see
-docs/RECORDINGS.md). Entries are written atomically; a corrupt entry is
-ignored (logged) and rebuilt; an unwritable cache is logged and skipped.
+hits and an edited one never does. SHA-256 because it measured as fast as
+any of hashlib's hashes here (about 1.2 GB/s with the CPU's SHA extensions,
+with sha1 close and blake2b, md5 slower; see docs/RECORDINGS.md). Entries
+are written atomically; a corrupt entry is ignored (logged) and rebuilt; an
+unwritable cache is logged and skipped.
 Cache problems never change the data returned.
 """
 

@@ -10,6 +10,7 @@ Medians of ``RUNS`` runs.
 from __future__ import annotations
 
 import datetime as dt
+import os
 import re
 import statistics
 import tempfile
@@ -25,6 +26,13 @@ REALTIME_CYCLES = 1000  # 10 s at --speed 1
 FAST_CYCLES = 5000
 FAST_SPEED = 1000.0
 IP = "127.0.0.240"
+MODES = {  # name -> extra arguments
+    "no_program": ["--no-program"],
+    "program": [],
+    "program_opcua": ["--opcua-endpoint", f"opc.tcp://{IP}:4899"],
+}
+LABELS = {"no_program": "off (--no-program)", "program": "MAIN",
+          "program_opcua": "MAIN + OPC-UA server"}
 
 _FIELDS = re.compile(r"(\w+)=([-\d.]+)")
 
@@ -57,11 +65,9 @@ def _client(mock, stop: threading.Event) -> None:
         plc.close()
 
 
-def _run_once(recording: Path, speed: float, cycles: int, program: bool) -> dict[str, float]:
+def _run_once(recording: Path, speed: float, cycles: int, mode: str) -> dict[str, float]:
     args = ["--recording", str(recording), "--speed", str(speed), "--cycles", str(cycles),
-            "--linger", "0", "--ip", IP]
-    if not program:
-        args.append("--no-program")
+            "--linger", "0", "--ip", IP, *MODES[mode]]
     mock = start_mock(args, timeout_s=60)
     stop = threading.Event()
     reader = threading.Thread(target=_client, args=(mock, stop), daemon=True)
@@ -89,11 +95,10 @@ def run() -> dict:
         recording = Path(folder) / "bench.csv"
         write_recording(recording, np.arange(rows) * 0.01, torque, 1.0,
                         start_datetime=dt.datetime(2025, 3, 14, 8))
-        result: dict = {"runs": RUNS}
-        for program in (False, True):
-            mode = "program" if program else "no_program"
-            realtime = [_run_once(recording, 1.0, REALTIME_CYCLES, program) for _ in range(RUNS)]
-            fast = [_run_once(recording, FAST_SPEED, FAST_CYCLES, program) for _ in range(RUNS)]
+        result: dict = {"runs": RUNS, "load_average_1min_before": os.getloadavg()[0]}
+        for mode in MODES:
+            realtime = [_run_once(recording, 1.0, REALTIME_CYCLES, mode) for _ in range(RUNS)]
+            fast = [_run_once(recording, FAST_SPEED, FAST_CYCLES, mode) for _ in range(RUNS)]
             result[mode] = {"speed_1": _median(realtime), "max_speed": _median(fast)}
     return result
 
@@ -103,15 +108,17 @@ def markdown(result: dict) -> str:
         "## Mock PLC (`cdpr-plc-mock serve`)",
         "",
         f"Subprocess, one pyads client reading the whole ring every 100 ms; medians of"
-        f" {result['runs']} runs; {result.get('machine', '')}, {result.get('measured_on', '')}."
+        f" {result['runs']} runs; {result.get('machine', '')}, {result.get('measured_on', '')};"
+        f" load average {result.get('load_average_1min_before', float('nan')):.1f} when it"
+        " started (the machine is shared: the tails mostly measure the OS scheduler)."
         " Lateness = cycle start minus its absolute deadline; an overrun is a cycle that"
         " started a whole period late. Work = the cycle body (inputs + MAIN) under the lock.",
         "",
-        "| ST program | cycles at --speed 1 | lateness median / p99 / max (ms) | overruns"
+        "| mock runs | cycles at --speed 1 | lateness median / p99 / max (ms) | overruns"
         f" | work median / max (ms) | speed reached at --speed {FAST_SPEED:g} |",
         "| --- | --- | --- | --- | --- | --- |",
     ]
-    for mode, label in (("no_program", "off (--no-program)"), ("program", "MAIN")):
+    for mode, label in LABELS.items():
         if mode not in result:
             continue
         slow, fast = result[mode]["speed_1"], result[mode]["max_speed"]

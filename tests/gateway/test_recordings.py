@@ -445,3 +445,16 @@ def test_unwritable_cache_still_returns_the_data(tmp_path, monkeypatch, caplog):
 def test_cache_dir_default(monkeypatch):
     monkeypatch.delenv("CDPR_CACHE_DIR")
     assert recording_cache.cache_dir() == Path.home() / ".cache" / "cdpr-gateway"
+
+
+def test_last_line_without_newline_and_a_bom(tmp_path):
+    text = "\ufeff" + HEADER + records(3).rstrip("\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        recording = read_recording(write_text(tmp_path / "rec.csv", text))
+    assert recording.time_s.tolist() == [0.0, 0.01, 0.02]
+
+
+def test_empty_file(tmp_path):
+    error = error_of(write_text(tmp_path / "rec.csv", ""))
+    assert "missing header 'Tiempo'" in str(error)

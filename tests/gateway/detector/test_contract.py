@@ -199,3 +199,11 @@ def test_verdict_detail(method, batch_verdicts):
     np.testing.assert_array_equal(v["safe"], monitoring & ~v["anomaly"])
     np.testing.assert_array_equal(v["anomaly"][monitoring], v["relative_distance"][monitoring] > 1)
     assert not v["safe"][v["state"] == DetectorState.CALIBRATING].any()
+
+
+@pytest.mark.parametrize("method", ["adaptive", "paper"])
+def test_the_contract_signal_exercises_refits(method, batch_verdicts):
+    """Streaming/causality/save-load above cover refits (and, for adaptive,
+    a re-baseline) only because the signal triggers them."""
+    assert batch_verdicts[method]["refits"][-1] >= 3
+    assert (batch_verdicts[method]["state"] == DetectorState.UPDATING).sum() >= 3

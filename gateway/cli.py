@@ -11,6 +11,7 @@ import click
 
 from gateway.demo import demo_command
 from gateway.evaluate import evaluate_command
+from gateway.sweep import sweep_command
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -22,3 +23,4 @@ def main() -> None:
 
 main.add_command(demo_command)
 main.add_command(evaluate_command)
+main.add_command(sweep_command)

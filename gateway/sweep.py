@@ -1,0 +1,326 @@
+"""``cdpr-gateway sweep``: a detector parameter grid over recordings, on Dask.
+
+This module owns the grid (:func:`parse_grid`: the cartesian product of the
+``--param NAME=V1,V2,...`` lists), the Dask task graph (:func:`sweep`) and
+the command. Every grid point is evaluated by
+:func:`gateway.evaluate.evaluate_recording` and turned into JSON by
+:func:`gateway.evaluate.evaluation_json`, the very functions behind
+``cdpr-gateway evaluate``, so a sweep row holds the same numbers as
+``evaluate --set`` for that point.
+
+Tasks receive recording PATHS, not arrays: each worker reads the file
+itself with :func:`gateway.recordings.read_recording` (content-keyed cache,
+so the second read of a file on a machine is cheap) and its label log
+(``REC.log`` beside ``REC.csv``) with :func:`gateway.recordings.read_labels`.
+One task evaluates several grid points of one recording (one read per task);
+the points of a task are a stride through the grid so that slow points
+(large ``M``) spread over the tasks. docs/SWEEP.md has the measurements.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import logging
+import math
+import os
+import sys
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import click
+
+__all__ = ["SweepResult", "evaluate_points", "parse_grid", "plan_tasks", "sweep",
+           "sweep_command", "sweep_json", "local_client"]
+
+#: Tasks per worker when --points-per-task is not given: enough to balance
+#: uneven points (M = 20 takes ~6x as long as M = 1), few enough that each
+#: task reads its recording once for several points.
+_TASKS_PER_WORKER = 4
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    """One grid point on one recording.
+
+    ``params`` are all the detector overrides applied (the fixed ``--set``
+    values, then the grid point's), so ``evaluate --set`` with each of them
+    reproduces the row. ``scores`` is evaluate's JSON entry for the method
+    (scoring keys only with a label log, ``refits``, ``wall_s``,
+    ``anomaly_intervals``, ``events``). ``fault`` is the detector's fault
+    (e.g. unusable calibration), None normally.
+    """
+
+    recording: str
+    params: Mapping[str, object]
+    scores: Mapping[str, object]
+    fault: str | None = None
+
+    def as_json(self) -> dict:
+        row = {"recording": self.recording, "params": dict(self.params), **self.scores}
+        if self.fault is not None:
+            row["fault"] = self.fault
+        return row
+
+
+def parse_grid(specs: Sequence[str], fixed: Mapping[str, object] | None = None
+               ) -> list[dict[str, object]]:
+    """The grid points of ``--param NAME=V1,V2,...`` specs, in order.
+
+    The grid is the cartesian product of the lists, the last spec varying
+    fastest; each point is ``{**fixed, **choice}``. Values are typed and
+    checked like ``--set`` (:func:`gateway.detector.parse_assignment`).
+    Raises ValueError naming the spec and the reason: no ``=``, an empty
+    value, an unknown name (the message lists the known ones), a bad type,
+    a name given twice, or a name also fixed with ``--set``.
+    """
+    from gateway.detector import parse_assignment
+
+    fixed = dict(fixed or {})
+    axes: dict[str, list[object]] = {}
+    for spec in specs:
+        name, sep, raw = spec.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise ValueError(f"--param {spec!r}: expected NAME=V1,V2,...")
+        texts = [t.strip() for t in raw.split(",")]
+        if any(not t for t in texts):
+            raise ValueError(f"--param {spec!r}: empty value in the list")
+        values = [parse_assignment(f"{name}={t}")[1] for t in texts]
+        if name in axes:
+            raise ValueError(f"--param {spec!r}: {name} is already a grid axis")
+        if name in fixed:
+            raise ValueError(f"--param {spec!r}: {name} is also fixed with --set")
+        if len(set(values)) != len(values):
+            raise ValueError(f"--param {spec!r}: a value is listed twice")
+        axes[name] = values
+    names = list(axes)
+    return [{**fixed, **dict(zip(names, combo, strict=True))}
+            for combo in itertools.product(*axes.values())]
+
+
+def plan_tasks(n_recordings: int, n_points: int, workers: int,
+               points_per_task: int | None = None) -> list[list[int]]:
+    """Grid-point indices of each task of one recording.
+
+    ``points_per_task`` None: about ``_TASKS_PER_WORKER`` tasks per worker
+    over all recordings. Task ``i`` of ``n`` holds points ``i, i+n, ...``.
+    """
+    if points_per_task is None:
+        wanted_tasks = _TASKS_PER_WORKER * max(1, workers)
+        points_per_task = max(1, (n_recordings * n_points) // wanted_tasks)
+    n_tasks = max(1, math.ceil(n_points / points_per_task))
+    return [list(range(i, n_points, n_tasks)) for i in range(n_tasks)]
+
+
+def evaluate_points(recording: str, method: str, points: Sequence[Mapping[str, object]],
+                    use_cache: bool = True) -> list[SweepResult]:
+    """Evaluate ``method`` at each of ``points`` on one recording (a Dask task).
+
+    Runs where the worker runs: reads ``recording`` and the label log beside
+    it there. Raises RecordingError / OSError naming the file.
+    """
+    from gateway.evaluate import evaluate_recording, evaluation_json
+    from gateway.recordings import read_labels, read_recording
+
+    path = Path(recording)
+    rec = read_recording(path, use_cache=use_cache)
+    labels_path = path.with_suffix(".log")
+    truth = read_labels(labels_path) if labels_path.is_file() else None
+    results = []
+    for point in points:
+        overrides = dict(point)
+        [result] = evaluate_recording(rec.time_s, rec.torque, rec.calibration_s, truth,
+                                      [method], overrides)
+        calibration_s = float(overrides.get("calibration_s", rec.calibration_s))
+        document = evaluation_json(recording, int(rec.torque.shape[0]), float(rec.duration_s),
+                                   calibration_s, [result])
+        results.append(SweepResult(recording=recording, params=overrides,
+                                   scores=document["methods"][method], fault=result.fault))
+    return results
+
+
+def sweep(client, recordings: Sequence[str], grid: Sequence[Mapping[str, object]],
+          method: str, *, points_per_task: int | None = None, use_cache: bool = True,
+          on_done: Callable[[int], None] | None = None) -> list[SweepResult]:
+    """Run every grid point on every recording as Dask tasks on ``client``.
+
+    ``recordings`` are paths as the WORKERS see them. Results come back in
+    order (recordings, then grid points), whatever order the tasks finish
+    in; ``on_done(n)`` is called with the number of grid points of each
+    finished task. A task's exception (unreadable recording) is raised
+    here, after the remaining tasks are cancelled.
+    """
+    from distributed import as_completed
+
+    workers = max(1, len(client.scheduler_info(n_workers=-1).get("workers", {})))
+    plan = plan_tasks(len(recordings), len(grid), workers, points_per_task)
+    futures = {}
+    for r, recording in enumerate(recordings):
+        for indices in plan:
+            future = client.submit(evaluate_points, recording, method,
+                                   [grid[i] for i in indices], use_cache, pure=False)
+            futures[future] = (r, indices)
+    table: dict[tuple[int, int], SweepResult] = {}
+    try:
+        for future in as_completed(futures):
+            r, indices = futures[future]
+            for i, result in zip(indices, future.result(), strict=True):
+                table[r, i] = result
+            if on_done is not None:
+                on_done(len(indices))
+    finally:
+        client.cancel([f for f in futures if not f.done()])
+    return [table[r, i] for r in range(len(recordings)) for i in range(len(grid))]
+
+
+def sweep_json(results: Sequence[SweepResult], method: str) -> dict:
+    """The ``--json`` document (INTERFACES.md section 2), plus the method."""
+    return {"method": method, "results": [r.as_json() for r in results]}
+
+
+@contextmanager
+def local_client(workers: int) -> Iterator[object]:
+    """A Dask client on a fresh local cluster of ``workers`` processes with one
+    thread each: the detector is numpy/sklearn code that partly holds the
+    GIL, so threads would not scale (docs/SWEEP.md)."""
+    from distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                      dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
+            Client(cluster) as client:
+        yield client
+
+
+@contextmanager
+def _remote_client(address: str) -> Iterator[object]:
+    from distributed import Client
+
+    try:
+        client = Client(address, timeout="10s")
+    except OSError as error:
+        raise click.ClickException(f"--scheduler {address}: cannot connect: {error}") from None
+    with client:
+        yield client
+
+
+def _table(results: Sequence[SweepResult]) -> str:
+    names = list(dict.fromkeys(k for r in results for k in r.params))
+    header = ("recording", *names, "TP %", "TN %", "events", "false alarms/h", "refits",
+              "wall s")
+
+    def cell(value: object, digits: int = 2) -> str:
+        return "-" if value is None else (f"{value:.{digits}f}" if isinstance(value, float)
+                                          else str(value))
+
+    rows = [header]
+    for r in results:
+        s = r.scores
+        if r.fault is not None:
+            scored = ("FAULT", "-", "-", "-")
+        elif "events" in s:
+            detected = sum(1 for e in s["events"] if e["detected"])
+            scored = (cell(s["tp_pct"]), cell(s["tn_pct"]), f"{detected}/{len(s['events'])}",
+                      cell(s["false_alarms_per_hour"]))
+        else:
+            scored = ("-", "-", "-", "-")
+        rows.append((Path(r.recording).name, *(cell(r.params.get(n), 3) for n in names), *scored,
+                     str(s["refits"]), cell(s["wall_s"], 3)))
+    widths = [max(len(row[i]) for row in rows) for i in range(len(header))]
+    lines = ["  ".join([row[0].ljust(widths[0])] + [c.rjust(w) for c, w in
+                                                     zip(row[1:], widths[1:], strict=True)])
+             for row in rows]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+class _SweepCommand(click.Command):
+    """Lists the detector parameters in --help, imported only when shown."""
+
+    def format_epilog(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        from gateway.detector import PARAM_HELP
+
+        with formatter.section("Detector parameters (--param / --set, see docs/DETECTOR.md)"):
+            formatter.write_dl(list(PARAM_HELP.items()))
+
+
+@click.command("sweep", cls=_SweepCommand)
+@click.argument("recordings", nargs=-1, required=True,
+                type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--param", "grid_specs", multiple=True, required=True, metavar="NAME=V1,V2,...",
+              help="A grid axis; repeatable. The grid is the cartesian product of the axes.")
+@click.option("--set", "assignments", multiple=True, metavar="NAME=VALUE",
+              help="A detector parameter fixed for every grid point; repeatable.")
+@click.option("--method", type=click.Choice(["adaptive", "paper", "no-update", "power"]),
+              default="adaptive", show_default=True, help="Detector method.")
+@click.option("--scheduler", metavar="tcp://HOST:PORT",
+              help="Run on this existing Dask cluster (paths must be valid on its workers). "
+                   "Default: a local cluster of --workers processes.")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="Worker processes of the local cluster. Default: the number of cores.")
+@click.option("--points-per-task", type=click.IntRange(min=1), default=None,
+              help="Grid points evaluated per task (one recording read each). "
+                   f"Default: about {_TASKS_PER_WORKER} tasks per worker.")
+@click.option("--json", "json_out", metavar="PATH|-",
+              help="Write the results as JSON ('-': stdout).")
+@click.option("--no-cache", is_flag=True,
+              help="Workers parse the recording text even if a parsed copy is cached.")
+def sweep_command(recordings: tuple[Path, ...], grid_specs: tuple[str, ...],
+                  assignments: tuple[str, ...], method: str, scheduler: str | None,
+                  workers: int | None, points_per_task: int | None, json_out: str | None,
+                  no_cache: bool) -> None:
+    """Evaluate a detector parameter grid over recordings (REC.csv ...) as Dask
+    tasks, each scored against the label log beside it (REC.log) when there
+    is one. Every row equals `cdpr-gateway evaluate REC --method METHOD
+    --set ...` for its parameters."""
+    from gateway.detector import params_for, parse_assignment
+
+    try:
+        fixed = dict(parse_assignment(a) for a in assignments)
+    except ValueError as error:
+        raise click.BadParameter(str(error), param_hint="--set") from None
+    try:
+        grid = parse_grid(grid_specs, fixed)
+    except ValueError as error:
+        raise click.BadParameter(str(error), param_hint="--param") from None
+    try:  # check every point before starting a cluster
+        for point in grid:
+            params_for(method, **{"calibration_s": 10.0, **point})
+    except ValueError as error:
+        raise click.BadParameter(f"grid point {point}: {error}", param_hint="--param") from None
+
+    if scheduler is None:  # local workers see our files: check them, pass absolute paths
+        missing = [str(p) for p in recordings if not p.is_file()]
+        if missing:
+            raise click.BadParameter(f"no such file: {', '.join(missing)}",
+                                     param_hint="RECORDINGS")
+        paths = [str(p.resolve()) for p in recordings]
+        connect = local_client(workers or os.cpu_count() or 1)
+    else:  # paths as the remote workers see them
+        paths = [str(p) for p in recordings]
+        connect = _remote_client(scheduler)
+
+    total = len(paths) * len(grid)
+    click.echo(f"sweep: {len(grid)} grid points x {len(paths)} recording(s) = {total} "
+               f"evaluations, method {method}", err=True)
+    with connect as client, click.progressbar(length=total, label="sweep", file=sys.stderr) as bar:
+        try:
+            results = sweep(client, paths, grid, method, points_per_task=points_per_task,
+                            use_cache=not no_cache, on_done=bar.update)
+        except (ValueError, OSError) as error:  # RecordingError is a ValueError
+            raise click.ClickException(str(error)) from None
+    shown = {path: str(given) for path, given in zip(paths, recordings, strict=True)}
+    results = [SweepResult(shown[r.recording], r.params, {**r.scores}, r.fault) for r in results]
+    faults = [r for r in results if r.fault is not None]
+    for r in faults:
+        click.echo(f"{r.recording} {r.params}: FAULT: {r.fault}", err=True)
+
+    document = sweep_json(results, method)
+    if json_out == "-":
+        click.echo(json.dumps(document, indent=1))
+        return
+    click.echo(_table(results))
+    if json_out:
+        Path(json_out).write_text(json.dumps(document, indent=1) + "\n")

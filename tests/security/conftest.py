@@ -1,0 +1,57 @@
+"""Fixtures of the OPC-UA lock-down tests: the flag server built from config/gateway.toml.
+
+Helpers live in ``tests/tools/opcua_pki.py`` (put on ``sys.path`` here, since
+pytest runs with ``--import-mode=importlib``). Addresses 127.0.0.130..134.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import AsyncIterator
+from pathlib import Path
+
+import pytest
+import pytest_asyncio
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+
+from opcua_pki import (  # noqa: E402
+    Production,
+    free_port,
+    make_client_identity,
+    next_address,
+    production_config_file,
+)
+
+from gateway.config import load_config  # noqa: E402
+from gateway.opcua_server import FlagServer  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def pki_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("production")
+
+
+@pytest_asyncio.fixture(scope="module", loop_scope="module")
+async def production(pki_folder: Path) -> AsyncIterator[Production]:
+    ip = next_address()
+    port = free_port(ip)
+    folder = pki_folder / f"{ip}-{port}"
+    (folder / "pki" / "trusted").mkdir(parents=True)
+    clients = folder / "clients"
+    clients.mkdir()
+    trusted = make_client_identity(clients, "hmi")
+    expired = make_client_identity(clients, "old-hmi", expired=True)
+    stranger = make_client_identity(clients, "stranger")
+    for identity in (trusted, expired):
+        (folder / "pki" / "trusted" / identity.certificate.name).write_bytes(
+            identity.certificate.read_bytes())
+    config = load_config(production_config_file(folder, ip, port))
+    assert config.opcua.allow_insecure_read is False
+    calls: list[str] = []
+    server = FlagServer(config.opcua, [r.name for r in config.robots], on_recalibrate=calls.append)
+    async with server:
+        yield Production(server, config, config.opcua.endpoint, ip, port, trusted, expired,
+                         stranger, calls)
+
+

@@ -11,6 +11,7 @@ import click
 
 from gateway.demo import demo_command
 from gateway.evaluate import evaluate_command
+from gateway.run import run_command
 from gateway.sweep import sweep_command
 
 
@@ -23,4 +24,5 @@ def main() -> None:
 
 main.add_command(demo_command)
 main.add_command(evaluate_command)
+main.add_command(run_command)
 main.add_command(sweep_command)

@@ -1,0 +1,29 @@
+"""The gateway runtime: the parts joined into one process (docs/RUNTIME.md).
+
+Data flows PLC -> source -> pipeline -> sinks:
+
+- :mod:`gateway.runtime.pipeline`: per-robot, per-stop detectors and the rules
+  for a safe verdict (pure: no network, only model files);
+- :mod:`gateway.runtime.robot`: one robot's asyncio tasks (read, judge, write);
+- :mod:`gateway.runtime.metrics`: the Prometheus metrics;
+- :mod:`gateway.runtime.app`: the whole process (config, robots, OPC-UA
+  server, metrics endpoint, signals): :func:`run_gateway`.
+"""
+
+from gateway.runtime.app import GatewayStartError, configure_logging, run_gateway, scaled_robot
+from gateway.runtime.metrics import GatewayMetrics
+from gateway.runtime.pipeline import PipelineOutput, RobotPipeline, detector_params, model_path
+from gateway.runtime.robot import RobotRuntime
+
+__all__ = [
+    "GatewayMetrics",
+    "GatewayStartError",
+    "PipelineOutput",
+    "RobotPipeline",
+    "RobotRuntime",
+    "configure_logging",
+    "detector_params",
+    "model_path",
+    "run_gateway",
+    "scaled_robot",
+]

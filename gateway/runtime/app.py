@@ -1,0 +1,152 @@
+"""The whole gateway process: config in, robots running, OPC-UA and metrics served, clean exit.
+
+:func:`run_gateway` builds, for each ``[[robots]]`` entry, a PLC link
+(:func:`gateway.plc.robot_link`), a :class:`~gateway.runtime.pipeline.RobotPipeline`
+(loading the saved models of that robot) and a
+:class:`~gateway.runtime.robot.RobotRuntime`, all on one asyncio loop, with
+one fit worker process shared by every robot (calibrations and refits). It starts the Prometheus
+endpoint and the OPC-UA flag server first (a bad certificate setup or a
+port in use stops the start with :class:`GatewayStartError`), then runs the
+robots until ``stop`` is set: SIGTERM and SIGINT set it. On the way out every
+PLC gets a last not-safe verdict (OFFLINE), then the OPC-UA server stops.
+
+``speed`` is for mock PLCs run with ``--speed X`` (demo, tests, benchmarks):
+poll and write intervals and the sample period are divided by it, so that in
+PLC time the gateway still writes every ``write_interval_s``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import multiprocessing
+import signal
+import sys
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+
+from gateway.config import GatewayConfig, RobotConfig
+from gateway.opcua_server import FlagServer, FlagServerError
+from gateway.plc import robot_link
+from gateway.runtime.metrics import GatewayMetrics
+from gateway.runtime.pipeline import RobotPipeline, detector_params, warm_up
+from gateway.runtime.robot import RobotRuntime, WriteObserver
+
+__all__ = ["GatewayStartError", "configure_logging", "run_gateway", "scaled_robot"]
+
+_log = logging.getLogger("gateway.runtime")
+PLC_SAMPLE_PERIOD_S = 0.01
+
+
+class GatewayStartError(RuntimeError):
+    """The gateway cannot start (OPC-UA server or metrics endpoint setup); says why."""
+
+
+def configure_logging(level: str) -> None:
+    """key=value log lines on stderr: ``time level logger event=... robot=...``."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter(
+        "%(asctime)s.%(msecs)03d level=%(levelname)s logger=%(name)s %(message)s",
+        datefmt="%Y-%m-%dT%H:%M:%S"))
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(level.upper())
+    # asyncua logs every session and subscription at INFO; keep its warnings only.
+    logging.getLogger("asyncua").setLevel(max(logging.WARNING, root.level))
+
+
+def scaled_robot(robot: RobotConfig, speed: float) -> RobotConfig:
+    """``robot`` with poll and write intervals divided by ``speed`` (mock PLC time)."""
+    if speed == 1.0:
+        return robot
+    return robot.model_copy(update={"poll_interval_s": robot.poll_interval_s / speed,
+                                    "write_interval_s": robot.write_interval_s / speed})
+
+
+async def run_gateway(
+    config: GatewayConfig,
+    *,
+    stop: asyncio.Event | None = None,
+    speed: float = 1.0,
+    on_write: WriteObserver | None = None,
+    on_started: Callable[[list[RobotRuntime]], None] | None = None,
+) -> None:
+    """Run the gateway until ``stop`` is set (or SIGTERM/SIGINT); see the module docstring.
+
+    Raises GatewayStartError when the OPC-UA server or the metrics endpoint
+    cannot start, ValueError for detector parameters the method refuses.
+    """
+    if not speed > 0:
+        raise ValueError(f"speed must be > 0, got {speed}")
+    stop = stop or asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+            loop.add_signal_handler(signum, _on_signal, stop, signum)
+    params = detector_params(config.detector)
+    metrics = GatewayMetrics()
+    if config.metrics.enabled:
+        try:
+            metrics.serve(config.metrics.host, config.metrics.port)
+        except OSError as error:
+            raise GatewayStartError(
+                f"metrics endpoint {config.metrics.host}:{config.metrics.port}: {error}"
+            ) from error
+        _log.info("event=metrics_serving url=http://%s:%d/metrics", config.metrics.host,
+                  config.metrics.port)
+    # One worker process for every fit of every robot: GMM fits are CPU-bound and,
+    # in a thread, would hold the interpreter lock long enough to delay heartbeats.
+    fit_pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+    fit_pool.submit(warm_up)
+    robots: list[RobotRuntime] = []
+    by_name: dict[str, RobotRuntime] = {}
+    flags = FlagServer(config.opcua, [r.name for r in config.robots],
+                       on_recalibrate=lambda name: by_name[name].request_recalibration())
+    try:
+        try:
+            await flags.start()
+        except (FlagServerError, OSError) as error:
+            raise GatewayStartError(f"OPC-UA server {config.opcua.endpoint}: {error}") from error
+        _log.info("event=opcua_serving endpoint=%s insecure_read=%s", config.opcua.endpoint,
+                  config.opcua.allow_insecure_read)
+        for robot in config.robots:
+            robot = scaled_robot(robot, speed)
+            pipeline = RobotPipeline(robot.name, params, fit_pool, config.models.directory)
+            loaded = pipeline.load_models()
+            runtime = RobotRuntime(robot, pipeline, robot_link(robot), metrics, flags,
+                                   sample_period_s=PLC_SAMPLE_PERIOD_S / speed,
+                                   on_write=on_write)
+            robots.append(runtime)
+            by_name[robot.name] = runtime
+            _log.info("event=robot_start robot=%s source=%s plc=%s ams=%s:%d poll_s=%g "
+                      "write_s=%g models_loaded=%s", robot.name, robot.source, robot.ip,
+                      robot.ams_net_id, robot.ams_port, robot.poll_interval_s,
+                      robot.write_interval_s, loaded or "none")
+        tasks = [asyncio.create_task(r.run(), name=f"robot-{r.name}") for r in robots]
+        if on_started is not None:
+            on_started(robots)
+        stopper = asyncio.create_task(stop.wait())
+        done, _ = await asyncio.wait([stopper, *tasks], return_when=asyncio.FIRST_COMPLETED)
+        for task in done:
+            if task is not stopper and task.exception() is not None:
+                _log.error("event=robot_task_failed task=%s error=%r", task.get_name(),
+                           repr(task.exception()))
+        for task in (*tasks, stopper):
+            task.cancel()
+        await asyncio.gather(*tasks, stopper, return_exceptions=True)
+        _log.info("event=shutdown robots=%d action=final_not_safe_write", len(robots))
+        await asyncio.gather(*(r.finish() for r in robots))
+    finally:
+        await flags.stop()
+        metrics.close()
+        fit_pool.shutdown(wait=False, cancel_futures=True)
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                loop.remove_signal_handler(signum)
+    _log.info("event=stopped")
+
+
+def _on_signal(stop: asyncio.Event, signum: int) -> None:
+    _log.warning("event=signal signal=%s action=stop", signal.Signals(signum).name)
+    stop.set()

@@ -1,0 +1,584 @@
+"""One robot's detector pipeline: source events in, one not-safe-by-default verdict out.
+
+:class:`RobotPipeline` owns, for one robot, a detector per stop of the
+toolpath (``nStopId``), their model files, and the rules that decide when
+a verdict may say "safe" (docs/RUNTIME.md has the whole story):
+
+- Only while the platform rests at a stop (``bAtStop``). A batch is judged
+  only if this read *and* the previous one saw the platform at the same stop
+  with no sample missing in between; the batch of an arrival may hold samples
+  taken while moving and is skipped. Away from a stop the verdict is OFFLINE,
+  not safe.
+- A stop never seen before gets a fresh detector that calibrates on its first
+  ``calibration_s`` seconds (CALIBRATING, not safe). The model is saved under
+  ``<models>/<robot>/stop-<id>.npz`` whenever it changes (calibration, refit),
+  atomically (write a temporary file, then rename).
+- Models found on disk at start are *on probation*: they are run on the first
+  seconds at their stop (``probation_s`` of monitoring after the detector has
+  refilled its history); if the moving-average relative distance stays at or
+  below 1 with no fault the model is trusted, otherwise it is dropped and the
+  stop calibrates afresh. CALIBRATING meanwhile.
+- After lost samples (a gap of any kind) or after an arrival at a stop seen
+  before, the detector's streaming state is reset but its model kept: it
+  refills its history (CALIBRATING) before it judges again, which is longer
+  than a full moving-average window. After a link outage with no sample lost,
+  the stream is continuous; the verdict stays not safe until ``S`` more
+  samples (one moving-average window) have been judged.
+- A batch is safe only if every sample in it is safe, so a short unsafe
+  episode inside one poll still reaches the PLC.
+- Every fit runs in ``fit_pool`` (a process pool in the gateway, so GMM fits
+  never hold this interpreter's lock and stall the heartbeat): the first
+  calibration of a stop (C samples are collected, fitted there with
+  :func:`calibrated_detector`, and the samples that arrived meanwhile are
+  judged by the new detector when it comes back) and every refit a detector
+  requests (``pending_refit``, installed at the first batch after the fit is
+  done). The pipeline never waits on a fit.
+
+The pipeline is synchronous and single-threaded (the runtime calls
+:meth:`RobotPipeline.handle` from its event loop); :meth:`request_recalibration`
+may be called from any thread.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import re
+import threading
+from concurrent.futures import Executor, Future
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from gateway.config import DetectorConfig
+from gateway.detector import (
+    CalibrationError,
+    Detector,
+    DetectorError,
+    DetectorParams,
+    GmmModel,
+    ModelFileError,
+    RefitRequest,
+    load_detector,
+    params_for,
+    save_detector,
+)
+from gateway.plc.stream import Gap, LinkDown, LinkUp, SampleBatch, SourceEvent
+from gateway.status import DetectorState, RobotStatus
+
+__all__ = [
+    "PipelineOutput",
+    "RobotPipeline",
+    "calibrated_detector",
+    "detector_params",
+    "model_path",
+    "warm_up",
+]
+
+_log = logging.getLogger("gateway.runtime")
+_MODEL_FILE = re.compile(r"^stop-(\d{1,5})\.npz$")
+_NAN4 = (math.nan, math.nan, math.nan, math.nan)
+
+
+def detector_params(config: DetectorConfig) -> DetectorParams:
+    """The detector parameters of ``[detector]`` (ValueError names a bad one)."""
+    return params_for(
+        config.method,
+        M=config.M,
+        S=config.S,
+        gamma=config.gamma,
+        K_max=config.K_max,
+        calibration_s=config.calibration_s,
+        **config.params,
+    )
+
+
+def calibrated_detector(params: DetectorParams, samples: np.ndarray) -> Detector:
+    """A live detector calibrated on ``samples`` (exactly C of them): run it in a worker
+    process, so the CPU-heavy GMM fits never hold the gateway's interpreter lock."""
+    detector = Detector(params, refit="async")
+    detector.process(samples)
+    return detector
+
+
+def warm_up() -> bool:
+    """Import the fitting code in a fresh worker process before the first calibration."""
+    import sklearn.mixture  # noqa: F401
+
+    return True
+
+
+def model_path(models_dir: Path, robot: str, stop_id: int) -> Path:
+    """Where the model of ``robot`` at ``stop_id`` is kept."""
+    return models_dir / robot / f"stop-{stop_id}.npz"
+
+
+@dataclass(frozen=True)
+class PipelineOutput:
+    """What one :meth:`RobotPipeline.handle` call produced.
+
+    ``status`` is the verdict to write (its ``heartbeat`` is left 0: the sink
+    owns the counter). ``evaluated_seq`` is the nSeq of the newest sample the
+    verdict covers (None before the first sample). ``cause_seq`` is the
+    sample whose verdict differs from the previous output (the one that
+    caused a change), or None; ``read_monotonic_s`` and ``newest_seq`` are
+    those of the batch, for the latency estimate. ``evaluated`` counts the
+    samples judged by a detector in this call.
+    """
+
+    status: RobotStatus
+    evaluated_seq: int | None
+    evaluated: int = 0
+    cause_seq: int | None = None
+    newest_seq: int | None = None
+    read_monotonic_s: float | None = None
+
+    @property
+    def verdict(self) -> tuple[bool, bool, DetectorState]:
+        """What the PLC acts on: (safe, anomaly, state); a change is written at once."""
+        return (self.status.safe_to_proceed, self.status.anomaly, self.status.state)
+
+
+@dataclass
+class _Stop:
+    """The detector of one stop and what the pipeline knows about it."""
+
+    stop_id: int
+    detector: Detector
+    on_probation: bool = False  # loaded from disk, not yet checked against fresh data
+    probation_left: int = 0  # samples of monitoring still to pass
+    probation_peak: float = 0.0
+    saved: bool = False  # the model on disk is the current one
+    refit_future: Future | None = None
+    refit_request: RefitRequest | None = None
+    fault_logged: bool = False
+    # Calibration of a new detector runs in the pool; samples that arrive meanwhile wait here.
+    calibration_future: Future | None = None
+    calibration_data: np.ndarray | None = None
+    waiting_torque: list[np.ndarray] = field(default_factory=list)
+    waiting_seq: list[np.ndarray] = field(default_factory=list)
+
+    @property
+    def needs_calibration(self) -> bool:
+        return self.detector.model_ is None and self.detector.fault_ is None
+
+
+class RobotPipeline:
+    """Per-stop detectors of one robot and the rules for a safe verdict (module docstring).
+
+    ``models_dir`` None keeps models in memory only. ``probation_s`` is how
+    long a model loaded from disk is checked at its stop before it is trusted.
+    """
+
+    def __init__(
+        self,
+        robot: str,
+        params: DetectorParams,
+        fit_pool: Executor,
+        models_dir: Path | None = None,
+        *,
+        probation_s: float = 2.0,
+    ) -> None:
+        self.robot = robot
+        self.params = params
+        self.fit_pool = fit_pool
+        self.models_dir = models_dir
+        self.probation_samples = params.samples(probation_s)
+        self.stops: dict[int, _Stop] = {}
+        self.samples_processed = 0
+        self.samples_lost = 0
+        self.model_fits = 0  # calibrations and installed refits since start
+        self.saves = 0
+        self._recalibrate = threading.Event()
+        self._stop_id: int | None = None  # stop of the previous read (None: moving/unknown)
+        self._last_stop_id: int | None = None  # last stop visited, for Recalibrate while moving
+        self._stream_broken = True  # the next judged batch must start a fresh stream
+        self._hold_left = 0  # samples to judge before "safe" is allowed again (link outage)
+        self._evaluated_seq: int | None = None
+        self._output = PipelineOutput(RobotStatus(), None)
+
+    # ------------------------------------------------------------------ public
+    @property
+    def output(self) -> PipelineOutput:
+        """The latest output (OFFLINE, not safe, before the first batch)."""
+        return self._output
+
+    def request_recalibration(self) -> None:
+        """Drop the current stop's model and calibrate afresh (thread-safe; applied
+        at the next batch)."""
+        self._recalibrate.set()
+
+    def load_models(self) -> list[int]:
+        """Load the saved models of this robot (put on probation); returns their stops.
+
+        A file that cannot be used (other parameters, corrupt, old format) is
+        logged and ignored: that stop calibrates afresh and overwrites it.
+        """
+        if self.models_dir is None:
+            return []
+        folder = self.models_dir / self.robot
+        loaded = []
+        for path in sorted(folder.glob("stop-*.npz")) if folder.is_dir() else ():
+            match = _MODEL_FILE.match(path.name)
+            if match is None:
+                continue
+            stop_id = int(match[1])
+            try:
+                detector = load_detector(path, self.params, resume=False, refit="async")
+            except ModelFileError as error:
+                _log.warning("event=model_refused robot=%s stop=%d reason=%r",
+                             self.robot, stop_id, str(error))
+                continue
+            self.stops[stop_id] = _Stop(stop_id, detector, on_probation=True,
+                                        probation_left=self.probation_samples, saved=True)
+            loaded.append(stop_id)
+            _log.info("event=model_loaded robot=%s stop=%d file=%s trust=after_check",
+                      self.robot, stop_id, path)
+        return loaded
+
+    def handle(self, events: list[SourceEvent]) -> PipelineOutput:
+        """Apply source events in order; return the verdict after the last one."""
+        for event in events:
+            if isinstance(event, SampleBatch):
+                self._on_batch(event)
+            elif isinstance(event, LinkDown):
+                self._on_link_down(event)
+            elif isinstance(event, LinkUp):
+                self._on_link_up(event)
+        return self._output
+
+    def close(self) -> None:
+        """Forget pending fits (running ones finish in their worker, unused)."""
+        for stop in self.stops.values():
+            self._cancel_refit(stop)
+            self._cancel_calibration(stop)
+
+    # ------------------------------------------------------------ link events
+    def _on_link_down(self, event: LinkDown) -> None:
+        # _stop_id is kept: while the gateway is silent the PLC gate holds (heartbeat
+        # lost, or OFFLINE written), so the platform cannot have moved meanwhile.
+        self._discard_refits("link down")
+        self._emit_unjudged(DetectorState.OFFLINE)
+
+    def _on_link_up(self, event: LinkUp) -> None:
+        # The ring may have bridged the outage (then the next batch has no gap):
+        # still judge one full moving average of fresh samples before "safe".
+        self._hold_left = self.params.S
+
+    # ----------------------------------------------------------------- batches
+    def _on_batch(self, batch: SampleBatch) -> None:
+        self._poll_refits()
+        self.samples_lost += batch.lost
+        if batch.discontinuity:
+            self._stream_broken = True
+            if batch.gaps != Gap.START:
+                _log.warning("event=gap robot=%s gaps=%s lost=%d first_seq=%s",
+                             self.robot, batch.gaps.name or int(batch.gaps), batch.lost,
+                             int(batch.seq[0]) if len(batch) else None)
+        if len(batch):
+            self._evaluated_seq = int(batch.seq[-1])
+        stop_id = batch.stop_id if batch.at_stop else None
+        previous, self._stop_id = self._stop_id, stop_id
+        if self._recalibrate.is_set():
+            self._recalibrate.clear()
+            self._recalibrate_now(stop_id)
+        if stop_id is None:
+            if previous is not None:
+                _log.info("event=left_stop robot=%s stop=%d", self.robot, previous)
+                self._discard_refits("platform left the stop")
+                self._stream_broken = True
+            self._emit_unjudged(DetectorState.OFFLINE, batch)
+            return
+        self._last_stop_id = stop_id
+        if stop_id != previous or batch.gaps & Gap.START:
+            # Arrival (or first read): this batch may hold samples taken while moving.
+            stop = self._stop_for(stop_id)
+            _log.info("event=at_stop robot=%s stop=%d model=%s", self.robot, stop_id,
+                      "new" if stop.detector.model_ is None else
+                      ("on_probation" if stop.on_probation else "known"))
+            self._stream_broken = True
+            self._emit_unjudged(DetectorState.CALIBRATING, batch)
+            return
+        stop = self.stops[stop_id]
+        if self._stream_broken:
+            self._fresh_stream(stop)
+            self._stream_broken = False
+        if not len(batch):
+            return  # nothing new: the previous verdict stands
+        self._judge(stop, batch)
+
+    def _stop_for(self, stop_id: int) -> _Stop:
+        stop = self.stops.get(stop_id)
+        if stop is None:
+            stop = _Stop(stop_id, Detector(self.params, refit="async"))
+            self.stops[stop_id] = stop
+            _log.info("event=calibrating robot=%s stop=%d calibration_s=%g reason=new_stop",
+                      self.robot, stop_id, self.params.calibration_s)
+        return stop
+
+    def _fresh_stream(self, stop: _Stop) -> None:
+        """Keep the stop's model, forget its stream (history refilled before judging)."""
+        old = stop.detector
+        self._cancel_refit(stop)
+        self._cancel_calibration(stop)
+        if old.model_ is None or old.fault_ is not None:
+            old.reset()  # a calibration with a hole in it, or a latched fault: start over
+            return
+        fresh = Detector(self.params, refit="async", motor_share=old.motor_share)
+        # The same hand-over as load_detector(resume=False): model, calm model, counters.
+        fresh.model_ = old.model_
+        fresh.roughness_ = old.roughness_
+        fresh.refits_ = old.refits_
+        stop.detector = fresh
+
+    def _recalibrate_now(self, stop_id: int | None) -> None:
+        target = stop_id if stop_id is not None else self._last_stop_id
+        if target is None:
+            _log.warning("event=recalibration_ignored robot=%s reason=no_stop_visited_yet",
+                         self.robot)
+            return
+        stop = self.stops.get(target)
+        if stop is not None:
+            self._cancel_refit(stop)
+            self._cancel_calibration(stop)
+        self.stops[target] = _Stop(target, Detector(self.params, refit="async"))
+        self._remove_model_file(target)
+        self._stream_broken = True
+        _log.warning("event=recalibration robot=%s stop=%d reason=operator", self.robot, target)
+
+    # ----------------------------------------------------------------- judging
+    def _judge(self, stop: _Stop, batch: SampleBatch) -> None:
+        torque, seq = batch.torque_nm, batch.seq
+        if stop.needs_calibration:
+            ready = self._calibration_step(stop, batch)
+            if ready is None:
+                self._emit_unjudged(DetectorState.CALIBRATING, batch)
+                return
+            torque, seq = ready  # the samples that waited for the fit, this batch's last
+        detector = stop.detector
+        verdicts = detector.process(torque)
+        n = len(verdicts)
+        self.samples_processed += n
+        state = DetectorState(int(verdicts["state"][-1]))
+        self._after_process(stop)
+        safe_rows = verdicts["safe"].copy()
+        reported_state = state
+        hold = self._hold_left > 0
+        self._hold_left = max(0, self._hold_left - n)
+        if stop.on_probation and self._check_probation(stop, verdicts):
+            return  # model refused: the stop calibrates afresh from the next batch
+        if hold or stop.on_probation:
+            safe_rows[:] = False
+            if state in (DetectorState.MONITORING, DetectorState.UPDATING):
+                reported_state = DetectorState.CALIBRATING
+        self._emit_judged(stop, seq, batch.read_monotonic_s, verdicts, safe_rows, reported_state)
+
+    def _calibration_step(self, stop: _Stop,
+                          batch: SampleBatch) -> tuple[np.ndarray, np.ndarray] | None:
+        """Collect C samples, fit them in the pool; once fitted, return the samples
+        that arrived meanwhile (to judge with the new detector), else None."""
+        stop.waiting_torque.append(batch.torque_nm)
+        stop.waiting_seq.append(batch.seq)
+        needed = self.params.calibration_samples
+        if stop.calibration_future is None:
+            if sum(len(t) for t in stop.waiting_torque) < needed:
+                return None
+            data = np.concatenate(stop.waiting_torque)
+            seq = np.concatenate(stop.waiting_seq)
+            stop.calibration_data = data[:needed]
+            stop.waiting_torque, stop.waiting_seq = [data[needed:]], [seq[needed:]]
+            stop.calibration_future = self.fit_pool.submit(
+                calibrated_detector, self.params, stop.calibration_data)
+            _log.info("event=calibration_fit robot=%s stop=%d samples=%d last_seq=%d",
+                      self.robot, stop.stop_id, needed, int(seq[needed - 1]))
+            return None
+        if not stop.calibration_future.done():
+            return None
+        try:
+            stop.detector = stop.calibration_future.result()
+        except Exception as error:  # a broken worker process: fit here instead
+            _log.error("event=calibration_worker_failed robot=%s stop=%d error=%r "
+                       "action=fit_in_process", self.robot, stop.stop_id, repr(error))
+            stop.detector = calibrated_detector(self.params, stop.calibration_data)
+        self.samples_processed += needed
+        torque = np.concatenate(stop.waiting_torque)
+        seq = np.concatenate(stop.waiting_seq)
+        stop.calibration_future = stop.calibration_data = None
+        stop.waiting_torque, stop.waiting_seq = [], []
+        return torque, seq
+
+    def _cancel_calibration(self, stop: _Stop) -> None:
+        if stop.calibration_future is not None:
+            stop.calibration_future.cancel()  # a running fit finishes in its worker, unused
+        stop.calibration_future = stop.calibration_data = None
+        stop.waiting_torque, stop.waiting_seq = [], []
+
+    def _after_process(self, stop: _Stop) -> None:
+        """Start a requested refit; save a model that has just been calibrated."""
+        detector = stop.detector
+        if detector.fault_ is not None and not stop.fault_logged:
+            stop.fault_logged = True  # a latched calibration fault: logged once
+            _log.error("event=fault robot=%s stop=%d reason=%r", self.robot, stop.stop_id,
+                       str(detector.fault_))
+        if (not stop.saved and detector.model_ is not None
+                and detector.state_ != DetectorState.CALIBRATING and detector.fault_ is None):
+            self.model_fits += 1
+            _log.info("event=calibrated robot=%s stop=%d threshold=%.4g", self.robot,
+                      stop.stop_id, detector.threshold_)
+            self._save(stop)
+        request = detector.pending_refit
+        if request is not None and stop.refit_future is None:
+            stop.refit_request = request
+            stop.refit_future = self.fit_pool.submit(request.fit)
+            _log.info("event=refit_started robot=%s stop=%d kind=%s", self.robot, stop.stop_id,
+                      request.kind)
+
+    def _check_probation(self, stop: _Stop, verdicts: np.ndarray) -> bool:
+        """Advance a loaded model's check; True if it failed (and was dropped)."""
+        judged = verdicts["state"] != DetectorState.CALIBRATING
+        if not judged.any():
+            return False
+        rows = verdicts[judged]
+        distance = rows["relative_distance"]
+        peak = float(np.nanmax(distance)) if np.isfinite(distance).any() else math.inf
+        stop.probation_peak = max(stop.probation_peak, peak)
+        failed = bool(rows["anomaly"].any() or (rows["state"] == DetectorState.FAULT).any()
+                      or stop.probation_peak > 1.0)
+        if failed:
+            _log.warning("event=model_check_failed robot=%s stop=%d peak_relative_distance=%.3g "
+                         "action=recalibrate", self.robot, stop.stop_id, stop.probation_peak)
+            self._cancel_refit(stop)
+            self.stops[stop.stop_id] = _Stop(stop.stop_id, Detector(self.params, refit="async"))
+            self._stream_broken = True
+            self._emit_unjudged(DetectorState.CALIBRATING)
+            return True
+        stop.probation_left -= int(judged.sum())
+        if stop.probation_left <= 0:
+            stop.on_probation = False
+            _log.info("event=model_trusted robot=%s stop=%d peak_relative_distance=%.3g",
+                      self.robot, stop.stop_id, stop.probation_peak)
+        return False
+
+    # ------------------------------------------------------------------ refits
+    def _poll_refits(self) -> None:
+        for stop in self.stops.values():
+            future = stop.refit_future
+            if future is None or not future.done():
+                continue
+            request, stop.refit_future, stop.refit_request = stop.refit_request, None, None
+            try:
+                model: GmmModel = future.result()
+                stop.detector.install(model, request)
+            except (CalibrationError, DetectorError) as error:
+                stop.detector.discard_refit(error)
+                _log.warning("event=refit_failed robot=%s stop=%d reason=%r", self.robot,
+                             stop.stop_id, str(error))
+                continue
+            self.model_fits += 1
+            _log.info("event=refit_installed robot=%s stop=%d kind=%s refits=%d", self.robot,
+                      stop.stop_id, request.kind, stop.detector.refits_)
+            stop.saved = False
+            self._save(stop)
+
+    def _cancel_refit(self, stop: _Stop) -> None:
+        if stop.refit_future is not None:
+            stop.refit_future.cancel()  # a running fit finishes in its thread, unused
+            stop.refit_future = None
+            stop.refit_request = None
+        if stop.detector.pending_refit is not None:
+            stop.detector.discard_refit()
+
+    def _discard_refits(self, reason: str) -> None:
+        for stop in self.stops.values():
+            if stop.refit_future is not None or stop.detector.pending_refit is not None:
+                _log.info("event=refit_dropped robot=%s stop=%d reason=%r", self.robot,
+                          stop.stop_id, reason)
+                self._cancel_refit(stop)
+
+    # ------------------------------------------------------------ model files
+    def _save(self, stop: _Stop) -> None:
+        if self.models_dir is None:
+            stop.saved = True
+            return
+        path = model_path(self.models_dir, self.robot, stop.stop_id)
+        temporary = path.with_name(path.name + ".tmp")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            save_detector(stop.detector, temporary)
+            os.replace(temporary, path)  # atomic: a reader sees the old or the new file
+        except (OSError, ModelFileError) as error:
+            _log.error("event=model_save_failed robot=%s stop=%d file=%s reason=%r",
+                       self.robot, stop.stop_id, path, str(error))
+            stop.saved = True  # tried once for this change; the next change tries again
+            return
+        stop.saved = True
+        self.saves += 1
+        _log.info("event=model_saved robot=%s stop=%d file=%s", self.robot, stop.stop_id, path)
+
+    def _remove_model_file(self, stop_id: int) -> None:
+        if self.models_dir is None:
+            return
+        try:
+            model_path(self.models_dir, self.robot, stop_id).unlink(missing_ok=True)
+        except OSError as error:
+            _log.error("event=model_remove_failed robot=%s stop=%d reason=%r", self.robot,
+                       stop_id, str(error))
+
+    # ----------------------------------------------------------------- outputs
+    def _counters(self) -> dict:
+        return {
+            "model_updates": min(self.model_fits, 0xFFFF_FFFF),
+            "samples_processed": self.samples_processed,
+            "samples_lost": self.samples_lost,
+        }
+
+    def _emit_unjudged(self, state: DetectorState, batch: SampleBatch | None = None) -> None:
+        """A not-safe verdict for samples no detector judged (moving, arriving, link down)."""
+        stop_id = self._stop_id if self._stop_id is not None else 0
+        status = RobotStatus(state=state, stop_id=stop_id, motor_contribution=_NAN4,
+                             **self._counters())
+        if batch is None:
+            self._set_output(status, None, None, cause_index=None)
+        else:
+            self._set_output(status, batch.seq, batch.read_monotonic_s, cause_index=None)
+
+    def _emit_judged(self, stop: _Stop, seq: np.ndarray, read_monotonic_s: float,
+                     verdicts: np.ndarray, safe_rows: np.ndarray, state: DetectorState) -> None:
+        last = verdicts[-1]
+        anomaly_rows = verdicts["anomaly"]
+        status = RobotStatus(
+            anomaly=bool(anomaly_rows.any()),
+            safe_to_proceed=bool(safe_rows.all()),
+            relative_distance=float(last["relative_distance"]),
+            state=state,
+            stop_id=stop.stop_id,
+            motor_contribution=tuple(float(v) for v in last["motor_share"]),
+            **self._counters(),
+        )
+        # The sample that changed the verdict: the first row that differs from it.
+        before = self._output.verdict
+        changed = ((safe_rows != before[0]) | (anomaly_rows != before[1])
+                   | (verdicts["state"] != int(before[2])))
+        cause = int(np.argmax(changed)) if changed.any() else len(verdicts) - 1
+        self._set_output(status, seq, read_monotonic_s, cause_index=cause)
+
+    def _set_output(self, status: RobotStatus, seq: np.ndarray | None,
+                    read_monotonic_s: float | None, cause_index: int | None) -> None:
+        previous = self._output
+        if status.state == DetectorState.FAULT and previous.status.state != DetectorState.FAULT:
+            _log.error("event=fault robot=%s stop=%d reason=detector_fault "
+                       "(non-finite or frozen torques, or unusable calibration)",
+                       self.robot, status.stop_id)
+        changed = previous.verdict != (status.safe_to_proceed, status.anomaly, status.state)
+        cause_seq = newest_seq = read_s = None
+        if seq is not None and len(seq):
+            newest_seq = int(seq[-1])
+            read_s = read_monotonic_s
+            if changed:
+                index = cause_index if cause_index is not None else len(seq) - 1
+                cause_seq = int(seq[index])
+        evaluated = status.samples_processed - previous.status.samples_processed
+        self._output = PipelineOutput(status, self._evaluated_seq, evaluated, cause_seq,
+                                      newest_seq, read_s)

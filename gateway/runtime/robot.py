@@ -1,0 +1,237 @@
+"""One robot's task: PLC source -> detector pipeline -> PLC sink and OPC-UA flags.
+
+:class:`RobotRuntime` runs three asyncio tasks joined by explicit hand-offs:
+
+- **reader**: iterates the source's events (a batch every ``poll_interval_s``,
+  LinkDown/LinkUp) into an unbounded queue, so polling never waits for the
+  detector: a slow step (the first calibration fit) only delays judging,
+  never reading, and the PLC's 512-sample ring is drained on time;
+- **judge**: takes every queued event, hands them to the
+  :class:`~gateway.runtime.pipeline.RobotPipeline` (in the loop: a 50 ms
+  batch costs well under a millisecond, and every fit runs in the pipeline's
+  worker process) and keeps the newest output; a changed verdict (safe,
+  anomaly, state) wakes the writer at once;
+- **writer**: one ADS write of ST_GatewayStatus every ``write_interval_s``
+  and at once on a verdict change, then the same status (with the heartbeat
+  just written) to the OPC-UA flag server and the metrics.
+
+:meth:`RobotRuntime.finish` (shutdown) stops the tasks and writes a last
+not-safe verdict (OFFLINE) to the PLC.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import logging
+import time
+from collections.abc import Callable
+
+from gateway.config import RobotConfig
+from gateway.opcua_server import FlagServer, FlagServerError
+from gateway.plc import LinkDown, LinkUp, PlcLinkError, RobotLink, SampleBatch, SourceEvent
+from gateway.plc.layout import GatewayStatusRecord
+from gateway.runtime.metrics import GatewayMetrics
+from gateway.runtime.pipeline import PipelineOutput, RobotPipeline
+from gateway.status import DetectorState, RobotStatus
+
+__all__ = ["RobotRuntime", "WriteObserver"]
+
+_log = logging.getLogger("gateway.runtime")
+
+#: Called after every successful write with (robot, record written, status published).
+WriteObserver = Callable[[str, GatewayStatusRecord, RobotStatus], None]
+
+
+class RobotRuntime:
+    """Source, pipeline and sinks of one robot (see the module docstring).
+
+    ``sample_period_s`` is the PLC's sample period in wall-clock seconds
+    (10 ms; less against a mock PLC run with ``--speed``), used only for the
+    latency estimate.
+    """
+
+    def __init__(
+        self,
+        config: RobotConfig,
+        pipeline: RobotPipeline,
+        link: RobotLink,
+        metrics: GatewayMetrics,
+        flags: FlagServer | None = None,
+        *,
+        sample_period_s: float = 0.01,
+        on_write: WriteObserver | None = None,
+    ) -> None:
+        self.config = config
+        self.name = config.name
+        self.pipeline = pipeline
+        self.link = link
+        self.metrics = metrics
+        self.flags = flags
+        self.sample_period_s = sample_period_s
+        self.on_write = on_write
+        self.output: PipelineOutput = pipeline.output
+        self.last_record: GatewayStatusRecord | None = None
+        self._queue: asyncio.Queue[SourceEvent] = asyncio.Queue()
+        self._changed = asyncio.Event()
+        self._change: PipelineOutput | None = None  # a verdict change not yet written
+        self._observed: PipelineOutput | None = None  # output whose latency was observed
+        self._write_failing = False
+        self._reconnects = 0
+        self._tasks: list[asyncio.Task] = []
+
+    # ------------------------------------------------------------------ public
+    def request_recalibration(self) -> None:
+        """Drop the current stop's model and calibrate afresh (OPC-UA Recalibrate)."""
+        _log.warning("event=recalibration_requested robot=%s source=opcua", self.name)
+        self.pipeline.request_recalibration()
+
+    async def run(self) -> None:
+        """Run until cancelled; an unexpected error in one task ends the others."""
+        async with asyncio.TaskGroup() as group:
+            self._tasks = [
+                group.create_task(self._read(), name=f"read-{self.name}"),
+                group.create_task(self._judge(), name=f"judge-{self.name}"),
+                group.create_task(self._write_loop(), name=f"write-{self.name}"),
+            ]
+
+    async def finish(self) -> None:
+        """Write a last not-safe verdict (OFFLINE) and close the link."""
+        final = RobotStatus(state=DetectorState.OFFLINE, stop_id=self.output.status.stop_id,
+                            samples_processed=self.output.status.samples_processed,
+                            samples_lost=self.output.status.samples_lost,
+                            model_updates=self.output.status.model_updates)
+        try:
+            record = await asyncio.wait_for(self.link.sink.write_final_unsafe(), timeout=2.0)
+        except (PlcLinkError, TimeoutError) as error:
+            _log.error("event=final_write_failed robot=%s error=%r", self.name, str(error))
+        else:
+            self.last_record = record
+            _log.info("event=final_write robot=%s heartbeat=%d state=OFFLINE safe=0",
+                      self.name, record.heartbeat)
+            await self._publish(dataclasses.replace(final, heartbeat=record.heartbeat), record)
+        try:
+            await asyncio.wait_for(self.link.aclose(), timeout=2.0)
+        except (PlcLinkError, TimeoutError, OSError) as error:
+            _log.warning("event=link_close_failed robot=%s error=%r", self.name, str(error))
+        self.pipeline.close()
+
+    # ------------------------------------------------------------------ reader
+    async def _read(self) -> None:
+        async for event in self.link.source.batches():
+            if isinstance(event, LinkDown):
+                self.metrics.link_outages.labels(self.name).inc()
+                _log.error("event=link_down robot=%s error=%r", self.name, str(event.error))
+            elif isinstance(event, LinkUp):
+                self.metrics.reconnects.labels(self.name).inc(
+                    max(0, event.reconnects - self._reconnects))
+                self._reconnects = event.reconnects
+                _log.warning("event=link_up robot=%s reconnects=%d", self.name, event.reconnects)
+            self._queue.put_nowait(event)
+
+    # ------------------------------------------------------------------- judge
+    async def _judge(self) -> None:
+        while True:
+            events = [await self._queue.get()]
+            before = self.output
+            while True:
+                await asyncio.sleep(0)  # let a due write go first
+                while not self._queue.empty():
+                    events.append(self._queue.get_nowait())
+                started_s = time.monotonic()
+                output = self.pipeline.handle(events)
+                took_s = time.monotonic() - started_s
+                if took_s > self.config.write_interval_s:
+                    _log.warning("event=slow_step robot=%s events=%d took_ms=%.0f", self.name,
+                                 len(events), 1000 * took_s)
+                lost = sum(e.lost for e in events if isinstance(e, SampleBatch))
+                if lost:
+                    self.metrics.samples_lost.labels(self.name).inc(lost)
+                if self._queue.empty():
+                    break
+                # A slow step (a calibration fit) left a backlog: judge it before
+                # publishing, so no verdict goes out that is older than the PLC's
+                # stale limit (FB_AnomalyGate: nMaxSeqLag) while claiming MONITORING.
+                events = []
+            self.output = output
+            processed = output.status.samples_processed - before.status.samples_processed
+            if processed > 0:
+                self.metrics.samples_processed.labels(self.name).inc(processed)
+            fits = output.status.model_updates - before.status.model_updates
+            if fits > 0:
+                self.metrics.model_fits.labels(self.name).inc(fits)
+            if output.verdict != before.verdict:
+                _log.info("event=verdict robot=%s stop=%d state=%s safe=%d anomaly=%d "
+                          "relative_distance=%.3f seq=%s", self.name, output.status.stop_id,
+                          output.status.state.name, output.status.safe_to_proceed,
+                          output.status.anomaly, output.status.relative_distance,
+                          output.evaluated_seq)
+                if output.cause_seq is not None:
+                    self._change = output
+                self._changed.set()
+
+    # ------------------------------------------------------------------ writer
+    async def _write_loop(self) -> None:
+        interval_s = self.config.write_interval_s
+        next_due_s = time.monotonic()
+        while True:
+            wait_s = next_due_s - time.monotonic()
+            if wait_s > 0 and not self._changed.is_set():
+                try:
+                    await asyncio.wait_for(self._changed.wait(), wait_s)
+                except TimeoutError:
+                    pass
+            self._changed.clear()
+            late_s = time.monotonic() - next_due_s
+            if late_s > interval_s:
+                _log.warning("event=write_late robot=%s late_ms=%.0f", self.name, 1000 * late_s)
+            await self._write_once()
+            if time.monotonic() >= next_due_s:
+                # Fixed-rate schedule; after a stall start afresh instead of bursting.
+                next_due_s = max(next_due_s + interval_s, time.monotonic())
+
+    async def _write_once(self) -> None:
+        output = self.output
+        try:
+            record = await self.link.sink.write(output.status, output.evaluated_seq or 0)
+        except PlcLinkError as error:
+            self.metrics.write_failures.labels(self.name).inc()
+            if not self._write_failing:
+                self._write_failing = True
+                _log.error("event=write_failed robot=%s error=%r", self.name, str(error))
+            return
+        written_s = time.monotonic()
+        if self._write_failing:
+            self._write_failing = False
+            _log.warning("event=write_restored robot=%s heartbeat=%d", self.name,
+                         record.heartbeat)
+        self.last_record = record
+        self._observe_latency(output, written_s)
+        status = dataclasses.replace(output.status, heartbeat=record.heartbeat)
+        await self._publish(status, record)
+
+    def _observe_latency(self, output: PipelineOutput, written_s: float) -> None:
+        if output.newest_seq is not None and output is not self._observed:
+            self._observed = output
+            self.metrics.sample_to_write.labels(self.name).observe(
+                written_s - output.read_monotonic_s)
+        change, self._change = self._change, None
+        if change is not None and change.cause_seq is not None:
+            age_s = ((change.newest_seq - change.cause_seq) % 2**32 * self.sample_period_s
+                     + written_s - change.read_monotonic_s)
+            self.metrics.verdict_change_latency.labels(self.name).observe(age_s)
+
+    async def _publish(self, status: RobotStatus, record: GatewayStatusRecord) -> None:
+        m = self.metrics
+        m.safe.labels(self.name).set(int(status.safe_to_proceed))
+        m.anomaly.labels(self.name).set(int(status.anomaly))
+        m.state.labels(self.name).set(int(status.state))
+        m.relative_distance.labels(self.name).set(status.relative_distance)
+        m.stop_id.labels(self.name).set(status.stop_id)
+        if self.flags is not None:
+            try:
+                await self.flags.publish(self.name, status)
+            except FlagServerError as error:
+                _log.error("event=opcua_publish_failed robot=%s error=%r", self.name, str(error))
+        if self.on_write is not None:
+            self.on_write(self.name, record, status)

@@ -1,0 +1,190 @@
+"""Fixtures of the runtime tests: simulated torques, a short gust recording, free addresses.
+
+Addresses 127.0.0.100..129 belong to these tests (one per mock PLC and
+gateway); ports are asked from the OS.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import re
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gateway.recordings import read_labels, read_recording
+
+_ADDRESSES = itertools.cycle(f"127.0.0.{x}" for x in range(100, 130))
+
+
+def next_address() -> str:
+    """A loopback address of this suite (127.0.0.100..129), round robin."""
+    return next(_ADDRESSES)
+
+
+def free_port(ip: str) -> int:
+    with socket.socket() as probe:
+        probe.bind((ip, 0))
+        return probe.getsockname()[1]
+
+
+@dataclass(frozen=True)
+class Simulated:
+    path: Path
+    time_s: np.ndarray
+    torque: np.ndarray
+    labels: list[tuple[float, float]]
+    calibration_s: float
+
+
+def _simulate(folder: Path, scenario: str, hours: float, seed: int) -> Simulated:
+    path = folder / f"{scenario}.csv"
+    subprocess.run([sys.executable, "-m", "plc_mock", "simulate", "--scenario", scenario,
+                    "--hours", str(hours), "--seed", str(seed), "--out", str(path)],
+                   check=True, capture_output=True, timeout=120)
+    rec = read_recording(path)
+    return Simulated(path, rec.time_s, rec.torque, read_labels(path.with_suffix(".log")),
+                     rec.calibration_s)
+
+
+@pytest.fixture(scope="session")
+def calm_torques(tmp_path_factory) -> Simulated:
+    """80 s of the simulated robot at rest, no wind."""
+    return _simulate(tmp_path_factory.mktemp("calm"), "calm", 80 / 3600, 3)
+
+
+@pytest.fixture(scope="session")
+def gust_recording(tmp_path_factory) -> Simulated:
+    """gust-cycles compressed to 144 s: calm calibration, a gust at ~33-55 s, another at ~88 s."""
+    return _simulate(tmp_path_factory.mktemp("gust"), "gust-cycles", 0.04, 7)
+
+
+# --------------------------------------------------------------------------- processes
+
+GATEWAY_STATUS = struct.Struct("<IIBBhf")  # ST_GatewayStatus, INTERFACES.md section 3
+
+
+def write_config(folder: Path, ip: str, *, models: Path | None = None, opcua_port: int,
+                 metrics_port: int, extra: str = "") -> Path:
+    """A gateway config for one robot on the mock PLC at ``ip`` (OPC-UA None, read-only)."""
+    path = folder / "gateway.toml"
+    path.write_text(f"""
+[opcua]
+endpoint = "opc.tcp://{ip}:{opcua_port}/cdpr-gateway"
+allow_insecure_read = true
+security_policies = []
+
+[detector]
+calibration_s = 10.0
+
+[[robots]]
+name = "cdpr1"
+ip = "{ip}"
+
+[metrics]
+host = "{ip}"
+port = {metrics_port}
+
+[models]
+directory = "{models or folder / 'models'}"
+{extra}
+""", encoding="utf-8")
+    return path
+
+
+class GatewayProcess:
+    """``cdpr-gateway run`` in a subprocess; its stderr (the log) is collected line by line."""
+
+    def __init__(self, *args: str) -> None:
+        self.process = subprocess.Popen(
+            [sys.executable, "-c", "from gateway.cli import main; main()", "run", *args],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self.lines: list[str] = []
+        self._changed = threading.Condition()
+        self._pumps = [threading.Thread(target=self._pump, args=(stream,), daemon=True)
+                       for stream in (self.process.stderr, self.process.stdout)]
+        for pump in self._pumps:
+            pump.start()
+
+    def _pump(self, stream) -> None:
+        for line in stream:
+            with self._changed:
+                self.lines.append(line.rstrip("\n"))
+                self._changed.notify_all()
+
+    @property
+    def log(self) -> str:
+        return "\n".join(self.lines)
+
+    def wait_for_line(self, pattern: str, timeout_s: float) -> str:
+        """The first log line matching ``pattern``; AssertionError with the log if none in time."""
+        regex = re.compile(pattern)
+        deadline = time.monotonic() + timeout_s
+        with self._changed:
+            while True:
+                for line in self.lines:
+                    if regex.search(line):
+                        return line
+                left = deadline - time.monotonic()
+                if left <= 0 or self.process.poll() is not None and not self._pumps_alive():
+                    raise AssertionError(f"no log line matching {pattern!r}; log:\n{self.log}")
+                self._changed.wait(min(left, 0.5))
+
+    def _pumps_alive(self) -> bool:
+        return any(p.is_alive() for p in self._pumps)
+
+    def terminate(self, timeout_s: float = 20.0) -> int:
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+        try:
+            code = self.process.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            code = self.process.wait(5)
+        for pump in self._pumps:
+            pump.join(5)
+        return code
+
+    def __enter__(self) -> GatewayProcess:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.terminate()
+
+
+@pytest.fixture(scope="session")
+def gateway_config():
+    """Factory: ``write_config(folder, ip, opcua_port=..., metrics_port=..., models=None)``."""
+    return write_config
+
+
+@pytest.fixture(scope="session")
+def addresses():
+    """``next_address()`` and ``free_port(ip)`` of this suite."""
+    return next_address, free_port
+
+
+@pytest.fixture(scope="module")
+def start_gateway():
+    """Factory: ``start(*run_args)`` -> GatewayProcess; all are stopped at the module's end."""
+    started: list[GatewayProcess] = []
+
+    def start(*args: str) -> GatewayProcess:
+        process = GatewayProcess(*args)
+        started.append(process)
+        return process
+
+    yield start
+    for process in started:
+        process.terminate()

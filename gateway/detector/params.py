@@ -131,13 +131,13 @@ PARAM_HELP: dict[str, str] = {
     "rebaseline_calm_s": "adaptive: calm this long while raised -> re-baseline, s (20)",
     "guard_s": "adaptive: no drift update within this long of an anomaly, s (30)",
     "drift_confirm_s": "adaptive: in the update band this long before a drift update, s (5)",
-    "fast_S": "adaptive: also flag when the mean of the last fast_S samples > 1 (0 = off)",
+    "fast_S": "also flag when the mean of the last fast_S samples > 1 (adaptive 25; 0 = off)",
 }
 
 #: Per-method defaults that differ from the dataclass defaults. The adaptive
 #: values are justified in docs/DETECTOR.md.
 _METHOD_DEFAULTS: dict[str, dict[str, object]] = {
-    "adaptive": {"threshold_mode": "held-out"},
+    "adaptive": {"threshold_mode": "held-out", "fast_S": 25},
     "paper": {},
     "no-update": {},
     "power": {},

@@ -14,7 +14,8 @@ Methods (``params_for(method)``; docs/DETECTOR.md has the details):
 * ``adaptive`` (default): the paper's distance with a held-out threshold,
   drift updates only on calm data far from any anomaly, and re-baselining
   when the signal has been calm for a while during an anomaly (a new
-  equilibrium after a gust rather than wind).
+  equilibrium after a gust rather than wind), and a 25-sample quick look
+  that flags the onset of a gust sooner.
 
 Offline use::
 

@@ -25,6 +25,7 @@ import logging
 import math
 import os
 import sys
+import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -188,9 +189,11 @@ def local_client(workers: int) -> Iterator[object]:
     GIL, so threads would not scale (docs/SWEEP.md)."""
     from distributed import Client, LocalCluster
 
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                      dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
-            Client(cluster) as client:
+    with warnings.catch_warnings():  # its HTTP port taken by another cluster: it takes another
+        warnings.filterwarnings("ignore", message="Port .* is already in use")
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                               dashboard_address=None, silence_logs=logging.ERROR)
+    with cluster, Client(cluster) as client:
         yield client
 
 
@@ -199,7 +202,7 @@ def _remote_client(address: str) -> Iterator[object]:
     from distributed import Client
 
     try:
-        client = Client(address, timeout="10s")
+        client = Client(address, timeout="5s")
     except OSError as error:
         raise click.ClickException(f"--scheduler {address}: cannot connect: {error}") from None
     with client:

@@ -166,6 +166,7 @@ class Detector:
         self.roughness_: RoughnessModel | None = None
         self.fault_: DetectorError | None = None
         self.pending_refit: RefitRequest | None = None
+        self.last_refit_error_: Exception | None = None
         self.n_seen_ = 0
         self.refits_ = 0
         self.refit_log_: list[tuple[int, str]] = []  # (sample index, kind)
@@ -248,6 +249,7 @@ class Detector:
     def discard_refit(self, error: Exception | None = None) -> None:
         """Drop the pending refit (its fit failed); keep the old model."""
         self.pending_refit = None
+        self.last_refit_error_ = error
         if self.state_ == DetectorState.UPDATING:
             self.state_ = DetectorState.MONITORING
 
@@ -395,7 +397,7 @@ class Detector:
             band = (moving > 1.0 - p.gamma) & (moving < 1.0) & ~fault
             trigger = band & (since_refit >= p.samples(p.refit_holdoff_s))
         elif p.method == "adaptive":
-            calm_run = self._calm(extended, n, fault)
+            calm_run, rough_history = self._calm(extended, n, fault)
             c = p.calibration_samples
             in_band = (moving > 1.0 - p.gamma) & ~anomaly
             band_run = _run_lengths(in_band, self._band_run)
@@ -450,7 +452,7 @@ class Detector:
         if calm_run is not None:
             self._calm_run = int(calm_run[used - 1])
             length = p.samples(p.calm_average_s)
-            self._rough_history = self._rough_history_next[: used + length - 1][-(length - 1) :] \
+            self._rough_history = rough_history[: used + length - 1][-(length - 1) :] \
                 if length > 1 else self._rough_history
         self.n_seen_ += used
         if hits.size:
@@ -458,18 +460,19 @@ class Detector:
             self._request_refit(kind)
         return used
 
-    def _calm(self, extended: np.ndarray, n: int, fault: np.ndarray) -> np.ndarray:
-        """Run length of calm samples ending at each sample of the chunk."""
+    def _calm(self, extended: np.ndarray, n: int,
+              fault: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Run length of calm samples ending at each sample of the chunk, and
+        the roughness history extended by the chunk (to carry forward)."""
         p = self.params
         length = p.samples(p.calm_window_s)
         average = p.samples(p.calm_average_s)
         z = self.roughness_.standardise(extended[extended.shape[0] - n - length + 1 :])
         power = roughness_power(high_pass(z, length), self.roughness_.precision_cholesky)
         history = np.concatenate((self._rough_history, quantise(power)))
-        self._rough_history_next = history
         rough = sliding_mean(history, average)
         calm = (rough <= self.roughness_.threshold) & ~fault & np.isfinite(power)
-        return _run_lengths(calm, self._calm_run)
+        return _run_lengths(calm, self._calm_run), history
 
     def _keep_clean_windows(self, extended: np.ndarray, n: int, used: int,
                             anomaly: np.ndarray) -> None:
@@ -496,7 +499,7 @@ class Detector:
         if self.refit == "sync":
             try:
                 model = request.fit()
-            except CalibrationError:
-                self.discard_refit()
+            except CalibrationError as error:
+                self.discard_refit(error)
                 return
             self.install(model, request)

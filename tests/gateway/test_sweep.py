@@ -92,7 +92,8 @@ def test_existing_scheduler_with_fixed_set(recordings, cluster, tmp_path):
                  "--param", "S=50,100", "--set", "refit_holdoff_s=20", "--json", str(report))
     assert done.returncode == 0, done.stderr
     lines = done.stdout.splitlines()  # the table, when JSON goes to a file
-    assert lines[0].split()[:4] == ["recording", "refit_holdoff_s", "S", "TP"] and len(lines) == 2 + 4
+    assert lines[0].split()[:4] == ["recording", "refit_holdoff_s", "S", "TP"]
+    assert len(lines) == 2 + 4
     doc = json.loads(report.read_text())
     assert [row["params"] for row in doc["results"]] == [
         {"refit_holdoff_s": 20.0, "S": 50}, {"refit_holdoff_s": 20.0, "S": 100}] * 2
@@ -145,3 +146,11 @@ def test_grid_is_the_cartesian_product_and_tasks_cover_it():
             tasks = plan_tasks(3, len(grid), workers, per_task)
             assert sorted(i for task in tasks for i in task) == list(range(len(grid)))
     assert plan_tasks(1, 6, 1, 2) == [[0, 3], [1, 4], [2, 5]]  # strides mix slow and fast
+
+
+def test_method_choices_are_the_detector_methods():
+    from gateway.detector import DEFAULT_METHOD, METHODS
+    from gateway.sweep import sweep_command
+
+    option = next(p for p in sweep_command.params if p.name == "method")
+    assert tuple(option.type.choices) == METHODS and option.default == DEFAULT_METHOD

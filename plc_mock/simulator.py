@@ -145,7 +145,7 @@ class CdprParameters:
     """Damping ratio of both sway modes, 1 (amplitude decays with 1/(zeta w0))."""
 
     # --- pulley friction ---
-    friction_shift_fraction: float = 0.06
+    friction_shift_fraction: float = 0.015
     """Standard deviation of the resting split after a gust, as a fraction of
     that gust's mean tension change (2-norm over the four cables), 1."""
     friction_shift_zero_probability: float = 0.3
@@ -156,11 +156,11 @@ class CdprParameters:
     # --- thermal drift of the motors (gain, fraction of torque) ---
     drift_common_rms: float = 0.0015
     """RMS of the gain drift shared by all motors (ambient, supply), fraction of torque."""
-    drift_per_motor_rms: float = 0.0008
+    drift_per_motor_rms: float = 0.0017
     """RMS of each motor's own gain drift, fraction of torque."""
     drift_components: int = 3
     """Number of slow sinusoids summed per drift signal."""
-    drift_period_range_h: tuple[float, float] = (6.0, 24.0)
+    drift_period_range_h: tuple[float, float] = (24.0, 72.0)
     """Range of the drift sinusoids' periods (log-uniform), h."""
 
     # --- drive noise ---

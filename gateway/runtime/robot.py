@@ -24,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import logging
+import math
 import time
 from collections.abc import Callable
 
@@ -38,6 +39,9 @@ from gateway.status import DetectorState, RobotStatus
 __all__ = ["RobotRuntime", "WriteObserver"]
 
 _log = logging.getLogger("gateway.runtime")
+
+#: A "safe" is written only on samples read at most this many sample periods ago.
+_MAX_EVIDENCE_SAMPLES = 50
 
 #: Called after every successful write with (robot, record written, status published).
 WriteObserver = Callable[[str, GatewayStatusRecord, RobotStatus], None]
@@ -77,6 +81,7 @@ class RobotRuntime:
         self._change: PipelineOutput | None = None  # a verdict change not yet written
         self._observed: PipelineOutput | None = None  # output whose latency was observed
         self._write_failing = False
+        self._stale_logged: PipelineOutput | None = None  # stale "safe" already logged
         self._reconnects = 0
         self._tasks: list[asyncio.Task] = []
 
@@ -192,13 +197,28 @@ class RobotRuntime:
 
     async def _write_once(self) -> None:
         output = self.output
+        status = output.status
+        if status.safe_to_proceed and not self._evidence_fresh(output):
+            # After a stall (the process was stopped, the loop blocked) the newest verdict
+            # is old: never repeat an old "safe"; the next judged batch brings it back.
+            status = dataclasses.replace(status, safe_to_proceed=False)
+            if output is not self._stale_logged:
+                self._stale_logged = output
+                _log.warning("event=stale_verdict robot=%s age_s=%.3f action=write_not_safe",
+                             self.name, time.monotonic() - output.read_monotonic_s
+                             if output.read_monotonic_s is not None else math.inf)
         try:
-            record = await self.link.sink.write(output.status, output.evaluated_seq or 0)
+            record = await self.link.sink.write(status, output.evaluated_seq or 0)
         except PlcLinkError as error:
             self.metrics.write_failures.labels(self.name).inc()
             if not self._write_failing:
                 self._write_failing = True
                 _log.error("event=write_failed robot=%s error=%r", self.name, str(error))
+            # The PLC did not get this verdict: OPC-UA and metrics must not keep showing the
+            # last one written (possibly "safe"). The heartbeat stays, so it stops rising.
+            heartbeat = self.last_record.heartbeat if self.last_record is not None else 0
+            await self._publish(dataclasses.replace(output.status, safe_to_proceed=False,
+                                                    heartbeat=heartbeat), None)
             return
         written_s = time.monotonic()
         if self._write_failing:
@@ -207,8 +227,15 @@ class RobotRuntime:
                          record.heartbeat)
         self.last_record = record
         self._observe_latency(output, written_s)
-        status = dataclasses.replace(output.status, heartbeat=record.heartbeat)
-        await self._publish(status, record)
+        await self._publish(dataclasses.replace(status, heartbeat=record.heartbeat), record)
+
+    def _evidence_fresh(self, output: PipelineOutput) -> bool:
+        """The samples behind ``output`` were read less than the PLC's stale limit ago
+        (FB_AnomalyGate nMaxSeqLag: 50 samples, 0.5 s at 1x)."""
+        if output.read_monotonic_s is None:
+            return False
+        return time.monotonic() - output.read_monotonic_s <= _MAX_EVIDENCE_SAMPLES * \
+            self.sample_period_s
 
     def _observe_latency(self, output: PipelineOutput, written_s: float) -> None:
         if output.newest_seq is not None and output is not self._observed:
@@ -221,7 +248,7 @@ class RobotRuntime:
                      + written_s - change.read_monotonic_s)
             self.metrics.verdict_change_latency.labels(self.name).observe(age_s)
 
-    async def _publish(self, status: RobotStatus, record: GatewayStatusRecord) -> None:
+    async def _publish(self, status: RobotStatus, record: GatewayStatusRecord | None) -> None:
         m = self.metrics
         m.safe.labels(self.name).set(int(status.safe_to_proceed))
         m.anomaly.labels(self.name).set(int(status.anomaly))
@@ -233,5 +260,5 @@ class RobotRuntime:
                 await self.flags.publish(self.name, status)
             except FlagServerError as error:
                 _log.error("event=opcua_publish_failed robot=%s error=%r", self.name, str(error))
-        if self.on_write is not None:
+        if self.on_write is not None and record is not None:
             self.on_write(self.name, record, status)

@@ -1,0 +1,32 @@
+"""Fixtures of the fault-matrix and soak tests: a calm recording, loopback addresses.
+
+Helpers live in ``tests/tools`` (``rel_harness.py``, ``fault_proxy.py``), put on
+``sys.path`` here since pytest runs with ``--import-mode=importlib``. Addresses
+127.0.0.140..165 belong to these tests (one per mock PLC, proxy and gateway).
+"""
+
+from __future__ import annotations
+
+import itertools
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+
+from rel_harness import calm_recording  # noqa: E402
+
+_ADDRESSES = itertools.cycle(f"127.0.0.{x}" for x in range(140, 166))
+
+
+@pytest.fixture(scope="session")
+def next_ip():
+    """``next_ip()``: a loopback address of this suite (127.0.0.140..165), round robin."""
+    return lambda: next(_ADDRESSES)
+
+
+@pytest.fixture(scope="session")
+def calm(tmp_path_factory) -> Path:
+    """Five minutes of the simulated robot at rest (replayed with --loop)."""
+    return calm_recording(tmp_path_factory.mktemp("calm"), 300)

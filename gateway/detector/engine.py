@@ -317,6 +317,7 @@ class Detector:
                 random_state=p.random_state,
                 threshold_mode=p.threshold_mode,
                 threshold_scale=p.threshold_scale,
+                greedy=p.bic_search == "greedy",
             )
         else:
             self.model_ = fit_norm(data)

@@ -40,6 +40,7 @@ class DetectorParams:
     sample_rate_hz: float = 100.0
     random_state: int = 0  # seed of every GMM fit (reproducible verdicts)
     max_iter: int = 100  # EM iterations of the calibration fit
+    bic_search: str = "greedy"  # "greedy": stop at the first K that does not lower BIC; "full"
     refit_max_iter: int = 10  # EM iterations of a model update (K > 1 trials only need to lose)
     reg_covar: float = 1e-6  # covariance regularisation, relative to the data variance
     refit_holdoff_s: float = 60.0  # least time between two model updates
@@ -84,6 +85,8 @@ class DetectorParams:
                 problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0.0 < self.gamma < 1.0:
             problems.append(f"gamma must lie in (0, 1), got {self.gamma}")
+        if self.bic_search not in ("greedy", "full"):
+            problems.append(f"bic_search must be 'greedy' or 'full', got {self.bic_search!r}")
         if self.threshold_mode not in ("in-sample", "held-out"):
             problems.append(
                 f"threshold_mode must be 'in-sample' or 'held-out', got {self.threshold_mode!r}"
@@ -119,6 +122,7 @@ PARAM_HELP: dict[str, str] = {
     "calibration_s": "calibration length in s (default: the recording's Calibracion header)",
     "random_state": "seed of the GMM fits (0)",
     "max_iter": "EM iterations of the calibration fit (100)",
+    "bic_search": "calibration K search: 'greedy' (stop when BIC stops falling) or 'full'",
     "refit_max_iter": "EM iterations of a model update (10)",
     "reg_covar": "covariance regularisation relative to the data variance (1e-6)",
     "refit_holdoff_s": "least time between model updates in s (60)",

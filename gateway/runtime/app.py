@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import multiprocessing
 import signal
@@ -49,8 +50,12 @@ def configure_logging(level: str) -> None:
     handler.setFormatter(logging.Formatter(
         "%(asctime)s.%(msecs)03d level=%(levelname)s logger=%(name)s %(message)s",
         datefmt="%Y-%m-%dT%H:%M:%S"))
+    handler.set_name("cdpr-gateway")
     root = logging.getLogger()
-    root.handlers[:] = [handler]
+    # Replace only our own handler (configure twice = one handler), keep anyone else's.
+    for old in [h for h in root.handlers if h.get_name() == "cdpr-gateway"]:
+        root.removeHandler(old)
+    root.addHandler(handler)
     root.setLevel(level.upper())
     # asyncua logs every session and subscription at INFO; keep its warnings only.
     logging.getLogger("asyncua").setLevel(max(logging.WARNING, root.level))
@@ -123,6 +128,11 @@ async def run_gateway(
                       "write_s=%g models_loaded=%s", robot.name, robot.source, robot.ip,
                       robot.ams_net_id, robot.ams_port, robot.poll_interval_s,
                       robot.write_interval_s, loaded or "none")
+        # Everything built so far (asyncua's address space: ~10^5 objects) lives as long as
+        # the process: keep it out of the garbage collector's scans, which would
+        # otherwise pause the loop for tens of milliseconds now and then.
+        gc.collect()
+        gc.freeze()
         tasks = [asyncio.create_task(r.run(), name=f"robot-{r.name}") for r in robots]
         if on_started is not None:
             on_started(robots)

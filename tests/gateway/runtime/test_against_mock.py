@@ -13,6 +13,7 @@ import asyncio
 import math
 import struct
 import time
+import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -89,12 +90,13 @@ class GustRun:
     exit_code: int | None = None
     after_exit: list[PlcView] = field(default_factory=list)
     log: str = ""
+    metrics: str = ""
     labels: list[tuple[float, float]] = field(default_factory=list)
 
 
 async def _watch(plc: Watcher, endpoint: str, run: GustRun, until_plc_s: float,
                  resume_after_s: float) -> None:
-    """Look at the PLC every ~20 ms and at the OPC-UA flags every ~50 ms until the
+    """Look at the PLC every ~30 ms and at the OPC-UA flags every ~50 ms until the
     gate has let the toolpath go again after the first gust, or ``until_plc_s``."""
     by_heartbeat: dict[int, PlcView] = {}
     done = asyncio.Event()
@@ -106,7 +108,7 @@ async def _watch(plc: Watcher, endpoint: str, run: GustRun, until_plc_s: float,
             by_heartbeat.setdefault(view.heartbeat, view)
             if view.plc_s >= until_plc_s or (view.plc_s > resume_after_s and view.may_proceed):
                 done.set()
-            await asyncio.sleep(0.02)
+            await asyncio.sleep(0.03)
 
     async def opcua() -> None:
         async with Client(endpoint, timeout=5) as client:
@@ -136,7 +138,8 @@ def gust_run(gust_recording, tmp_path_factory, gateway_config, start_gateway, ad
     next_address, free_port = addresses
     ip = next_address()
     folder = tmp_path_factory.mktemp("gust-run")
-    config = gateway_config(folder, ip, opcua_port=free_port(ip), metrics_port=free_port(ip))
+    metrics_port = free_port(ip)
+    config = gateway_config(folder, ip, opcua_port=free_port(ip), metrics_port=metrics_port)
     run = GustRun(labels=gust_recording.labels)
     gateway = start_gateway("--config", str(config), "--speed", str(SPEED))
     gateway.wait_for_line("event=robot_start", timeout_s=60)
@@ -151,6 +154,8 @@ def gust_run(gust_recording, tmp_path_factory, gateway_config, start_gateway, ad
             watcher = Watcher(plc)
             asyncio.run(_watch(watcher, endpoint, run, until_plc_s=second_s - 1.0,
                                resume_after_s=end_s))
+            with urllib.request.urlopen(f"http://{ip}:{metrics_port}/metrics", timeout=5) as r:
+                run.metrics = r.read().decode()
             run.exit_code = gateway.terminate()
             deadline = time.monotonic() + 0.3 * 3  # three heartbeat timeouts of PLC time
             while time.monotonic() < deadline:
@@ -233,3 +238,21 @@ def test_a_model_file_was_saved_for_the_stop(gust_run):
     assert "event=model_saved robot=cdpr1 stop=1" in gust_run.log
     path = Path(gust_run.log.split("event=model_saved robot=cdpr1 stop=1 file=")[1].split()[0])
     assert path.is_file() and path.name == "stop-1.npz"
+
+
+def metric(text: str, name: str) -> float:
+    """The value of one sample line ``name{robot="cdpr1"} value`` of a Prometheus scrape."""
+    for line in text.splitlines():
+        if line.startswith(name + "{") or line.startswith(name + " "):
+            return float(line.rsplit(" ", 1)[1])
+    raise AssertionError(f"{name} not in the scrape:\n{text}")
+
+
+def test_the_metrics_endpoint_counts_samples_and_latency(gust_run):
+    text = gust_run.metrics
+    processed = metric(text, "cdpr_samples_processed_total")
+    assert processed > 0.5 * gust_run.views[-1].plc_s * 100  # most samples judged
+    assert metric(text, "cdpr_samples_lost_total") == 0
+    assert metric(text, "cdpr_sample_to_write_seconds_count") > 100
+    assert metric(text, "cdpr_verdict_change_latency_seconds_count") >= 2  # safe, anomaly, ...
+    assert metric(text, "cdpr_model_fits_total") >= 1

@@ -30,10 +30,12 @@ _CHILD = """
 import resource, sys, time
 started = time.perf_counter()
 from gateway.cli import main
+import gateway.detector, gateway.recordings, gateway.scoring  # the imports evaluate makes
+imported = time.perf_counter()
 try:
     main(sys.argv[1:], standalone_mode=False)
 finally:
-    sys.stderr.write("%f %d\\n" % (time.perf_counter() - started,
+    sys.stderr.write("%f %f %d\\n" % (imported - started, time.perf_counter() - imported,
                      resource.getrusage(resource.RUSAGE_SELF).ru_maxrss))
 """
 
@@ -51,8 +53,10 @@ def _timed(fn, runs: int = RUNS) -> tuple[float, object]:
     return _median(times), result
 
 
-def _evaluate_process(path: Path, extra: list[str], env: dict) -> tuple[float, float, float]:
-    """(wall s of the whole process, in-process s, peak RSS MiB) of one evaluate."""
+def _evaluate_process(path: Path, extra: list[str],
+                      env: dict) -> tuple[float, float, float, float]:
+    """(wall s of the whole process, import s, work s after the imports,
+    peak RSS MiB) of one evaluate."""
     started = time.perf_counter()
     done = subprocess.run(
         [sys.executable, "-c", _CHILD, "evaluate", str(path), "--method", "all",
@@ -60,12 +64,12 @@ def _evaluate_process(path: Path, extra: list[str], env: dict) -> tuple[float, f
         capture_output=True, text=True, env=env, timeout=600, check=True,
     )
     wall = time.perf_counter() - started
-    inner_s, rss_kib = done.stderr.strip().splitlines()[-1].split()
-    return wall, float(inner_s), int(rss_kib) / 1024.0
+    import_s, work_s, rss_kib = done.stderr.strip().splitlines()[-1].split()
+    return wall, float(import_s), float(work_s), int(rss_kib) / 1024.0
 
 
 def _one(hours: float, workdir: Path) -> dict:
-    from gateway.detector import Detector, params_for
+    from gateway.detector import Detector, model, params_for
     from gateway.recordings import read_labels, read_recording
     from gateway.scoring import score_flags
 
@@ -85,6 +89,7 @@ def _one(hours: float, workdir: Path) -> dict:
         params = params_for(method, calibration_s=rec.calibration_s)
 
         def detect(params=params):
+            model._FIT_CACHE.clear()  # time the calibration fit on every run
             detector = Detector(params, motor_share=False)
             return detector, detector.process(rec.torque)
 
@@ -98,8 +103,12 @@ def _one(hours: float, workdir: Path) -> dict:
             "x_real_time": round(duration_s / (detect_s + score_s)),
             "refits": detector.refits_,
         }
-    share_s, _ = _timed(lambda: Detector(params_for("adaptive", calibration_s=rec.calibration_s),
-                                         motor_share=True).process(rec.torque))
+    def live_adaptive():
+        model._FIT_CACHE.clear()
+        params = params_for("adaptive", calibration_s=rec.calibration_s)
+        return Detector(params, motor_share=True).process(rec.torque)
+
+    share_s, _ = _timed(live_adaptive)
     cold = [_evaluate_process(path, ["--no-cache"], env) for _ in range(RUNS)]
     warm = [_evaluate_process(path, [], env) for _ in range(RUNS)]
     return {
@@ -111,8 +120,10 @@ def _one(hours: float, workdir: Path) -> dict:
         "adaptive_with_motor_share_s": round(share_s, 4),
         "evaluate_all_cold_wall_s": round(_median([c[0] for c in cold]), 3),
         "evaluate_all_warm_wall_s": round(_median([w[0] for w in warm]), 3),
-        "evaluate_all_warm_in_process_s": round(_median([w[1] for w in warm]), 3),
-        "evaluate_all_peak_rss_mib": round(max(c[2] for c in cold + warm), 1),
+        "evaluate_all_imports_s": round(_median([w[1] for w in warm]), 3),
+        "evaluate_all_cold_work_s": round(_median([c[2] for c in cold]), 3),
+        "evaluate_all_warm_work_s": round(_median([w[2] for w in warm]), 3),
+        "evaluate_all_peak_rss_mib": round(max(c[3] for c in cold + warm), 1),
     }
 
 
@@ -152,8 +163,11 @@ def markdown(result: dict) -> str:
             f"{rec['adaptive_with_motor_share_s']:.3f} s",
             f"- `cdpr-gateway evaluate REC --method all`, whole process: "
             f"{rec['evaluate_all_cold_wall_s']:.2f} s with `--no-cache`, "
-            f"{rec['evaluate_all_warm_wall_s']:.2f} s with the cached parse "
-            f"({rec['evaluate_all_warm_in_process_s']:.2f} s of it after interpreter start); "
+            f"{rec['evaluate_all_warm_wall_s']:.2f} s with the cached parse; of which "
+            f"imports (numpy, scipy, scikit-learn, ...) {rec['evaluate_all_imports_s']:.2f} s, "
+            f"and the work after them (parse, 4 methods, scoring, JSON) "
+            f"{rec['evaluate_all_cold_work_s']:.2f} s cold / "
+            f"{rec['evaluate_all_warm_work_s']:.2f} s cached; "
             f"peak memory {rec['evaluate_all_peak_rss_mib']:.0f} MiB",
             "",
         ]

@@ -43,6 +43,10 @@ _log = logging.getLogger("gateway.runtime")
 #: A "safe" is written only on samples read at most this many sample periods ago.
 _MAX_EVIDENCE_SAMPLES = 50
 
+#: A write slower than this many write periods outlasts FB_AnomalyGate's heartbeat timeout
+#: (tHeartbeatTimeout 300 ms = 3 writes of 100 ms): the gate holds; say so in the log.
+_SLOW_WRITE_PERIODS = 3
+
 #: Called after every successful write with (robot, record written, status published).
 WriteObserver = Callable[[str, GatewayStatusRecord, RobotStatus], None]
 
@@ -82,6 +86,7 @@ class RobotRuntime:
         self._observed: PipelineOutput | None = None  # output whose latency was observed
         self._write_failing = False
         self._stale_logged: PipelineOutput | None = None  # stale "safe" already logged
+        self._write_slow = False
         self._reconnects = 0
         self._tasks: list[asyncio.Task] = []
 
@@ -127,6 +132,8 @@ class RobotRuntime:
             if isinstance(event, LinkDown):
                 self.metrics.link_outages.labels(self.name).inc()
                 _log.error("event=link_down robot=%s error=%r", self.name, str(event.error))
+                # Tell HMIs at once; the writer's own attempt may wait out a request timeout.
+                await self._publish_unwritten(self.output.status)
             elif isinstance(event, LinkUp):
                 self.metrics.reconnects.labels(self.name).inc(
                     max(0, event.reconnects - self._reconnects))
@@ -166,13 +173,7 @@ class RobotRuntime:
             if fits > 0:
                 self.metrics.model_fits.labels(self.name).inc(fits)
             if output.verdict != before.verdict:
-                _log.info("event=verdict robot=%s stop=%d state=%s safe=%d anomaly=%d "
-                          "relative_distance=%.3f seq=%s", self.name, output.status.stop_id,
-                          output.status.state.name, output.status.safe_to_proceed,
-                          output.status.anomaly, output.status.relative_distance,
-                          output.evaluated_seq)
-                if output.cause_seq is not None:
-                    self._change = output
+                self._change = output  # logged, with its latency, when it is written
                 self._changed.set()
 
     # ------------------------------------------------------------------ writer
@@ -207,20 +208,32 @@ class RobotRuntime:
                 _log.warning("event=stale_verdict robot=%s age_s=%.3f action=write_not_safe",
                              self.name, time.monotonic() - output.read_monotonic_s
                              if output.read_monotonic_s is not None else math.inf)
+        slow_s = _SLOW_WRITE_PERIODS * self.config.write_interval_s
+        started_s = time.monotonic()
+        write = asyncio.ensure_future(self.link.sink.write(status, output.evaluated_seq or 0))
         try:
-            record = await self.link.sink.write(status, output.evaluated_seq or 0)
+            done, _ = await asyncio.wait([write], timeout=slow_s)
+            if not done:
+                # Slower than the PLC's heartbeat timeout: its gate holds already, so HMIs
+                # hear "not safe" now rather than after the request timeout.
+                if not self._write_slow:
+                    self._write_slow = True
+                    _log.error("event=write_slow robot=%s limit_ms=%.0f (the PLC's heartbeat "
+                               "timeout: its gate holds)", self.name, 1000 * slow_s)
+                await self._publish_unwritten(output.status)
+            record = await write
         except PlcLinkError as error:
             self.metrics.write_failures.labels(self.name).inc()
             if not self._write_failing:
                 self._write_failing = True
                 _log.error("event=write_failed robot=%s error=%r", self.name, str(error))
-            # The PLC did not get this verdict: OPC-UA and metrics must not keep showing the
-            # last one written (possibly "safe"). The heartbeat stays, so it stops rising.
-            heartbeat = self.last_record.heartbeat if self.last_record is not None else 0
-            await self._publish(dataclasses.replace(output.status, safe_to_proceed=False,
-                                                    heartbeat=heartbeat), None)
+            await self._publish_unwritten(output.status)
             return
         written_s = time.monotonic()
+        if self._write_slow and written_s - started_s <= slow_s:
+            self._write_slow = False
+            _log.warning("event=write_fast_again robot=%s write_ms=%.0f", self.name,
+                         1000 * (written_s - started_s))
         if self._write_failing:
             self._write_failing = False
             _log.warning("event=write_restored robot=%s heartbeat=%d", self.name,
@@ -228,6 +241,13 @@ class RobotRuntime:
         self.last_record = record
         self._observe_latency(output, written_s)
         await self._publish(dataclasses.replace(status, heartbeat=record.heartbeat), record)
+
+    async def _publish_unwritten(self, status: RobotStatus) -> None:
+        """The PLC did not get a verdict: OPC-UA and metrics must not keep showing the last
+        one written (possibly "safe"). The heartbeat stays, so it stops rising."""
+        heartbeat = self.last_record.heartbeat if self.last_record is not None else 0
+        await self._publish(dataclasses.replace(status, safe_to_proceed=False,
+                                                heartbeat=heartbeat), None)
 
     def _evidence_fresh(self, output: PipelineOutput) -> bool:
         """The samples behind ``output`` were read less than the PLC's stale limit ago
@@ -243,10 +263,19 @@ class RobotRuntime:
             self.metrics.sample_to_write.labels(self.name).observe(
                 written_s - output.read_monotonic_s)
         change, self._change = self._change, None
-        if change is not None and change.cause_seq is not None:
+        if change is None:
+            return
+        age_ms = "none"
+        if change.cause_seq is not None and change.read_monotonic_s is not None:
             age_s = ((change.newest_seq - change.cause_seq) % 2**32 * self.sample_period_s
                      + written_s - change.read_monotonic_s)
             self.metrics.verdict_change_latency.labels(self.name).observe(age_s)
+            age_ms = f"{1000 * age_s:.1f}"
+        status = change.status
+        _log.info("event=verdict robot=%s stop=%d state=%s safe=%d anomaly=%d "
+                  "relative_distance=%.3f cause_seq=%s written_after_ms=%s", self.name,
+                  status.stop_id, status.state.name, status.safe_to_proceed, status.anomaly,
+                  status.relative_distance, change.cause_seq, age_ms)
 
     async def _publish(self, status: RobotStatus, record: GatewayStatusRecord | None) -> None:
         m = self.metrics

@@ -27,7 +27,6 @@ import signal
 import time
 from dataclasses import dataclass, field
 
-import pyads
 import pytest
 from rel_harness import (
     CALIBRATING,
@@ -36,6 +35,8 @@ from rel_harness import (
     PlcView,
     PlcWatcher,
     opcua_endpoint_of,
+    press_reset,
+    proceed_after_reset,
     write_gateway_config,
 )
 
@@ -46,33 +47,6 @@ HEARTBEAT_LOST = 10
 FREEZE_S = 6.5
 RING = 512
 S_SAMPLES = 100
-
-
-def press_reset(ams_net_id: str, ip: str) -> None:
-    """The operator's reset button (GVL_IO.bReset rising edge), as an HMI would press it."""
-    plc = pyads.Connection(ams_net_id, 851, ip)
-    plc.open()
-    try:
-        plc.write_by_name("GVL_IO.bReset", True, pyads.PLCTYPE_BOOL)
-        time.sleep(0.05)
-        plc.write_by_name("GVL_IO.bReset", False, pyads.PLCTYPE_BOOL)
-    finally:
-        plc.close()
-
-
-def proceed_after_reset(plc: PlcWatcher, ams_net_id: str, ip: str, timeout_s: float) -> PlcView:
-    """Wait for a safe verdict, press reset if a fault latched (start-up stalls on a loaded
-    machine can trip the 300 ms heartbeat), and wait for bMayProceed."""
-    deadline = time.monotonic() + timeout_s
-    plc.wait_for(lambda v: v.safe, timeout_s, "a safe verdict")
-    while True:
-        view = plc.latest()
-        if view.may_proceed:
-            return view
-        if view.reason >= 10:
-            press_reset(ams_net_id, ip)
-        assert time.monotonic() < deadline, f"no bMayProceed: {view}"
-        time.sleep(0.3)
 
 
 @dataclass

@@ -34,8 +34,9 @@ import pyads
 
 from gateway.recordings import read_recording, write_recording
 
-__all__ = ["GATEWAY_STATUS", "GatewayProcess", "PlcView", "PlcWatcher", "calm_recording",
-           "free_port", "read_flags", "rss_kib", "wait_until", "write_gateway_config"]
+__all__ = ["GATEWAY_STATUS", "FlagPoller", "GatewayProcess", "PlcView", "PlcWatcher",
+           "calm_recording", "free_port", "press_reset", "proceed_after_reset", "read_flags",
+           "rss_kib", "wait_until", "write_gateway_config"]
 
 GATEWAY_STATUS = struct.Struct("<IIBBhf")  # ST_GatewayStatus (pack_mode 1, 16 bytes)
 OFFLINE, CALIBRATING, MONITORING, UPDATING, FAULT = range(5)
@@ -302,6 +303,33 @@ class PlcWatcher:
                 raise AssertionError(f"timed out after {timeout_s} s waiting for {what};"
                                      f" last view: {self.latest()}")
             time.sleep(0.005)
+
+
+def press_reset(ams_net_id: str, ip: str) -> None:
+    """The operator's reset button (GVL_IO.bReset rising edge), as an HMI would press it."""
+    plc = pyads.Connection(ams_net_id, 851, ip)
+    plc.open()
+    try:
+        plc.write_by_name("GVL_IO.bReset", True, pyads.PLCTYPE_BOOL)
+        time.sleep(0.05)
+        plc.write_by_name("GVL_IO.bReset", False, pyads.PLCTYPE_BOOL)
+    finally:
+        plc.close()
+
+
+def proceed_after_reset(plc: PlcWatcher, ams_net_id: str, ip: str, timeout_s: float) -> PlcView:
+    """Wait for a safe verdict, press reset if a fault latched (start-up stalls on a loaded
+    machine can trip the 300 ms heartbeat), and wait for bMayProceed."""
+    deadline = time.monotonic() + timeout_s
+    plc.wait_for(lambda v: v.safe, timeout_s, "a safe verdict")
+    while True:
+        view = plc.latest()
+        if view.may_proceed:
+            return view
+        if view.reason >= 10:
+            press_reset(ams_net_id, ip)
+        assert time.monotonic() < deadline, f"no bMayProceed: {view}"
+        time.sleep(0.3)
 
 
 def read_flags(endpoint: str, names: tuple[str, ...] = ("SafeToProceed", "State", "Heartbeat",

@@ -22,6 +22,7 @@ import contextlib
 import gc
 import logging
 import multiprocessing
+import os
 import signal
 import sys
 from collections.abc import Callable
@@ -38,6 +39,8 @@ __all__ = ["GatewayStartError", "configure_logging", "run_gateway", "scaled_robo
 
 _log = logging.getLogger("gateway.runtime")
 PLC_SAMPLE_PERIOD_S = 0.01
+#: The gateway's own AMS Net ID for the AdsLib router (docs/DEPLOY.md); unset: 127.0.0.1.1.1.
+LOCAL_AMS_NET_ID_ENV = "CDPR_GATEWAY_AMS_NET_ID"
 
 
 class GatewayStartError(RuntimeError):
@@ -90,6 +93,7 @@ async def run_gateway(
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
             loop.add_signal_handler(signum, _on_signal, stop, signum)
     params = detector_params(config.detector)
+    _set_local_ams_net_id(os.environ.get(LOCAL_AMS_NET_ID_ENV))
     metrics = GatewayMetrics()
     if config.metrics.enabled:
         try:
@@ -155,6 +159,20 @@ async def run_gateway(
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
                 loop.remove_signal_handler(signum)
     _log.info("event=stopped")
+
+
+def _set_local_ams_net_id(net_id: str | None) -> None:
+    """This process's AMS Net ID (AdsLib router; a real CX routes back to it)."""
+    if not net_id:
+        return
+    parts = net_id.split(".")
+    if len(parts) != 6 or not all(p.isdigit() and int(p) <= 255 for p in parts):
+        raise GatewayStartError(f"{LOCAL_AMS_NET_ID_ENV}={net_id!r} is not an AMS Net ID "
+                                "(six dotted numbers 0-255, e.g. 192.168.10.5.1.1)")
+    import pyads
+
+    pyads.set_local_address(net_id)
+    _log.info("event=local_ams_net_id net_id=%s", net_id)
 
 
 def _on_signal(stop: asyncio.Event, signum: int) -> None:

@@ -1,0 +1,224 @@
+"""The whole gateway against the mock PLC: verdict-change latency, CPU share, lost samples.
+
+Setup: ``cdpr-plc-mock serve --recording R --speed 1`` (ST program) and
+``cdpr-gateway run`` (default poll 50 ms, write 100 ms; method ``no-update``
+so that the verdict follows the torques, not model updates), two real
+processes on loopback. R is the simulated robot at rest (``calm``) with,
+after 50 s, a tension shift of +-0.06 N·m between opposite cables switched on
+and off every 2 s: every switch flips the verdict (anomaly <-> safe).
+
+- **Latency of a verdict change**: the gateway logs, for every verdict change
+  it writes, ``written_after_ms``: the age of the sample that changed the
+  verdict when the ADS write of ST_GatewayStatus returned. The age is
+  estimated from the sample's nSeq against the newest nSeq of its poll and
+  that poll's return time (docs/RUNTIME.md): it includes the wait for the
+  next poll, the judging and the write, and is low by at most one PLC cycle
+  (10 ms), the unknown age of the newest sample at the read.
+- **CPU share**: utime + stime of the gateway process and its fit worker
+  (``/proc``) over a 30 s window of monitoring at 100 samples/s, divided by
+  the window: share of one core.
+- **Lost samples**: ``cdpr_samples_lost_total`` scraped from the metrics
+  endpoint at the end, and the number of ``event=gap`` log lines.
+
+``python -m benchmarks runtime`` (about 2.5 minutes per run).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+
+IP = "127.0.0.129"
+RUNS = 1
+DURATION_S = 130.0
+SWITCH_FROM_S = 50.0
+SWITCH_PERIOD_S = 2.0
+SHIFT_NM = np.array([0.06, 0.0, -0.06, 0.0])
+CPU_WINDOW_S = (15.0, 45.0)  # PLC seconds after the start: calm monitoring
+TARGET_P99_MS = 75.0
+TARGET_CPU_PCT = 5.0
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind((IP, 0))
+        return probe.getsockname()[1]
+
+
+def _recording(folder: Path) -> Path:
+    from gateway.recordings import read_recording, write_recording
+
+    calm = folder / "calm.csv"
+    subprocess.run([sys.executable, "-m", "plc_mock", "simulate", "--scenario", "calm",
+                    "--hours", str(DURATION_S / 3600), "--seed", "11", "--out", str(calm)],
+                   check=True, capture_output=True)
+    rec = read_recording(calm)
+    torque = rec.torque.copy()
+    t = rec.time_s
+    on = (t >= SWITCH_FROM_S) & (((t - SWITCH_FROM_S) // (SWITCH_PERIOD_S / 2)) % 2 == 0)
+    torque[on] += SHIFT_NM
+    path = folder / "switching.csv"
+    write_recording(path, t, torque, calibration_s=10.0)
+    return path
+
+
+def _config(folder: Path, metrics_port: int) -> Path:
+    path = folder / "bench.toml"
+    path.write_text(f"""
+[opcua]
+endpoint = "opc.tcp://{IP}:{_free_port()}/cdpr-gateway"
+allow_insecure_read = true
+security_policies = []
+[detector]
+method = "no-update"
+[[robots]]
+name = "cdpr1"
+ip = "{IP}"
+[metrics]
+host = "{IP}"
+port = {metrics_port}
+[models]
+directory = "{folder / 'models'}"
+""", encoding="utf-8")
+    return path
+
+
+def _cpu_s(pid: int) -> float:
+    """utime + stime of ``pid`` and its live children, seconds."""
+    ticks = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    pids = [pid]
+    try:
+        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+        pids += [int(c) for c in children]
+    except OSError:
+        pass
+    for p in pids:
+        try:
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += (int(fields[11]) + int(fields[12])) / ticks
+    return total
+
+
+def _one_run(folder: Path, recording: Path) -> dict:
+    from plc_mock.process import start_mock
+
+    metrics_port = _free_port()
+    config = _config(folder, metrics_port)
+    log_path = folder / "gateway.log"
+    with log_path.open("w") as log:
+        gateway = subprocess.Popen(
+            [sys.executable, "-c", "from gateway.cli import main; main()", "run", "--config",
+             str(config)], stdout=subprocess.DEVNULL, stderr=log)
+    try:
+        deadline = time.monotonic() + 90
+        while "event=robot_start" not in log_path.read_text():
+            if gateway.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"gateway did not start:\n{log_path.read_text()[-2000:]}")
+            time.sleep(0.1)
+        with start_mock(["--recording", str(recording), "--ip", IP, "--linger", "30"]):
+            started = time.monotonic()
+            time.sleep(CPU_WINDOW_S[0])
+            cpu0, wall0 = _cpu_s(gateway.pid), time.monotonic()
+            time.sleep(CPU_WINDOW_S[1] - CPU_WINDOW_S[0])
+            cpu1, wall1 = _cpu_s(gateway.pid), time.monotonic()
+            time.sleep(max(0.0, DURATION_S - (time.monotonic() - started) - 1.0))
+            with urllib.request.urlopen(f"http://{IP}:{metrics_port}/metrics", timeout=5) as r:
+                scrape = r.read().decode()
+            gateway.send_signal(signal.SIGTERM)
+            gateway.wait(30)
+    finally:
+        if gateway.poll() is None:
+            gateway.kill()
+    text = log_path.read_text()
+    # every verdict change the gateway wrote with a known cause sample
+    switching = [float(m) for m in re.findall(r"event=verdict .*written_after_ms=([0-9.]+)", text)]
+    lost = float(re.search(r'cdpr_samples_lost_total\{robot="cdpr1"\} ([0-9.e+]+)',
+                           scrape)[1])
+    processed = float(re.search(r'cdpr_samples_processed_total\{robot="cdpr1"\} ([0-9.e+]+)',
+                                scrape)[1])
+    return {
+        "verdict_changes": len(switching),
+        "latency_ms": switching,
+        "cpu_pct": 100.0 * (cpu1 - cpu0) / (wall1 - wall0),
+        "samples_lost": lost,
+        "samples_processed": processed,
+        "gap_lines": text.count("event=gap"),
+        "write_late_lines": text.count("event=write_late"),
+    }
+
+
+def run() -> dict:
+    with tempfile.TemporaryDirectory(prefix="bench-runtime-") as tmp:
+        folder = Path(tmp)
+        recording = _recording(folder)
+        runs = [_one_run(folder, recording) for _ in range(RUNS)]
+    latencies = np.array([x for r in runs for x in r["latency_ms"]])
+    return {
+        "runs": RUNS,
+        "verdict_changes": int(latencies.size),
+        "latency_p50_ms": float(np.percentile(latencies, 50)) if latencies.size else None,
+        "latency_p99_ms": float(np.percentile(latencies, 99)) if latencies.size else None,
+        "latency_max_ms": float(latencies.max()) if latencies.size else None,
+        "cpu_pct_median": statistics.median(r["cpu_pct"] for r in runs),
+        "cpu_pct_runs": [round(r["cpu_pct"], 2) for r in runs],
+        "samples_lost": sum(r["samples_lost"] for r in runs),
+        "samples_processed": sum(r["samples_processed"] for r in runs),
+        "gap_lines": sum(r["gap_lines"] for r in runs),
+        "write_late_lines": sum(r["write_late_lines"] for r in runs),
+        "load_average": os.getloadavg()[0],
+    }
+
+
+def markdown(result: dict) -> str:
+    def ok(flag: bool) -> str:
+        return "met" if flag else "**not met**"
+
+    p99 = result["latency_p99_ms"]
+    cpu = result["cpu_pct_median"]
+    cpu_row = (f"| CPU of one robot at 100 Hz (gateway + fit worker, 30 s window) | {cpu:.1f} % "
+               f"of one core (runs: {result['cpu_pct_runs']}) | <= {TARGET_CPU_PCT:g} %: "
+               f"{ok(cpu <= TARGET_CPU_PCT)} |")
+    lost_row = (f"| samples lost while the PLC ran | {result['samples_lost']:.0f} of "
+                f"{result['samples_processed']:.0f} judged ({result['gap_lines']} gap log lines)"
+                f" | 0: {ok(result['samples_lost'] == 0)} |")
+    return f"""## Gateway runtime against the mock PLC (`bench_runtime`)
+
+`cdpr-gateway run` (poll 50 ms, write 100 ms, method no-update) and
+`cdpr-plc-mock serve` (ST program, speed 1), two processes on loopback, replaying
+the simulated robot at rest with a +-0.06 N·m tension shift switched every
+{SWITCH_PERIOD_S / 2:g} s after {SWITCH_FROM_S:g} s, so that the verdict flips
+{result['verdict_changes']} times in {result['runs']} run(s).
+Machine: {result['machine']}, {result['measured_on']}; 1-minute load average at the end
+{result['load_average']:.1f} (the machine is shared: latency tails measure the scheduler too).
+
+| figure | measured | target |
+| --- | --- | --- |
+| verdict change: sample -> ADS write returned, p50 | {result['latency_p50_ms']:.1f} ms | |
+| verdict change, p99 | {p99:.1f} ms | <= {TARGET_P99_MS:g} ms: {ok(p99 <= TARGET_P99_MS)} |
+| verdict change, max | {result['latency_max_ms']:.1f} ms | |
+{cpu_row}
+{lost_row}
+
+The latency is the gateway's own estimate per change (`written_after_ms` in its
+log, the `cdpr_verdict_change_latency_seconds` histogram): the sample's age from
+its nSeq relative to the newest nSeq of its poll and that poll's return time, up to
+the moment the ADS write returned. It includes waiting for the next poll (up to
+50 ms), and is low by at most one PLC cycle (10 ms). Writes late by more than a
+write period: {result['write_late_lines']} log lines.
+
+Reproduce: `.venv/bin/python -m benchmarks runtime`.
+"""

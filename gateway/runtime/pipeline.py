@@ -43,10 +43,11 @@ from __future__ import annotations
 
 import logging
 import math
+import multiprocessing
 import os
 import re
 import threading
-from concurrent.futures import Executor, Future
+from concurrent.futures import BrokenExecutor, Executor, Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -184,6 +185,7 @@ class RobotPipeline:
         self.robot = robot
         self.params = params
         self.fit_pool = fit_pool
+        self._own_pool: ProcessPoolExecutor | None = None  # made if fit_pool's worker died
         self.models_dir = models_dir
         self.probation_samples = params.samples(probation_s)
         self.stops: dict[int, _Stop] = {}
@@ -254,6 +256,21 @@ class RobotPipeline:
         for stop in self.stops.values():
             self._cancel_refit(stop)
             self._cancel_calibration(stop)
+        if self._own_pool is not None:
+            self._own_pool.shutdown(wait=False, cancel_futures=True)
+
+    def _submit(self, fn, *args) -> Future:
+        """``fit_pool.submit``; if the worker died (killed, out of memory) the pool is
+        broken for good: log it and carry on with a fresh worker process of our own."""
+        try:
+            return self.fit_pool.submit(fn, *args)
+        except BrokenExecutor as error:
+            _log.error("event=fit_worker_failed robot=%s error=%r action=new_worker_process",
+                       self.robot, str(error))
+            self._own_pool = ProcessPoolExecutor(
+                max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+            self.fit_pool = self._own_pool
+            return self.fit_pool.submit(fn, *args)
 
     # ------------------------------------------------------------ link events
     def _on_link_down(self, event: LinkDown) -> None:
@@ -389,7 +406,7 @@ class RobotPipeline:
             seq = np.concatenate(stop.waiting_seq)
             stop.calibration_data = data[:needed]
             stop.waiting_torque, stop.waiting_seq = [data[needed:]], [seq[needed:]]
-            stop.calibration_future = self.fit_pool.submit(
+            stop.calibration_future = self._submit(
                 calibrated_detector, self.params, stop.calibration_data)
             _log.info("event=calibration_fit robot=%s stop=%d samples=%d last_seq=%d",
                       self.robot, stop.stop_id, needed, int(seq[needed - 1]))
@@ -431,7 +448,7 @@ class RobotPipeline:
         request = detector.pending_refit
         if request is not None and stop.refit_future is None:
             stop.refit_request = request
-            stop.refit_future = self.fit_pool.submit(request.fit)
+            stop.refit_future = self._submit(request.fit)
             _log.info("event=refit_started robot=%s stop=%d kind=%s", self.robot, stop.stop_id,
                       request.kind)
 
@@ -471,7 +488,8 @@ class RobotPipeline:
             try:
                 model: GmmModel = future.result()
                 stop.detector.install(model, request)
-            except (CalibrationError, DetectorError) as error:
+            except (CalibrationError, DetectorError, BrokenExecutor) as error:
+                # BrokenExecutor: the fit worker died; the next fit gets a new one (_submit).
                 stop.detector.discard_refit(error)
                 _log.warning("event=refit_failed robot=%s stop=%d reason=%r", self.robot,
                              stop.stop_id, str(error))

@@ -22,7 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
-RUNS = 3
+RUNS = 5
 METHODS = ("adaptive", "paper", "no-update", "power")
 BIN = Path(sys.executable).parent
 
@@ -44,12 +44,15 @@ def _median(values: list[float]) -> float:
     return float(statistics.median(values))
 
 
-def _timed(fn, runs: int = RUNS) -> tuple[float, object]:
+def _timed(fn, runs: int = RUNS, best: list | None = None) -> tuple[float, object]:
+    """Median time of ``runs`` calls (and the fastest, appended to ``best``)."""
     times, result = [], None
     for _ in range(runs):
         started = time.perf_counter()
         result = fn()
         times.append(time.perf_counter() - started)
+    if best is not None:
+        best.append(min(times))
     return _median(times), result
 
 
@@ -93,11 +96,13 @@ def _one(hours: float, workdir: Path) -> dict:
             detector = Detector(params, motor_share=False)
             return detector, detector.process(rec.torque)
 
-        detect_s, (detector, verdicts) = _timed(detect)
+        fastest: list[float] = []
+        detect_s, (detector, verdicts) = _timed(detect, best=fastest)
         score_s, _ = _timed(lambda verdicts=verdicts: score_flags(
             rec.time_s, verdicts["anomaly"], labels, rec.calibration_s))
         methods[method] = {
             "detector_s": round(detect_s, 4),
+            "detector_best_s": round(fastest[0], 4),
             "scoring_s": round(score_s, 4),
             "samples_per_s": round(n / detect_s),
             "x_real_time": round(duration_s / (detect_s + score_s)),
@@ -129,9 +134,11 @@ def _one(hours: float, workdir: Path) -> dict:
 
 def run() -> dict:
     hours = [1.0] + ([12.0] if os.environ.get("CDPR_BENCH_LONG") == "1" else [])
+    load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="cdpr-bench-detector-") as tmp:
         results = [_one(h, Path(tmp)) for h in hours]
-    return {"recordings": results, "runs": RUNS}
+    return {"recordings": results, "runs": RUNS,
+            "load_average": [round(load_before, 1), round(os.getloadavg()[0], 1)]}
 
 
 def markdown(result: dict) -> str:
@@ -140,8 +147,11 @@ def markdown(result: dict) -> str:
         "",
         f"Measured on {result.get('machine', '?')}, {result.get('measured_on', '?')}; "
         "`.venv/bin/python -m benchmarks detector` (`CDPR_BENCH_LONG=1` adds 12 h). "
-        f"Simulated `paper-09` seed 11; medians of {result['runs']} runs. The authors' script "
-        "needs about 87 s per recorded hour (41 x real time).",
+        f"Simulated `paper-09` seed 11; medians of {result['runs']} runs (best in brackets). "
+        "The machine was shared: 1-min load average "
+        f"{result['load_average'][0]} at the start and {result['load_average'][1]} at the end "
+        "on 2 cores, so figures are pessimistic and noisy. The authors' script needs about "
+        "87 s per recorded hour (41 x real time).",
         "",
     ]
     for rec in result["recordings"]:
@@ -153,7 +163,8 @@ def markdown(result: dict) -> str:
             "| --- | --- | --- | --- | --- | --- |",
         ]
         for name, m in rec["methods"].items():
-            lines.append(f"| {name} | {m['detector_s']:.3f} | {m['scoring_s']:.3f} | "
+            lines.append(f"| {name} | {m['detector_s']:.3f} ({m['detector_best_s']:.3f}) | "
+                         f"{m['scoring_s']:.3f} | "
                          f"{m['samples_per_s']:,} | {m['x_real_time']:,} | {m['refits']} |")
         lines += [
             "",

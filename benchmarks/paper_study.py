@@ -1,6 +1,7 @@
 """The paper's hyperparameter study (section 5: M = 1..20, gamma) with ``cdpr-gateway sweep``.
 
     .venv/bin/python -m benchmarks.paper_study [--hours 2] [--workers 2] [--method paper]
+                                               [--M 1,2,...] [--gamma 0.5,...] [--plot-only]
 
 Simulates the presets in ``PRESETS`` (seed 1, cut to ``--hours``), runs
 ``cdpr-gateway sweep`` over them in a fresh process (the command itself, on
@@ -45,15 +46,16 @@ def simulate(folder: Path, hours: float) -> list[Path]:
     return paths
 
 
-def run_sweep(paths: list[Path], method: str, workers: int) -> tuple[list[dict], float]:
+def run_sweep(paths: list[Path], method: str, workers: int, m_values: tuple[int, ...],
+              gamma_values: tuple[float, ...]) -> tuple[list[dict], float]:
     """Rows of ``cdpr-gateway sweep --json`` (scores only) and its wall time."""
     with tempfile.TemporaryDirectory() as tmp:
         report = Path(tmp) / "sweep.json"
         started = time.perf_counter()
         subprocess.run([str(BIN / "cdpr-gateway"), "sweep", *map(str, paths), "--method", method,
                         "--workers", str(workers),
-                        "--param", "M=" + ",".join(map(str, M_VALUES)),
-                        "--param", "gamma=" + ",".join(map(str, GAMMA_VALUES)),
+                        "--param", "M=" + ",".join(map(str, m_values)),
+                        "--param", "gamma=" + ",".join(map(str, gamma_values)),
                         "--json", str(report)], check=True, stdout=subprocess.DEVNULL,
                        timeout=4 * 3600)
         wall_s = time.perf_counter() - started
@@ -78,7 +80,8 @@ def _series(rows: list[dict], preset: str, key: str, along: str, fixed: str, val
                                          for r in chosen]
 
 
-def plot(rows: list[dict], method: str, hours: float) -> list[Path]:
+def plot(rows: list[dict], method: str, hours: float, m_values: tuple[int, ...],
+         gamma_values: tuple[float, ...]) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -88,9 +91,9 @@ def plot(rows: list[dict], method: str, hours: float) -> list[Path]:
     presets = list(dict.fromkeys(r["preset"] for r in rows))
     written = []
     figures = (
-        ("tn_vs_M", "M", "gamma", GAMMA_VALUES, (("tn_pct", "TN %"), ("tp_pct", "TP %"))),
-        ("tn_vs_gamma", "gamma", "M", M_VALUES, (("tn_pct", "TN %"), ("tp_pct", "TP %"))),
-        ("refits_vs_M", "M", "gamma", GAMMA_VALUES,
+        ("tn_vs_M", "M", "gamma", gamma_values, (("tn_pct", "TN %"), ("tp_pct", "TP %"))),
+        ("tn_vs_gamma", "gamma", "M", m_values, (("tn_pct", "TN %"), ("tp_pct", "TP %"))),
+        ("refits_vs_M", "M", "gamma", gamma_values,
          (("refits", "model updates"), ("wall_s", "evaluation wall s"))),
     )
     for name, along, fixed, values, keys in figures:
@@ -121,31 +124,66 @@ def plot(rows: list[dict], method: str, hours: float) -> list[Path]:
     return written
 
 
+def summary_markdown(rows: list[dict], method: str, hours: float, m_values: tuple[int, ...],
+                     gamma_values: tuple[float, ...]) -> str:
+    """Per preset and M: TP % and TN % ranges over gamma, refits, worst latency."""
+    presets = list(dict.fromkeys(r["preset"] for r in rows))
+    lines = [f"Method `{method}`, {', '.join(f'`{p}`' for p in presets)} at {hours:g} h "
+             f"(seed {SEED}); each cell spans gamma in {{{', '.join(map(str, gamma_values))}}}: "
+             "min-max over gamma (the value at the nominal gamma = 0.25 in brackets).", "",
+             "| preset | M | TP % | TN % | refits | worst latency s | faults |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+
+    def span(values: list, nominal, digits: int) -> str:
+        values = [v for v in values if v is not None]
+        if not values:
+            return "-"
+        low, high = min(values), max(values)
+        text = f"{low:.{digits}f}" if low == high else f"{low:.{digits}f}-{high:.{digits}f}"
+        return text + ("" if nominal is None else f" ({nominal:.{digits}f})")
+
+    for preset in presets:
+        for m in m_values:
+            chosen = [r for r in rows if r["preset"] == preset and r["M"] == m]
+            nominal = next((r for r in chosen if r["gamma"] == 0.25), {})
+            cells = [span([r[k] for r in chosen], nominal.get(k), d) for k, d in
+                     (("tp_pct", 1), ("tn_pct", 1), ("refits", 0), ("max_latency_s", 2))]
+            faults = sum(1 for r in chosen if r["fault"])
+            lines.append(f"| {preset} | {m} | {' | '.join(cells)} | {faults} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--hours", type=float, default=2.0)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--method", default="paper")
+    parser.add_argument("--M", default=",".join(map(str, M_VALUES)), help="M values")
+    parser.add_argument("--gamma", default=",".join(map(str, GAMMA_VALUES)), help="gamma values")
     parser.add_argument("--plot-only", action="store_true",
                         help="redraw the figures from the stored JSON")
     args = parser.parse_args(argv)
     store = HERE / f"paper_study_{args.method}.json"
+    m_values = tuple(int(v) for v in args.M.split(","))
+    gamma_values = tuple(float(v) for v in args.gamma.split(","))
     if args.plot_only:
         stored = json.loads(store.read_text())
         rows, hours = stored["rows"], stored["hours"]
+        m_values, gamma_values = tuple(stored["M"]), tuple(stored["gamma"])
     else:
         with tempfile.TemporaryDirectory() as tmp:
             paths = simulate(Path(tmp), args.hours)
-            rows, wall_s = run_sweep(paths, args.method, args.workers)
+            rows, wall_s = run_sweep(paths, args.method, args.workers, m_values, gamma_values)
         hours = args.hours
         store.write_text(json.dumps({
             "method": args.method, "presets": list(PRESETS), "seed": SEED, "hours": hours,
-            "M": list(M_VALUES), "gamma": list(GAMMA_VALUES), "workers": args.workers,
+            "M": list(m_values), "gamma": list(gamma_values), "workers": args.workers,
             "sweep_wall_s": round(wall_s, 1), "rows": rows}, indent=1) + "\n")
         print(f"sweep: {len(rows)} evaluations, {len(rows) * hours:g} recording-h in "
               f"{wall_s:.0f} s", flush=True)
-    for path in plot(rows, args.method, hours):
+    for path in plot(rows, args.method, hours, m_values, gamma_values):
         print(path, flush=True)
+    print(summary_markdown(rows, args.method, hours, m_values, gamma_values))
     return 0
 
 

@@ -1,0 +1,110 @@
+"""A fleet: four mock PLCs (``--no-program``) and ONE ``cdpr-gateway run`` over all four.
+
+For 20 s of PLC time at 1x, every robot's samples must be judged (the
+gateway's ``cdpr_samples_processed_total`` keeps pace with the PLC's own
+``nSampleCount``), none lost (``cdpr_samples_lost_total`` stays 0), and
+every robot's verdict must reach its own PLC: an independent pyads client
+(the byte layout of INTERFACES.md section 3, nothing of ``gateway.plc``)
+sees each ``stGateway`` heartbeat rise about ten times a second, a fresh
+``nEvaluatedSeq`` and a MONITORING verdict. On SIGTERM every PLC gets a
+last not-safe verdict.
+
+Addresses 127.0.0.170..199 belong to this file (gateway 170, mocks 171..);
+the fleet harness is ``benchmarks/bench_fleet.py`` (the benchmark measures
+the same fleet at 1..30 robots).
+"""
+
+from __future__ import annotations
+
+import struct
+import sys
+import time
+from pathlib import Path
+
+import pyads
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the benchmarks package
+
+from benchmarks.bench_fleet import Fleet  # noqa: E402
+
+GATEWAY_IP = "127.0.0.170"
+MOCK_IPS = ("127.0.0.171", "127.0.0.172", "127.0.0.173", "127.0.0.174")
+RUN_SAMPLES = 2000  # 20 s at 100 samples/s
+GATEWAY_STATUS = struct.Struct("<IIBBhf")
+OFFLINE, MONITORING = 0, 2
+MAX_SEQ_LAG = 50  # FB_AnomalyGate.nMaxSeqLag: an older verdict trips the gate
+
+
+def _look(plc: pyads.Connection) -> tuple[int, tuple]:
+    """(nSampleCount, ST_GatewayStatus fields), the verdict read first."""
+    raw = bytes(plc.read_by_name("GVL_CDPR.stGateway", pyads.PLCTYPE_BYTE * 16))
+    count = plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT)
+    return count, GATEWAY_STATUS.unpack(raw)
+
+
+@pytest.fixture(scope="module")
+def fleet_run(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("fleet")
+    fleet = Fleet(MOCK_IPS, folder, GATEWAY_IP, folder / "models", scenario="calm",
+                  hours=0.1, calibration_s=4.0)
+    plcs = []
+    with fleet:
+        for ip in MOCK_IPS:
+            plc = pyads.Connection(f"{ip}.1.1", 851, ip)
+            plc.open()
+            plcs.append(plc)
+        try:
+            fleet.wait_until(fleet.all_monitoring, timeout_s=60, what="every robot MONITORING")
+            first = [_look(plc) for plc in plcs]
+            before = fleet.scrape()
+            deadline = time.monotonic() + 40
+            last = first
+            while time.monotonic() < deadline:  # until every PLC ran 20 s more
+                last = [_look(plc) for plc in plcs]
+                if all(c - c0 >= RUN_SAMPLES for (c, _), (c0, _) in zip(last, first, strict=True)):
+                    break
+                time.sleep(0.1)
+            after = fleet.scrape()
+            final = [_look(plc) for plc in plcs]
+            exit_code = fleet.stop_gateway()
+            shutdown = [_look(plc) for plc in plcs]
+        finally:
+            for plc in plcs:
+                plc.close()
+    return {"fleet": fleet, "first": first, "last": last, "final": final, "before": before,
+            "after": after, "exit_code": exit_code, "shutdown": shutdown, "log": fleet.log()}
+
+
+def test_every_robots_samples_are_judged_and_none_lost(fleet_run):
+    fleet = fleet_run["fleet"]
+    before, after, log = fleet_run["before"], fleet_run["after"], fleet_run["log"]
+    for i, robot in enumerate(fleet.robots):
+        produced = fleet_run["last"][i][0] - fleet_run["first"][i][0]
+        assert produced >= RUN_SAMPLES, f"{robot}: the PLC ran only {produced} samples"
+        processed = (after.counter("cdpr_samples_processed", robot)
+                     - before.counter("cdpr_samples_processed", robot))
+        # Scrapes and PLC reads are not simultaneous: allow a second's worth either way.
+        assert abs(processed - produced) <= 100, (robot, processed, produced, log[-3000:])
+        assert after.counter("cdpr_samples_lost", robot) == 0, (robot, log[-3000:])
+    assert "event=gap" not in log
+
+
+def test_every_robots_verdict_reaches_its_own_plc(fleet_run):
+    fleet = fleet_run["fleet"]
+    for i, robot in enumerate(fleet.robots):
+        count0, (hb0, *_) = fleet_run["first"][i]
+        count, (hb, seq, anomaly, safe, state, _) = fleet_run["final"][i]
+        seconds = (count - count0) / 100
+        # every 100 ms, plus at once on changes: at least 8 writes a second on each PLC
+        assert hb - hb0 >= 8 * seconds, (robot, hb0, hb, seconds)
+        assert state == MONITORING and safe == 1 and anomaly == 0, (robot, state, safe)
+        assert 0 <= count - 1 - seq <= MAX_SEQ_LAG, (robot, count, seq)
+
+
+def test_sigterm_leaves_every_plc_not_safe(fleet_run):
+    assert fleet_run["exit_code"] == 0, fleet_run["log"][-3000:]
+    for i, robot in enumerate(fleet_run["fleet"].robots):
+        _, (hb, _, _, safe, state, _) = fleet_run["shutdown"][i]
+        assert safe == 0 and state == OFFLINE, (robot, safe, state)
+        assert hb > fleet_run["final"][i][1][0]

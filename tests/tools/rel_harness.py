@@ -29,10 +29,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import pyads
-
-from gateway.recordings import read_recording, write_recording
 
 __all__ = ["GATEWAY_STATUS", "FlagPoller", "GatewayProcess", "PlcView", "PlcWatcher",
            "calm_recording", "free_port", "press_reset", "proceed_after_reset", "read_flags",
@@ -70,13 +67,15 @@ def calm_recording(folder: Path, seconds: float, *, seed: int = 3,
                     "--hours", str(seconds / 3600), "--seed", str(seed), "--out", str(path)],
                    check=True, capture_output=True, timeout=120)
     if replace_rows:
-        recording = read_recording(path, use_cache=False)
-        torque = np.array(recording.torque, dtype=np.float64)
-        for row, values in replace_rows.items():
-            torque[row] = values
+        # Edit the text itself: the writer refuses values it cannot print exactly (1e39).
+        lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
+        for index, line in enumerate(lines):
+            match = re.match(r"#(\d+),", line)
+            if match and int(match[1]) in replace_rows:
+                values = ", ".join(repr(float(v)) for v in replace_rows[int(match[1])])
+                lines[index] = re.sub(r"Data: \([^)]*\)", f"Data: ({values})", line)
         path = folder / f"bad-{seed}-{int(seconds)}.csv"
-        write_recording(path, recording.time_s, torque, recording.calibration_s,
-                        duration_s=recording.duration_s, torque_decimals=6)
+        path.write_text("".join(lines), encoding="utf-8")
     return path
 
 

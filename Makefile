@@ -26,6 +26,10 @@ demo: install
 bench: install
 	$(BIN)/python -m benchmarks
 
+# 1 h at 100 Hz (CDPR_SOAK_S=600 for 10 min); not part of `make test` (its 2-min version is).
+soak: install
+	$(BIN)/python -m benchmarks.soak
+
 lint: install
 	$(BIN)/ruff check gateway plc_mock tests benchmarks
 

@@ -116,6 +116,14 @@ def link_run(calm, tmp_path_factory, next_ip) -> LinkRun:
         run.samples_lost = flags.samples[-1][1]["SamplesLost"]
         run.alive = gateway.process.poll() is None
         run.log = gateway.log
+    for fault, r in run.faults.items():
+        unsafe = "never" if r.opcua_unsafe_after_s is None else f"{r.opcua_unsafe_after_s:.3f}"
+        print(f"\nfigures {fault}: gate holds {r.hold_after_s:.3f} s, OPC-UA not safe "
+              f"{unsafe} s, "
+              f"fresh write {r.recovered_after_s:.3f} s after healing, first safe seq "
+              f"{r.first_safe_seq} (fault at {r.seq_at_fault}), log: "
+              f"{sorted({line.split('event=')[1].split()[0] for line in r.log_lines})}")
+    print(f"figures link faults: SamplesLost at the end {run.samples_lost}")
     return run
 
 

@@ -153,6 +153,14 @@ def scenario(calm, tmp_path_factory, next_ip) -> Scenario:
         finally:
             mock.stop()
         result.log = gateway.log
+    if result.before_freeze and result.after_freeze:
+        lost = result.after_freeze[2] - result.before_freeze[2]
+    else:
+        lost = None
+    print(f"\nfigures: PLC kill -> OPC-UA not safe {result.kill_to_opcua_unsafe_s:.3f} s; "
+          f"PLC READY -> first write {result.ready_to_first_write_s:.3f} s; READY -> safe "
+          f"{result.ready_to_safe_s:.2f} s; SIGSTOP -> gate holds {result.freeze_to_hold_s:.3f}"
+          f" s; {FREEZE_S} s frozen -> SamplesLost {lost}; gap line: {result.gap_line}")
     return result
 
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import tempfile
 import time
@@ -36,6 +37,7 @@ from rel_harness import (  # noqa: E402
     GatewayProcess,
     PlcWatcher,
     calm_recording,
+    lag_samples,
     opcua_endpoint_of,
     proceed_after_reset,
     rss_kib,
@@ -67,6 +69,7 @@ class Interval:
     samples_processed: int
     samples_lost: int
     safe_share_pct: float
+    watcher_errors: int  # failed reads of the observing pyads client (cumulative)
 
 
 def _children(pid: int) -> list[int]:
@@ -98,12 +101,15 @@ def _rss_mib(pids: list[int]) -> float:
     return total / 1024
 
 
-def _interval_figures(views, started_s: float, now_s: float) -> dict:
-    lags = np.array([(v.sample_count - v.evaluated_seq) % 2**32 for v in views
+def _interval_figures(views, watcher_errors: list[float]) -> dict:
+    lags = np.array([max(0, lag_samples(v)) for v in views
                      if v.heartbeat and v.state in (2, 3)], dtype=float) * SAMPLE_MS
     times = [v.wall_s for a, v in zip(views, views[1:], strict=False)
              if v.heartbeat != a.heartbeat]
-    gaps = np.diff(times) * 1000 if len(times) > 1 else np.array([np.nan])
+    # A gap that spans a failed read of the watcher itself says nothing about the gateway.
+    errors = np.array(watcher_errors)
+    gaps = np.array([(b - a) * 1000 for a, b in zip(times, times[1:], strict=False)
+                     if not ((errors > a) & (errors < b)).any()] or [np.nan])
     safe = np.mean([v.safe for v in views]) * 100 if views else 0.0
     return dict(lag_p50_ms=float(np.median(lags)) if lags.size else float("nan"),
                 lag_p99_ms=float(np.percentile(lags, 99)) if lags.size else float("nan"),
@@ -116,8 +122,7 @@ def _unsafe_to_safe_without_evidence(views) -> list[str]:
     bad = []
     for before, after in zip(views, views[1:], strict=False):
         if after.safe and not before.safe:
-            lag = (after.sample_count - after.evaluated_seq) % 2**32
-            if after.state not in (2, 3) or lag > MAX_SEQ_LAG:
+            if after.state not in (2, 3) or lag_samples(after) > MAX_SEQ_LAG:
                 bad.append(f"{after}")
     return bad
 
@@ -165,13 +170,16 @@ def run(duration_s: float = 3600.0, interval_s: float = 60.0, ip: str = "127.0.0
                     mock_cpu_pct=100 * (cpu[mock_pid] - cpu_last[mock_pid]) / (now_s - last_s),
                     samples_processed=int(latest.get("SamplesProcessed", 0)),
                     samples_lost=int(latest.get("SamplesLost", 0)),
-                    **_interval_figures(views, last_s, now_s))
+                    watcher_errors=plc.errors,
+                    **_interval_figures(views, plc.error_times))
                 intervals.append(interval)
                 cpu_last, last_s = cpu, now_s
                 report(" ".join(f"{k}={v:.1f}" if isinstance(v, float) else f"{k}={v}"
                                 for k, v in asdict(interval).items()))
             all_views = [v for v in plc.views if v.wall_s >= started_s]
             alive = gateway.process.poll() is None and mock.process.poll() is None
+            gateway_warnings = [line for line in gateway.lines
+                                if "level=WARNING" in line or "level=ERROR" in line]
         warm = intervals[0]
         last = intervals[-1]
         return {
@@ -190,6 +198,8 @@ def run(duration_s: float = 3600.0, interval_s: float = 60.0, ip: str = "127.0.0
             "lag_max_ms": max(i.lag_max_ms for i in intervals),
             "heartbeat_gap_max_ms": max(i.heartbeat_gap_max_ms for i in intervals),
             "processes_alive": alive,
+            "gateway_warnings": gateway_warnings[-200:],
+            "gateway_warning_count": len(gateway_warnings),
         }
 
 
@@ -210,7 +220,8 @@ def markdown(result: dict) -> str:
                 f"changes (false alarms on calm data): {result['safe_to_unsafe_changes']}; RSS "
                 f"growth after the first interval: gateway {result['gateway_rss_growth_mib']:+.1f}"
                 f" MiB, fit worker {result['worker_rss_growth_mib']:+.1f} MiB, mock "
-                f"{result['mock_rss_growth_mib']:+.1f} MiB.")
+                f"{result['mock_rss_growth_mib']:+.1f} MiB. Gateway log warnings/errors: "
+                f"{result['gateway_warning_count']}.")
     return "\n".join(rows)
 
 
@@ -221,6 +232,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--interval-s", type=float, default=60.0)
     parser.add_argument("--json", type=Path, default=REPO / "build" / "soak.json")
     args = parser.parse_args(argv)
+
+    def interrupted(signum, frame):  # SIGTERM: stop the gateway and the mock on the way out
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, interrupted)
     result = run(args.duration_s, args.interval_s, report=lambda line: print(line, flush=True))
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(result, indent=1))

@@ -32,6 +32,7 @@ from pathlib import Path
 import pyads
 
 __all__ = ["GATEWAY_STATUS", "FlagPoller", "GatewayProcess", "PlcView", "PlcWatcher",
+           "lag_samples",
            "calm_recording", "free_port", "press_reset", "proceed_after_reset", "read_flags",
            "rss_kib", "wait_until", "write_gateway_config"]
 
@@ -199,6 +200,12 @@ class GatewayProcess:
         self.terminate()
 
 
+def lag_samples(view: PlcView) -> int:
+    """``nSampleCount - nEvaluatedSeq`` as a signed number: the two are read one after the
+    other, so a write in between can make the verdict look newer than the count (< 0)."""
+    return (view.sample_count - view.evaluated_seq + 2**31) % 2**32 - 2**31
+
+
 @dataclass(frozen=True)
 class PlcView:
     """What the PLC held at one moment, read by the independent client."""
@@ -224,6 +231,7 @@ class PlcWatcher:
         self.ams_net_id, self.ip, self.period_s = ams_net_id, ip, period_s
         self.views: list[PlcView] = []
         self.errors = 0
+        self.error_times: list[float] = []  # when this client's own reads failed
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True, name="plc-watcher")
         self._plc: pyads.Connection | None = None
@@ -231,7 +239,7 @@ class PlcWatcher:
     def _connect(self) -> pyads.Connection:
         plc = pyads.Connection(self.ams_net_id, 851, self.ip)
         plc.open()
-        plc.set_timeout(300)
+        plc.set_timeout(1000)
         return plc
 
     def look(self, plc: pyads.Connection) -> PlcView:
@@ -252,6 +260,7 @@ class PlcWatcher:
                 self.views.append(self.look(plc))
             except (pyads.ADSError, OSError, RuntimeError):
                 self.errors += 1
+                self.error_times.append(time.monotonic())
                 if plc is not None:
                     try:
                         plc.close()

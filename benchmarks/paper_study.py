@@ -126,30 +126,29 @@ def plot(rows: list[dict], method: str, hours: float, m_values: tuple[int, ...],
 
 def summary_markdown(rows: list[dict], method: str, hours: float, m_values: tuple[int, ...],
                      gamma_values: tuple[float, ...]) -> str:
-    """Per preset and M: TP % and TN % ranges over gamma, refits, worst latency."""
+    """Per preset and M: TP % (refits) at each gamma; TN % and worst latency over gamma."""
     presets = list(dict.fromkeys(r["preset"] for r in rows))
     lines = [f"Method `{method}`, {', '.join(f'`{p}`' for p in presets)} at {hours:g} h "
-             f"(seed {SEED}); each cell spans gamma in {{{', '.join(map(str, gamma_values))}}}: "
-             "min-max over gamma (the value at the nominal gamma = 0.25 in brackets).", "",
-             "| preset | M | TP % | TN % | refits | worst latency s | faults |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
-
-    def span(values: list, nominal, digits: int) -> str:
-        values = [v for v in values if v is not None]
-        if not values:
-            return "-"
-        low, high = min(values), max(values)
-        text = f"{low:.{digits}f}" if low == high else f"{low:.{digits}f}-{high:.{digits}f}"
-        return text + ("" if nominal is None else f" ({nominal:.{digits}f})")
-
+             f"(seed {SEED}). Cells: TP % (model updates) at each gamma; then the lowest TN % "
+             "and the worst detection latency over all gammas.", "",
+             "| preset | M | " + " | ".join(f"gamma {g}" for g in gamma_values)
+             + " | TN % min | worst latency s |",
+             "| --- | --- |" + " --- |" * (len(gamma_values) + 2)]
     for preset in presets:
         for m in m_values:
-            chosen = [r for r in rows if r["preset"] == preset and r["M"] == m]
-            nominal = next((r for r in chosen if r["gamma"] == 0.25), {})
-            cells = [span([r[k] for r in chosen], nominal.get(k), d) for k, d in
-                     (("tp_pct", 1), ("tn_pct", 1), ("refits", 0), ("max_latency_s", 2))]
-            faults = sum(1 for r in chosen if r["fault"])
-            lines.append(f"| {preset} | {m} | {' | '.join(cells)} | {faults} |")
+            chosen = {r["gamma"]: r for r in rows if r["preset"] == preset and r["M"] == m}
+            cells = []
+            for g in gamma_values:
+                r = chosen[g]
+                cells.append("FAULT" if r["fault"] else
+                             f"{r['tp_pct']:.1f} ({r['refits']})" if r["tp_pct"] is not None
+                             else f"- ({r['refits']})")
+            tn = [r["tn_pct"] for r in chosen.values() if r["tn_pct"] is not None]
+            latency = [r["max_latency_s"] for r in chosen.values()
+                       if r["max_latency_s"] is not None]
+            cells.append(f"{min(tn):.1f}" if tn else "-")
+            cells.append(f"{max(latency):.2f}" if latency else "-")
+            lines.append(f"| {preset} | {m} | {' | '.join(cells)} |")
     return "\n".join(lines)
 
 

@@ -170,6 +170,11 @@ def main(argv: list[str] | None = None) -> int:
         rows, hours = stored["rows"], stored["hours"]
         m_values, gamma_values = tuple(stored["M"]), tuple(stored["gamma"])
     else:
+        from benchmarks.results_table import simulator_version
+
+        versions = {"simulator": simulator_version(), "commit": subprocess.run(
+            ["git", "-C", str(HERE.parent), "describe", "--always", "--dirty"],
+            capture_output=True, text=True, timeout=10).stdout.strip()}
         with tempfile.TemporaryDirectory() as tmp:
             paths = simulate(Path(tmp), args.hours)
             rows, wall_s = run_sweep(paths, args.method, args.workers, m_values, gamma_values)
@@ -177,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         store.write_text(json.dumps({
             "method": args.method, "presets": list(PRESETS), "seed": SEED, "hours": hours,
             "M": list(m_values), "gamma": list(gamma_values), "workers": args.workers,
-            "sweep_wall_s": round(wall_s, 1), "rows": rows}, indent=1) + "\n")
+            "sweep_wall_s": round(wall_s, 1), **versions, "rows": rows}, indent=1) + "\n")
         print(f"sweep: {len(rows)} evaluations, {len(rows) * hours:g} recording-h in "
               f"{wall_s:.0f} s", flush=True)
     for path in plot(rows, args.method, hours, m_values, gamma_values):

@@ -4,8 +4,9 @@ Setup: ``cdpr-plc-mock serve --recording R --speed 1`` (ST program) and
 ``cdpr-gateway run`` (default poll 50 ms, write 100 ms; method ``no-update``
 so that the verdict follows the torques, not model updates), two real
 processes on loopback. R is the simulated robot at rest (``calm``) with,
-after 50 s, a tension shift of +-0.06 N·m between opposite cables switched on
-and off every 2 s: every switch flips the verdict (anomaly <-> safe).
+after 50 s, a tension shift of +-0.02 N·m between opposite cables switched on
+and off every 2 s: every switch flips the verdict (anomaly <-> safe), about 40
+times per run.
 
 - **Latency of a verdict change**: the gateway logs, for every verdict change
   it writes, ``written_after_ms``: the age of the sample that changed the
@@ -20,7 +21,7 @@ and off every 2 s: every switch flips the verdict (anomaly <-> safe).
 - **Lost samples**: ``cdpr_samples_lost_total`` scraped from the metrics
   endpoint at the end, and the number of ``event=gap`` log lines.
 
-``python -m benchmarks runtime`` (about 2.5 minutes per run).
+``python -m benchmarks runtime`` (about 2.5 minutes per run, 2 runs).
 """
 
 from __future__ import annotations
@@ -40,11 +41,11 @@ from pathlib import Path
 import numpy as np
 
 IP = "127.0.0.129"
-RUNS = 1
+RUNS = 2
 DURATION_S = 130.0
 SWITCH_FROM_S = 50.0
-SWITCH_PERIOD_S = 2.0
-SHIFT_NM = np.array([0.06, 0.0, -0.06, 0.0])
+SWITCH_PERIOD_S = 4.0
+SHIFT_NM = np.array([0.02, 0.0, -0.02, 0.0])
 CPU_WINDOW_S = (15.0, 45.0)  # PLC seconds after the start: calm monitoring
 TARGET_P99_MS = 75.0
 TARGET_CPU_PCT = 5.0
@@ -199,7 +200,7 @@ def markdown(result: dict) -> str:
 
 `cdpr-gateway run` (poll 50 ms, write 100 ms, method no-update) and
 `cdpr-plc-mock serve` (ST program, speed 1), two processes on loopback, replaying
-the simulated robot at rest with a +-0.06 N·m tension shift switched every
+the simulated robot at rest with a +-{SHIFT_NM[0]:g} N·m tension shift switched every
 {SWITCH_PERIOD_S / 2:g} s after {SWITCH_FROM_S:g} s, so that the verdict flips
 {result['verdict_changes']} times in {result['runs']} run(s).
 Machine: {result['machine']}, {result['measured_on']}; 1-minute load average at the end

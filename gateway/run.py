@@ -3,7 +3,8 @@
 Exit codes: 0 after SIGTERM/SIGINT (a last not-safe verdict was written to
 every PLC); 2 for a config that is refused, detector parameters included
 (the message names the file, the key and the reason); 1 when the gateway
-cannot start (OPC-UA certificates or port, metrics port).
+cannot start (OPC-UA certificates or port, metrics port) or a robot's task
+died of an unexpected error (after the last not-safe writes).
 """
 
 from __future__ import annotations
@@ -31,7 +32,12 @@ def run_command(config_path: Path, log_level: str | None, speed: float) -> None:
     import logging
 
     from gateway.config import ConfigError, load_config
-    from gateway.runtime.app import GatewayStartError, configure_logging, run_gateway
+    from gateway.runtime.app import (
+        GatewayFailed,
+        GatewayStartError,
+        configure_logging,
+        run_gateway,
+    )
     from gateway.runtime.pipeline import detector_params
 
     try:
@@ -46,7 +52,7 @@ def run_command(config_path: Path, log_level: str | None, speed: float) -> None:
     configure_logging(log_level or config.runtime.log_level)
     try:
         asyncio.run(run_gateway(config, speed=speed))
-    except (GatewayStartError, ValueError) as error:
-        logging.getLogger("gateway.runtime").error("event=start_failed reason=%r", str(error))
+    except (GatewayStartError, GatewayFailed, ValueError) as error:
+        logging.getLogger("gateway.runtime").error("event=failed reason=%r", str(error))
         click.echo(f"Error: {error}", err=True)
         sys.exit(1)

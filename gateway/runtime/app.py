@@ -35,7 +35,7 @@ from gateway.runtime.metrics import GatewayMetrics
 from gateway.runtime.pipeline import RobotPipeline, detector_params, warm_up
 from gateway.runtime.robot import RobotRuntime, WriteObserver
 
-__all__ = ["GatewayStartError", "configure_logging", "run_gateway", "scaled_robot"]
+__all__ = ["GatewayFailed", "GatewayStartError", "configure_logging", "run_gateway", "scaled_robot"]
 
 _log = logging.getLogger("gateway.runtime")
 PLC_SAMPLE_PERIOD_S = 0.01
@@ -45,6 +45,10 @@ LOCAL_AMS_NET_ID_ENV = "CDPR_GATEWAY_AMS_NET_ID"
 
 class GatewayStartError(RuntimeError):
     """The gateway cannot start (OPC-UA server or metrics endpoint setup); says why."""
+
+
+class GatewayFailed(RuntimeError):
+    """A robot's task died of an unexpected error; raised after the shutdown writes."""
 
 
 def configure_logging(level: str) -> None:
@@ -110,6 +114,7 @@ async def run_gateway(
     fit_pool.submit(warm_up)
     robots: list[RobotRuntime] = []
     by_name: dict[str, RobotRuntime] = {}
+    failed: list[str] = []
     flags = FlagServer(config.opcua, [r.name for r in config.robots],
                        on_recalibrate=lambda name: by_name[name].request_recalibration())
     try:
@@ -144,6 +149,7 @@ async def run_gateway(
         done, _ = await asyncio.wait([stopper, *tasks], return_when=asyncio.FIRST_COMPLETED)
         for task in done:
             if task is not stopper and task.exception() is not None:
+                failed.append(f"{task.get_name()}: {task.exception()!r}")
                 _log.error("event=robot_task_failed task=%s error=%r", task.get_name(),
                            repr(task.exception()))
         for task in (*tasks, stopper):
@@ -158,6 +164,9 @@ async def run_gateway(
         for signum in (signal.SIGTERM, signal.SIGINT):
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
                 loop.remove_signal_handler(signum)
+    if failed:
+        # After the final not-safe writes: a non-zero exit, so systemd restarts us.
+        raise GatewayFailed("; ".join(failed))
     _log.info("event=stopped")
 
 

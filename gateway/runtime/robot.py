@@ -89,6 +89,9 @@ class RobotRuntime:
         self._write_slow = False
         self._reconnects = 0
         self._tasks: list[asyncio.Task] = []
+        for counter in (metrics.samples_processed, metrics.samples_lost, metrics.model_fits,
+                        metrics.reconnects, metrics.link_outages, metrics.write_failures):
+            counter.labels(self.name)  # scraped as 0 before the first event, not missing
 
     # ------------------------------------------------------------------ public
     def request_recalibration(self) -> None:

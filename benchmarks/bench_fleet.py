@@ -623,8 +623,8 @@ gust-cycles --hours 0.04 --loop --no-program` on its own loopback address, at 1x
 every robot is MONITORING; medians of {runs} runs interleaved across N (load
 averages listed per run). CPU is `/proc/<pid>/stat` utime + stime over wall time.
 Latency: the gateway's own histograms (the upper bound of the bucket holding the
-quantile) and an independent pyads watcher on {result['scaling'][0]['watcher_robots']}
-robots: at each new heartbeat, `(nSampleCount - 1 - nEvaluatedSeq) x 10 ms` (an upper
+quantile) and an independent pyads watcher on {result['scaling'][-1]['watcher_robots']}
+robots (1 at N = 1): at each new heartbeat, `(nSampleCount - 1 - nEvaluatedSeq) x 10 ms` (an upper
 bound, quantised to 10 ms). Method: docs/FLEET.md and the module docstring.
 Machine: {result.get('machine', '?')}, {result.get('measured_on', '?')}; `uptime` at the end:
 `{result.get('uptime', '?')}`.

@@ -154,10 +154,12 @@ class CdprParameters:
     """Time constant of the platform settling to its new split after the fan stops, s."""
 
     # --- thermal drift of the motors (gain, fraction of torque) ---
-    drift_common_rms: float = 0.0015
-    """RMS of the gain drift shared by all motors (ambient, supply), fraction of torque."""
-    drift_per_motor_rms: float = 0.0017
-    """RMS of each motor's own gain drift, fraction of torque."""
+    drift_common_rms: float = 0.012
+    """Long-run RMS of the gain drift shared by all motors (temperature, cable
+    creep, supply), fraction of torque. With periods of days, the change over a 12-h test is
+    of this order."""
+    drift_per_motor_rms: float = 0.0012
+    """Long-run RMS of each motor's own gain drift, fraction of torque."""
     drift_components: int = 3
     """Number of slow sinusoids summed per drift signal."""
     drift_period_range_h: tuple[float, float] = (24.0, 72.0)

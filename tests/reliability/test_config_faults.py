@@ -1,6 +1,8 @@
 """Fault: a bad configuration. ``cdpr-gateway run`` refuses it at start, naming file, key
-and reason (exit 2), and a secure setup that cannot work stops the start (exit 1); in
-neither case does anything listen or write to a PLC."""
+and reason (exit 2), and a secure setup that cannot work stops the start (exit 1).
+
+A few cases through the real command line (each costs a process start); the loader's
+own cases are in tests/gateway/test_config.py and fuzzed in tests/fuzz."""
 
 from __future__ import annotations
 
@@ -19,11 +21,8 @@ def run(config) -> subprocess.CompletedProcess:
 
 @pytest.mark.parametrize("text,key,reason", [
     ("[[robots]]\nams_port = 70000\n", "robots[0].ams_port", "less than or equal to 65535"),
-    ("[detector]\ngamma = nan\n", "detector.gamma", "finite"),
     ("[opcua]\nsecurity_policies = [\"Basic128Rsa15\"]\n", "opcua.security_policies",
      "Basic256Sha256"),
-    ("[[robots]]\nname = \"a\"\n[[robots]]\nname = \"a\"\n", "robots", "more than once"),
-    ("[runtime]\nlog_level = \"LOUD\"\n", "runtime.log_level", "DEBUG"),
     ("[opcua\nendpoint = 1\n", "", "TOML syntax error"),
 ])
 def test_a_bad_config_is_refused_naming_file_key_and_reason(tmp_path, text, key, reason) -> None:

@@ -8,7 +8,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from click.testing import CliRunner
 
+from plc_mock.cli import main
 from plc_mock.scenarios import SCENARIOS, UnknownScenarioError, get_scenario
 from plc_mock.simulator import fan_on_intervals, simulate
 
@@ -130,9 +132,11 @@ def test_simulate_command_writes_a_recording_and_labels_the_reader_accepts(tmp_p
     ],
 )
 def test_simulate_command_refuses_bad_arguments_clearly(
-    tmp_path: Path, args: list[str], message: str
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, args: list[str], message: str
 ) -> None:
-    result = _cli("simulate", *args, cwd=tmp_path)
-    assert result.returncode == 2
+    # In-process through click (the subprocess path is exercised above): fast.
+    monkeypatch.chdir(tmp_path)
+    result = CliRunner().invoke(main, ["simulate", *args])
+    assert result.exit_code == 2
     assert message in result.stderr
     assert not any(tmp_path.iterdir())  # nothing half-written

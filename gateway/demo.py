@@ -315,12 +315,19 @@ def demo_command(out_dir: Path | None, speed: float) -> None:
     from gateway.recordings import read_labels, read_recording
     from gateway.scoring import score_flags
 
+    _speed[0] = speed
+    _resets.clear()
     work = out_dir or Path(tempfile.mkdtemp(prefix="cdpr-demo-"))
     work.mkdir(parents=True, exist_ok=True)
     config = load_config(DEMO_CONFIG)
     recording = work / f"{DEMO_SCENARIO}.csv"
     click.echo(click.style("cdpr-gateway demo", bold=True)
                + f": mock CX5130 + gateway, {speed:g}x faster than real time\n")
+    load = os.getloadavg()[0] / (os.cpu_count() or 1)
+    if load > 1.5:
+        click.echo(click.style(f"note: this machine is busy (load {load:.1f} per core); at "
+                               f"{speed:g}x the gate's heartbeat check may trip (try --speed 2)"
+                               "\n", fg="yellow"))
     click.echo(f"1. Simulating scenario {DEMO_SCENARIO!r} ({DEMO_HOURS * 60:.0f} min, "
                f"seed {DEMO_SEED}) ...")
     subprocess.run([*_mock_command(), "simulate", "--scenario", DEMO_SCENARIO, "--out",
@@ -409,14 +416,20 @@ def demo_command(out_dir: Path | None, speed: float) -> None:
     hold_s = _held_by_anomaly_s(views)
     click.echo(f"  the gate held the toolpath for ANOMALY during {hold_s:.0f} s of PLC time; "
                f"{covered} of {len(rec.time_s)} samples covered by verdicts")
+    if _resets:
+        click.echo(f"  the demo pressed Reset {len(_resets)} time(s) after latched gate faults "
+                   f"({', '.join(sorted(set(_resets)))}): late writes, not detector verdicts")
     plot = work / "demo.png"
     _plot(plot, views, labels, rec.calibration_s)
     click.echo(f"\nPlot: {plot}")
 
 
+_resets: list[str] = []  # faults the demo reset, in order
+
+
 def _operator_reset(plc, view: _View, fault_since_s: float | None) -> float | None:
     """A latched gate fault (reason >= 10) needs an operator's Reset; press it after 1 s
-    of PLC time if the gateway is monitoring again, and say so."""
+    of PLC time if the gateway is monitoring again, and say so (in full the first time)."""
     import pyads
 
     if view.reason < 10:
@@ -424,14 +437,24 @@ def _operator_reset(plc, view: _View, fault_since_s: float | None) -> float | No
     if fault_since_s is None:
         return view.plc_s
     if view.plc_s - fault_since_s >= 1.0 and view.state in (2, 3):
-        click.echo(f"  [{view.plc_s:6.1f} s]  demo presses Reset (GVL_IO.bReset), as an "
-                   f"operator would after a latched {_REASONS.get(view.reason)} fault "
-                   "(this machine was too busy for the accelerated heartbeat)")
+        reason = _REASONS.get(view.reason, str(view.reason))
+        _resets.append(reason)
+        if len(_resets) == 1:
+            click.echo(f"  [{view.plc_s:6.1f} s]  demo presses Reset (GVL_IO.bReset), as an "
+                       f"operator would after a latched {reason} fault: a write came later "
+                       f"than the gate's 300 ms of PLC time allow (= {300 / _speed[0]:.0f} ms "
+                       "of wall time at this speed; this machine is busy)")
+        else:
+            click.echo(f"  [{view.plc_s:6.1f} s]  demo presses Reset again ({reason}, "
+                       f"#{len(_resets)})")
         plc.write_by_name("GVL_IO.bReset", True, pyads.PLCTYPE_BOOL)
         time.sleep(0.02)
         plc.write_by_name("GVL_IO.bReset", False, pyads.PLCTYPE_BOOL)
         return None
     return fault_since_s
+
+
+_speed = [DEMO_SPEED]
 
 
 def _held_by_anomaly_s(views: list[_View]) -> float:

@@ -5,7 +5,7 @@ mock PLC (ST program, a calm simulated recording replayed with ``--loop``, 1x) a
 gateway on 127.0.0.166, and every interval reports, per process, resident memory (RSS;
 the gateway's fit worker counted with it) and CPU share, and, as the PLC sees it through
 an independent pyads client, the verdict's lag behind the newest sample (``nSampleCount
-- nEvaluatedSeq``, in ms of PLC time), the longest gap between two heartbeats, and the
+- nEvaluatedSeq``, in ms of PLC time), the longest time it saw one heartbeat value, and the
 gateway's SamplesProcessed / SamplesLost (OPC-UA). At the end it checks the run: no
 sample lost, every unsafe-to-safe change of the verdict made on fresh evidence
 (MONITORING/UPDATING, lag within the gate's 50 samples), and the RSS growth after
@@ -101,20 +101,24 @@ def _rss_mib(pids: list[int]) -> float:
     return total / 1024
 
 
-def _interval_figures(views, watcher_errors: list[float]) -> dict:
+def _interval_figures(views) -> dict:
     lags = np.array([max(0, lag_samples(v)) for v in views
                      if v.heartbeat and v.state in (2, 3)], dtype=float) * SAMPLE_MS
-    times = [v.wall_s for a, v in zip(views, views[1:], strict=False)
-             if v.heartbeat != a.heartbeat]
-    # A gap that spans a failed read of the watcher itself says nothing about the gateway.
-    errors = np.array(watcher_errors)
-    gaps = np.array([(b - a) * 1000 for a, b in zip(times, times[1:], strict=False)
-                     if not ((errors > a) & (errors < b)).any()] or [np.nan])
+    # The longest time the watcher kept seeing one heartbeat value: a lower bound of the
+    # gateway's longest write gap that a stalled observer cannot inflate (a starved
+    # watcher just takes fewer looks).
+    longest_s, first = 0.0, None
+    for previous, view in zip(views, views[1:], strict=False):
+        if first is None or view.heartbeat != previous.heartbeat:
+            first = view
+        else:
+            longest_s = max(longest_s, view.wall_s - first.wall_s)
+    gap_ms = longest_s * 1000 if len(views) > 1 else float("nan")
     safe = np.mean([v.safe for v in views]) * 100 if views else 0.0
     return dict(lag_p50_ms=float(np.median(lags)) if lags.size else float("nan"),
                 lag_p99_ms=float(np.percentile(lags, 99)) if lags.size else float("nan"),
                 lag_max_ms=float(lags.max()) if lags.size else float("nan"),
-                heartbeat_gap_max_ms=float(np.nanmax(gaps)), safe_share_pct=float(safe))
+                heartbeat_gap_max_ms=gap_ms, safe_share_pct=float(safe))
 
 
 def _unsafe_to_safe_without_evidence(views) -> list[str]:
@@ -171,7 +175,7 @@ def run(duration_s: float = 3600.0, interval_s: float = 60.0, ip: str = "127.0.0
                     samples_processed=int(latest.get("SamplesProcessed", 0)),
                     samples_lost=int(latest.get("SamplesLost", 0)),
                     watcher_errors=plc.errors,
-                    **_interval_figures(views, plc.error_times))
+                    **_interval_figures(views))
                 intervals.append(interval)
                 cpu_last, last_s = cpu, now_s
                 report(" ".join(f"{k}={v:.1f}" if isinstance(v, float) else f"{k}={v}"
@@ -205,7 +209,7 @@ def run(duration_s: float = 3600.0, interval_s: float = 60.0, ip: str = "127.0.0
 
 def markdown(result: dict) -> str:
     rows = ["| t (s) | gateway RSS (MiB) | fit worker RSS | mock RSS | gateway CPU % | mock CPU % "
-            "| lag p50 / p99 / max (ms) | heartbeat gap max (ms) | processed | lost |",
+            "| lag p50 / p99 / max (ms) | heartbeat unchanged max (ms) | processed | lost |",
             "| ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: | ---: | ---: |"]
     for i in result["intervals"]:
         rows.append(f"| {i['elapsed_s']:.0f} | {i['gateway_rss_mib']:.1f} | "

@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.bench_fleet import WORK_DIR, measure
+from benchmarks.bench_fleet import WORK_DIR, _changes, measure
 
 REFITS = 20
 SPACING_S = 15.0
@@ -105,9 +105,6 @@ def refit_durations() -> dict:
             "components": sorted(set(components))}
 
 
-_STAMP = r"^(\S+) .*?"
-
-
 def _log_refit_times(log_path: str, from_line: int) -> list[float]:
     """Seconds from each ``refit_started`` to its ``refit_installed`` (same robot and stop)."""
     started: dict[tuple[str, str], datetime] = {}
@@ -158,17 +155,31 @@ def markdown(result: dict) -> str:
     rows = []
     for label, runs in result["live"].items():
         for i, r in enumerate(runs):
-            s2w, age, ch = r["sample_to_write_s"], r["watcher_age_ms"], r["verdict_change_s"]
+            s2w, age = r["sample_to_write_s"], r["watcher_age_ms"]
             took = r.get("log_refit_s") or []
             took_txt = (f"{_ms(statistics.median(took))} / {_ms(max(took))}" if took else "-")
             rows.append(
                 f"| {label} (run {i + 1}) | {r['model_fits']:.0f} | {took_txt} | "
-                f"{100 * r['fit_worker_core_share']:.1f} % | {100 * r['gateway_core_share']:.1f} % | "
-                f"{_ms(s2w['p50'])} / {_ms(s2w['p99'])} / {_ms(s2w['p999'])} / {_ms(s2w['max'])} | "
+                f"{100 * r['fit_worker_core_share']:.1f} % | "
+                f"{100 * r['gateway_core_share']:.1f} % | "
+                f"{_ms(s2w['p50'])} / {_ms(s2w['p99'])} / {_ms(s2w['p999'])} / "
+                f"{_ms(s2w['max'])} | "
                 f"{age['p50']:.0f} / {age['p99']:.0f} / {age['max']:.0f} | "
-                f"{r['verdict_changes']:.0f}: {_ms(ch['p99'])} | {r['lost_total']:.0f} | "
+                f"{_changes(r)} | {r['lost_total']:.0f} | "
                 f"{r['load_average_1min'][0]:.1f} |")
     table = "\n".join(rows)
+    durations = "\n".join(
+        f"| {what} | {_ms(d[key]['median'])} ms | {_ms(d[key]['p99'])} ms | "
+        f"{_ms(d[key]['max']) + ' ms' if 'max' in d[key] else ''} |"
+        for what, key in (("fit wall time in the worker", "wall_s"),
+                          ("fit CPU time in the worker", "cpu_s"),
+                          ("round trip seen by the caller (pickling included)", "round_trip_s")))
+    header = ("| config | refits installed | refit in the log median / max (ms) | "
+              "fit worker CPU | gateway CPU | sample-to-write p50 / p99 / p99.9 / max, "
+              "bucket bound (ms) | verdict age at the PLC p50 / p99 / max, watcher (ms) | "
+              "verdict changes, count: p50 / p99 / max of written_after_ms (ms) | lost | "
+              "load average |\n"
+              "| --- | ---: | --- | ---: | ---: | --- | --- | --- | ---: | ---: |")
     forced = result["forced"].replace("\n", "; ")
     return f"""## Model refits (`bench_refit`)
 
@@ -179,25 +190,25 @@ recording, fitted one at a time in a spawned worker process like the gateway's f
 
 | measure | median | p99 | max |
 | --- | ---: | ---: | ---: |
-| fit wall time in the worker | {_ms(d['wall_s']['median'])} ms | {_ms(d['wall_s']['p99'])} ms | {_ms(d['wall_s']['max'])} ms |
-| fit CPU time in the worker | {_ms(d['cpu_s']['median'])} ms | {_ms(d['cpu_s']['p99'])} ms | {_ms(d['cpu_s']['max'])} ms |
-| round trip seen by the caller (pickling included) | {_ms(d['round_trip_s']['median'])} ms | {_ms(d['round_trip_s']['p99'])} ms | |
+{durations}
 
 Components chosen: {d['components']}.
 
 **Effect on the 100 Hz path**: {result['robots']} mock PLCs (`--no-program`, 1x) and one
 gateway, {result['window_s']:.0f} s windows, runs alternating between the default config
 (refits are rare: minutes of simulated drift ask for none) and refits forced with
-`{forced}` in `[detector]` (each robot asks for a refit every ~2 s; one fit worker serves
-them all, so it runs back to back). Refit time from the log: `refit_started` to
+`{forced}` in `[detector]` (a robot may ask for a refit every 2 s; one fit worker
+serves them all). Refit time from the log: `refit_started` to
 `refit_installed` (fit plus the wait for the robot's next batch).
 
-| config | refits installed | refit in the log median / max (ms) | fit worker CPU | gateway CPU | sample-to-write p50 / p99 / p99.9 / max, bucket bound (ms) | verdict age at the PLC p50 / p99 / max, watcher (ms) | verdict changes: p99 (ms) | lost | load average |
-| --- | ---: | --- | ---: | ---: | --- | --- | --- | ---: | ---: |
+{header}
 {table}
 
 The fits run in another process, so the 100 Hz path waits for none of them; what a
-busy fit worker takes from the path is CPU on a 2-core machine. Machine:
+busy fit worker takes from the path is CPU on a 2-core machine (a few per cent of a
+core here). In these runs the latency tails of the default and the forced-refit
+configuration are alike: both are set by the machine's load (11-13 on 2 cores), not
+by the refits. Machine:
 {result.get('machine', '?')}, {result.get('measured_on', '?')}; `uptime` at the end:
 `{result.get('uptime', '?')}`.
 

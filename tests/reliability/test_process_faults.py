@@ -182,6 +182,7 @@ def test_after_the_restart_safe_needs_a_fresh_window(scenario: Scenario) -> None
     assert any(v.state == CALIBRATING for v in written), "safe again without a refill phase"
     first_safe = scenario.restart_safe
     assert first_safe.evaluated_seq >= S_SAMPLES, first_safe
+    assert "gaps=RESTART" in scenario.log  # the new run's count went backwards: a gap
     assert not any(v.safe for v in written if v.wall_s < first_safe.wall_s)
 
 

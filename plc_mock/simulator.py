@@ -599,7 +599,7 @@ def simulate(
 
     ``hours`` overrides the preset's duration (the preset decides how its
     schedule is truncated or rescaled). Same scenario, seed and hours give
-    identical arrays. Raises KeyError-derived UnknownScenarioError for an
+    identical arrays. Raises UnknownScenarioError (a ValueError) for an
     unknown name, ValueError for non-positive hours.
     """
     # Imported here: the presets are built from this module's types.

@@ -233,3 +233,18 @@ def test_level_1_wind_stands_out_to_a_multivariate_distance_but_hides_in_the_nor
     norm_change = abs(np.linalg.norm(static + shift) - np.linalg.norm(static))
     norm_ma = np.convolve(np.linalg.norm(calm, axis=1), np.ones(100) / 100, mode="valid")
     assert norm_change < 0.5 * norm_ma.std()
+
+
+def test_public_surface_is_what_all_lists() -> None:
+    import inspect
+
+    import plc_mock.scenarios as scenarios
+    import plc_mock.simulator as simulator
+
+    for module in (simulator, scenarios):
+        defined = {name for name, value in vars(module).items()
+                   if not name.startswith("_")
+                   and (inspect.isclass(value) or inspect.isfunction(value))
+                   and value.__module__ == module.__name__}
+        assert defined <= set(module.__all__), module.__name__
+        assert set(module.__all__) <= set(vars(module)), module.__name__

@@ -96,6 +96,13 @@ def proc_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS_S  # utime, stime
 
 
+def loop_thread_schedstat_s(pid: int) -> tuple[float, float]:
+    """(seconds on a CPU, seconds runnable but waiting for one) of the main thread of
+    ``pid`` (the asyncio loop's), from ``/proc/<pid>/task/<pid>/schedstat``."""
+    on_cpu_ns, waiting_ns, _ = Path(f"/proc/{pid}/task/{pid}/schedstat").read_text().split()
+    return int(on_cpu_ns) / 1e9, int(waiting_ns) / 1e9
+
+
 def child_pids(pid: int) -> list[int]:
     pids: list[int] = []
     for task in Path(f"/proc/{pid}/task").iterdir():
@@ -429,6 +436,7 @@ def measure(n_robots: int, *, window_s: float = WINDOW_S, speed: float = 1.0,
         before = fleet.scrape()
         t0 = time.monotonic()
         cpu0 = proc_cpu_s(fleet.gateway.pid)
+        sched0 = loop_thread_schedstat_s(fleet.gateway.pid)
         fit0 = sum(proc_cpu_s(p) for p in pids)
         mocks0 = sum(proc_cpu_s(p) for p in mock_pids)
         with Watcher(targets) as watcher:
@@ -436,6 +444,7 @@ def measure(n_robots: int, *, window_s: float = WINDOW_S, speed: float = 1.0,
         after = fleet.scrape()
         wall_s = time.monotonic() - t0
         cpu_s = proc_cpu_s(fleet.gateway.pid) - cpu0
+        sched1 = loop_thread_schedstat_s(fleet.gateway.pid)
         fit_s = sum(proc_cpu_s(p) for p in pids) - fit0
         mocks_s = sum(proc_cpu_s(p) for p in mock_pids) - mocks0
         load_after = os.getloadavg()[0]
@@ -460,6 +469,8 @@ def measure(n_robots: int, *, window_s: float = WINDOW_S, speed: float = 1.0,
         "gateway_core_share": cpu_s / wall_s,
         "per_robot_core_share": cpu_s / wall_s / n_robots / speed,
         "fit_worker_core_share": fit_s / wall_s,
+        "loop_on_cpu_share": (sched1[0] - sched0[0]) / wall_s,
+        "loop_runqueue_wait_share": (sched1[1] - sched0[1]) / wall_s,
         "mocks_core_share": mocks_s / wall_s,
         "processed_min_share": min(processed.values()) / expected,
         "processed_total": sum(processed.values()),
@@ -562,6 +573,8 @@ def _brief(row: dict) -> str:
     return (f"gateway {100 * row['gateway_core_share']:.1f} % of a core "
             f"({100 * row['per_robot_core_share']:.2f} %/robot), "
             f"fit worker {100 * row['fit_worker_core_share']:.1f} %, "
+            f"loop thread on CPU {100 * row.get('loop_on_cpu_share', 0):.1f} % / waiting for "
+            f"a CPU {100 * row.get('loop_runqueue_wait_share', 0):.1f} %, "
             f"mocks {100 * row['mocks_core_share']:.0f} %, "
             f"processed min {100 * row['processed_min_share']:.1f} %, "
             f"lost {row['lost_total']:.0f}, "
@@ -595,15 +608,22 @@ def markdown(result: dict) -> str:
                 f"{_ms(s2w['p999'])} / {_ms(s2w['max'])} | "
                 f"{_fmt(age['p50'])} / {_fmt(age['p99'])} / {_fmt(age['p999'])} / "
                 f"{_fmt(age['max'])} | {_changes(r)} | "
-                f"{sum(r['warnings'][k] for k in ('write_late', 'slow_step'))} | {load} |")
+                f"{sum(r['warnings'][k] for k in ('write_late', 'slow_step'))} | {load} |"
+                + (f" {_pct(r.get('loop_on_cpu_share'))} / "
+                   f"{_pct(r.get('loop_runqueue_wait_share'))} |" if with_sched else ""))
 
+    rows = [*result["scaling"], *result["breaking"]]
+    with_sched = any("loop_runqueue_wait_share" in r for r in rows)
     header = ("| robots | gateway CPU (one core) | per robot | fit worker | all mocks | "
               "processed (worst robot) | lost | sample-to-write p50 / p99 / p99.9 / max, "
               "histogram bucket bound (ms) | verdict age at the PLC p50 / p99 / p99.9 / max, "
               "watcher (ms) | verdict changes, count: p50 / p99 / max of written_after_ms (ms) | "
               "late-write warnings | "
-              "load average |\n| ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- | "
-              "--- | ---: | --- |")
+              "load average |" + (" loop thread: on a CPU / waiting for one |" if with_sched
+                                   else "")
+              + "\n| ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- | --- | ---: "
+              "| --- |"
+              + (" --- |" if with_sched else ""))
     scaling = "\n".join(row_md(r) for r in result["scaling"])
     breaking = "\n".join(row_md(r) for r in result["breaking"])
     runs = result["scaling"][0].get("runs", 1)
@@ -634,7 +654,7 @@ Machine: {result.get('machine', '?')}, {result.get('measured_on', '?')}; `uptime
 
 {verdict}
 
-{_switching_md(result.get("switching"))}
+{_switching_md(result.get("switching"), result.get("switching_more", []))}
 
 Breaking point search (one run each; past 30 loopback addresses every mock and the
 gateway run at 2x, so one robot loads the gateway like two):
@@ -647,15 +667,18 @@ Reproduce: `.venv/bin/python -m benchmarks fleet` (`CDPR_BENCH_FLEET_RUNS`,
 """
 
 
-def _switching_md(row: dict | None) -> str:
+def _switching_md(row: dict | None, more: list[dict]) -> str:
+    """The switching-verdict runs (``switching_latency``), one sentence each."""
     if row is None:
         return "Verdict changes under load: not measured."
+    runs = "; ".join(
+        f"{_changes(r)} ms, gateway {_pct(r['gateway_core_share'])} of one core, "
+        f"{r['lost_total']:.0f} lost, load average {r['load_average_1min'][0]:.0f}-"
+        f"{r['load_average_1min'][1]:.0f}" for r in (row, *more))
     return (f"**Verdict changes at {row['robots']} robots, every robot's verdict flipping "
             f"every second** (the torques of `bench_runtime`, method `no-update`, looped; "
-            f"one {row['window_s']:.0f} s run): count: p50 / p99 / max of `written_after_ms` "
-            f"= {_changes(row)} ms (target p99 <= 75 ms); gateway "
-            f"{_pct(row['gateway_core_share'])} of one core, {row['lost_total']:.0f} samples "
-            f"lost, load average {row['load_average_1min'][0]:.1f}.")
+            f"{row['window_s']:.0f} s runs), count: p50 / p99 / max of `written_after_ms` "
+            f"(target p99 <= 75 ms): {runs}.")
 
 
 def _changes(row: dict) -> str:

@@ -49,9 +49,12 @@ def main(argv: list[str]) -> int:
         result["machine"] = machine()
         result["measured_on"] = time.strftime("%Y-%m-%d")
         result["bench_wall_s"] = round(time.perf_counter() - started, 1)
+        # Re-read both files: a benchmark runs for minutes while others write theirs.
+        results = json.loads(RESULTS.read_text()) if RESULTS.exists() else results
         results[name] = result
         RESULTS.write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
-        doc = replace_section(doc, name, module.markdown(result))
+        doc = replace_section(DOC.read_text() if DOC.exists() else doc, name,
+                              module.markdown(result))
         DOC.parent.mkdir(exist_ok=True)
         DOC.write_text(doc)
         print(module.markdown(result), flush=True)

@@ -77,7 +77,7 @@ STATUS = struct.Struct("<IIBBhf")  # ST_GatewayStatus, INTERFACES.md section 3
 CPU_NS = (1, 8, 16)
 RUNS = 3
 WINDOW_S = 20.0
-BREAK_NS = (24, 30)
+BREAK_NS = (20, 24, 30)
 SWITCHING_ROBOTS = 16
 LATENCY_TARGET_S = 0.075
 CORE_SHARE_TARGET = 0.05
@@ -562,9 +562,11 @@ def run() -> dict:
             breaking.append(row)
             if not _keeps_up(row):
                 break
-    switching = switching_latency()
-    print(f"fleet switching N={SWITCHING_ROBOTS}: {_brief(switching)}", flush=True)
-    return {"scaling": scaling, "breaking": breaking, "raw": raw, "switching": switching,
+    switching = [switching_latency() for _ in range(2)]
+    for row in switching:
+        print(f"fleet switching N={SWITCHING_ROBOTS}: {_brief(row)}", flush=True)
+    return {"scaling": scaling, "breaking": breaking, "raw": raw, "switching": switching[0],
+            "switching_more": switching[1:],
             "uptime": subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()}
 
 

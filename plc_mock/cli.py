@@ -89,6 +89,9 @@ def simulate(scenario_name: str, out_path: Path, hours: float | None, seed: int)
               help="Serve OPC-UA at this endpoint, e.g. opc.tcp://127.0.0.1:4841 (default: off).")
 @click.option("--no-program", is_flag=True,
               help="Do not run the ST program; only fill the ring buffer (and bAtStop, nStopId).")
+@click.option("--toolpath", is_flag=True,
+              help="Let the ST toolpath travel its stops 1..4 (each move gated by"
+                   " FB_AnomalyGate) instead of resting at stop 1.")
 @click.option("--loop", is_flag=True, help="Start the source over at its end (nSeq keeps rising).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of --scenario.")
 @click.option("--hours", type=float, default=None,
@@ -99,7 +102,7 @@ def simulate(scenario_name: str, out_path: Path, hours: float | None, seed: int)
               show_default=True, help="Seconds to keep serving after the last sample.")
 def serve(recording_path: Path | None, scenario_name: str | None, speed: float, ip: str,
           ads_port: int, ams_net_id: str | None, opcua_endpoint: str | None, no_program: bool,
-          loop: bool, seed: int, hours: float | None, cycles: int | None,
+          toolpath: bool, loop: bool, seed: int, hours: float | None, cycles: int | None,
           linger_s: float) -> None:
     """Serve a mock CX5130 (ADS, optionally OPC-UA) replaying a recording or a scenario
     at 100 samples/s. Prints a READY line when serving and a summary on exit."""
@@ -115,6 +118,8 @@ def serve(recording_path: Path | None, scenario_name: str | None, speed: float, 
 
     if (recording_path is None) == (scenario_name is None):
         raise click.UsageError("give exactly one of --recording REC.csv or --scenario NAME")
+    if toolpath and no_program:
+        raise click.UsageError("--toolpath needs the ST program; drop --no-program")
     if not (speed > 0 and math.isfinite(speed)):
         raise click.ClickException(f"--speed must be a positive number, got {speed}")
     try:
@@ -155,7 +160,8 @@ def serve(recording_path: Path | None, scenario_name: str | None, speed: float, 
         started_at = _SIMULATED_START
     config = ServeConfig(ip=ip, ads_port=ads_port, ams_net_id=ams_net_id,
                          opcua_endpoint=opcua_endpoint, speed=speed,
-                         run_program=not no_program, cycles=cycles, linger_s=linger_s)
+                         run_program=not no_program, toolpath=toolpath, cycles=cycles,
+                         linger_s=linger_s)
     stop = threading.Event()
     for signal_number in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signal_number, lambda *_: stop.set())

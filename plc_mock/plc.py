@@ -196,6 +196,7 @@ class ServeConfig:
     opcua_endpoint: str | None = None
     speed: float = 1.0
     run_program: bool = True
+    toolpath: bool = False  # run the ST toolpath through its stops instead of resting at stop 1
     cycles: int | None = None
     linger_s: float = 1.0  # after the last sample, keep serving this long (clients catch up)
     project_dir: Path = DEFAULT_PROJECT_DIR
@@ -254,7 +255,7 @@ def serve(config: ServeConfig, feed: TorqueFeed, dc_start_100ns: int, stop: thre
     if config.run_program:
         place_platform_at_stop_1(runtime)
     replay = Replay(runtime, feed, lambda k: dc_start_100ns + k * DC_TICKS_PER_CYCLE,
-                    run_program=config.run_program)
+                    run_program=config.run_program, hold_at_stop=not config.toolpath)
     handler = PlcAdsHandler(SymbolTable(runtime), lock, ams_net_id=config.ams_net_id)
     try:
         ads = MockAdsServer(handler, config.ip, config.ads_port)

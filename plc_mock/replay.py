@@ -147,7 +147,8 @@ class Replay:
     """
 
     def __init__(self, runtime, feed: TorqueFeed, dc_time: Callable[[int], int], *,
-                 run_program: bool = True, inputs: ProgramInputs | None = None) -> None:
+                 run_program: bool = True, hold_at_stop: bool = True,
+                 inputs: ProgramInputs | None = None) -> None:
         self.runtime = runtime
         self.feed = feed
         self.dc_time = dc_time
@@ -155,7 +156,9 @@ class Replay:
         self.inputs = inputs or ProgramInputs()
         self._ring = _RingSymbols()
         if run_program:
-            runtime.write_bytes(self.inputs.hold_at_stop, b"\x01")
+            # Replay rests at stop 1 (INTERFACES.md section 3); --toolpath lets
+            # the ST toolpath travel its stops instead.
+            runtime.write_bytes(self.inputs.hold_at_stop, b"\x01" if hold_at_stop else b"\x00")
         else:
             size = runtime.resolve(self._ring.ring).size
             if size != RING_LENGTH * TORQUE_SAMPLE.size:

@@ -1,0 +1,111 @@
+"""The ST toolpath stalls at its stop during a gust and moves on after it (issue 6).
+
+The mock PLC runs the project's ST program with ``--toolpath``: FB_CdprToolpath
+travels its stops, each move gated by FB_AnomalyGate, which is fed by
+``cdpr-gateway run``. The recording is calm for the 10 s the gateway calibrates
+stop 1, then a gust starts at 10.5 s, before the gate's minimum safe time
+(2 s) has passed, so the toolpath must wait at stop 1 until the gust is over
+and the verdict has been safe again for that long. An independent pyads
+client watches GVL_CDPR.
+"""
+
+from __future__ import annotations
+
+import struct
+import time
+
+import pyads
+import pytest
+
+from gateway.recordings import write_labels, write_recording
+from plc_mock.process import start_mock
+from plc_mock.simulator import FanInterval, simulate_schedule
+
+SPEED = 3
+GUST = FanInterval(start_s=10.5, end_s=30.0, level=3)
+DURATION_S = 80.0
+GATEWAY_STATUS = struct.Struct("<IIBBhf")
+HEARTBEAT_LOST, STALE_VERDICT = 10, 11
+
+
+@pytest.fixture(scope="module")
+def toolpath_run(tmp_path_factory, gateway_config, start_gateway, addresses):
+    next_address, free_port = addresses
+    folder = tmp_path_factory.mktemp("toolpath")
+    rec = simulate_schedule([GUST], DURATION_S, calibration_s=10.0, seed=3)
+    recording = folder / "gust.csv"
+    write_recording(recording, rec.time_s, rec.torque_nm, rec.calibration_s,
+                    duration_s=rec.duration_s)
+    write_labels(folder / "gust.log", rec.labels)
+    ip = next_address()
+    config = gateway_config(folder, ip, opcua_port=free_port(ip), metrics_port=free_port(ip))
+    gateway = start_gateway("--config", str(config), "--speed", str(SPEED))
+    gateway.wait_for_line("event=robot_start", timeout_s=60)
+    views = []
+    with start_mock(["--recording", str(recording), "--toolpath", "--speed", str(SPEED),
+                     "--ip", ip, "--linger", "2"]) as mock:
+        plc = pyads.Connection(mock.ams_net_id, mock.ams_port, mock.ip)
+        plc.open()
+        try:
+            deadline = time.monotonic() + DURATION_S / SPEED + 30
+            latched_since = None
+            while time.monotonic() < deadline:
+                raw = bytes(plc.read_by_name("GVL_CDPR.stGateway", pyads.PLCTYPE_BYTE * 16))
+                _, _, anomaly, safe, state, _ = GATEWAY_STATUS.unpack(raw)
+                view = dict(
+                    plc_s=plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT) / 100,
+                    at_stop=plc.read_by_name("GVL_CDPR.bAtStop", pyads.PLCTYPE_BOOL),
+                    stop=plc.read_by_name("GVL_CDPR.nStopId", pyads.PLCTYPE_UINT),
+                    reason=plc.read_by_name("GVL_CDPR.eGateReason", pyads.PLCTYPE_INT),
+                    anomaly=bool(anomaly), safe=bool(safe), state=state)
+                views.append(view)
+                # A starved machine can trip the accelerated (100 ms wall) heartbeat timeout;
+                # reset the latched fault like an operator, as the other loop tests do.
+                if view["reason"] in (HEARTBEAT_LOST, STALE_VERDICT):
+                    latched_since = latched_since or time.monotonic()
+                    if time.monotonic() - latched_since > 0.3:
+                        plc.write_by_name("GVL_IO.bReset", True, pyads.PLCTYPE_BOOL)
+                        plc.write_by_name("GVL_IO.bReset", False, pyads.PLCTYPE_BOOL)
+                        latched_since = None
+                else:
+                    latched_since = None
+                if view["at_stop"] and view["stop"] == 2 and view["state"] == 2:
+                    break  # arrived at stop 2 and its own model is monitoring
+                time.sleep(0.02)
+        finally:
+            plc.close()
+    gateway.terminate()
+    return views, gateway.log
+
+
+def describe(views) -> str:
+    lines, last = [], None
+    for v in views:
+        key = (v["at_stop"], v["stop"], v["reason"], v["state"], v["safe"], v["anomaly"])
+        if key != last:
+            lines.append(f"{v['plc_s']:7.2f} s " + " ".join(f"{k}={v[k]}" for k in v if k != "plc_s"))
+            last = key
+    return "\n".join(lines)
+
+
+def test_the_toolpath_waits_at_stop_1_through_the_gust_then_moves_on(toolpath_run):
+    views, _ = toolpath_run
+    seen = describe(views)
+    flagged = [v for v in views if v["anomaly"]]
+    assert flagged, "the gust was never flagged:\n" + seen
+    assert flagged[0]["plc_s"] < GUST.start_s + 2.0, seen
+    arrived = next(i for i, v in enumerate(views) if v["at_stop"] and v["stop"] == 1)
+    views = views[arrived:]  # from power-up the platform first settles onto stop 1
+    left_stop_1 = next((v for v in views if not (v["at_stop"] and v["stop"] == 1)), None)
+    assert left_stop_1 is not None, "the toolpath never moved on:\n" + seen
+    # It stayed at stop 1 through the whole gust and the last anomaly flag.
+    assert left_stop_1["plc_s"] > GUST.end_s, seen
+    assert left_stop_1["plc_s"] > flagged[-1]["plc_s"], seen
+    assert all(v["at_stop"] and v["stop"] == 1 for v in views if v["plc_s"] < GUST.end_s), seen
+    assert any(v["at_stop"] and v["stop"] == 2 for v in views), "never reached stop 2:\n" + seen
+
+
+def test_stop_2_gets_its_own_model(toolpath_run):
+    _, log = toolpath_run
+    assert "event=model_saved robot=cdpr1 stop=1" in log
+    assert "event=model_saved robot=cdpr1 stop=2" in log

@@ -358,6 +358,11 @@ class RuntimeConfig(_Section):
     """``[runtime]``: process-wide settings."""
 
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    #: The gateway's own AMS Net ID, the one the PLC's route points back to
+    #: (docs/DEPLOY.md). None: AdsLib's default (127.0.0.1.1.1), enough for a
+    #: mock PLC on loopback. The environment variable CDPR_GATEWAY_AMS_NET_ID
+    #: overrides it.
+    local_ams_net_id: AmsNetId | None = None
 
 
 class MetricsConfig(_Section):

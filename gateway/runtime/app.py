@@ -97,7 +97,7 @@ async def run_gateway(
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
             loop.add_signal_handler(signum, _on_signal, stop, signum)
     params = detector_params(config.detector)
-    _set_local_ams_net_id(os.environ.get(LOCAL_AMS_NET_ID_ENV))
+    _set_local_ams_net_id(os.environ.get(LOCAL_AMS_NET_ID_ENV) or config.runtime.local_ams_net_id)
     metrics = GatewayMetrics()
     if config.metrics.enabled:
         try:

@@ -329,3 +329,16 @@ def test_check_command_reports_the_shipped_and_a_broken_file(tmp_path: Path) -> 
     )
     assert bad.returncode == 1
     assert f"{broken}: robots[0].ams_port: " in bad.stderr
+
+
+def test_local_ams_net_id_is_optional_and_checked(tmp_path):
+    from gateway.config import ConfigError, load_config
+
+    good = tmp_path / "good.toml"
+    good.write_text('[runtime]\nlocal_ams_net_id = "192.168.10.5.1.1"\n', encoding="utf-8")
+    assert load_config(good).runtime.local_ams_net_id == "192.168.10.5.1.1"
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[runtime]\nlocal_ams_net_id = "192.168.10.5"\n', encoding="utf-8")
+    with pytest.raises(ConfigError) as caught:
+        load_config(bad)
+    assert "bad.toml" in str(caught.value) and "runtime.local_ams_net_id" in str(caught.value)

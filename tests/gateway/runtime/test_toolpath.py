@@ -83,7 +83,8 @@ def describe(views) -> str:
     for v in views:
         key = (v["at_stop"], v["stop"], v["reason"], v["state"], v["safe"], v["anomaly"])
         if key != last:
-            lines.append(f"{v['plc_s']:7.2f} s " + " ".join(f"{k}={v[k]}" for k in v if k != "plc_s"))
+            fields = " ".join(f"{k}={v[k]}" for k in v if k != "plc_s")
+            lines.append(f"{v['plc_s']:7.2f} s {fields}")
             last = key
     return "\n".join(lines)
 

@@ -172,8 +172,8 @@ class Scenario:
     def build(self, seed: int = 0, hours: float | None = None) -> ScenarioRun:
         """The schedule for ``hours`` (default: the native duration).
 
-        Raises ValueError when hours is not a positive finite number or leaves
-        no time after the calibration."""
+        Raises ValueError when hours is not a positive finite number, leaves
+        no time after the calibration or puts a gust inside it."""
         duration_h = self.duration_h if hours is None else hours
         if not (isinstance(duration_h, int | float) and math.isfinite(duration_h)
                 and duration_h > 0):
@@ -184,6 +184,10 @@ class Scenario:
                              f"{self.calibration_s} s calibration of scenario {self.name!r}")
         rng = np.random.default_rng([seed, _SCHEDULE_STREAM])
         schedule = self.pattern.schedule(duration_s, self.duration_h * 3600.0, rng)
+        if schedule and schedule[0].start_s < self.calibration_s:
+            raise ValueError(f"hours={hours!r} is too short for scenario {self.name!r}: its "
+                             f"first gust would start inside the {self.calibration_s} s "
+                             "calibration")
         return ScenarioRun(schedule, duration_s, self.calibration_s, self.parameters)
 
 

@@ -96,6 +96,8 @@ def test_unknown_scenario_and_bad_hours_are_refused() -> None:
             get_scenario("calm").build(hours=hours)
     with pytest.raises(ValueError, match="calibration"):
         get_scenario("calm").build(hours=5 / 3600)
+    with pytest.raises(ValueError, match="inside the 10.0 s calibration"):
+        get_scenario("paper-13").build(hours=15 / 3600)
 
 
 def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:

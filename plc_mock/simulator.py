@@ -72,6 +72,7 @@ __all__ = [
 
 _CHUNK_SAMPLES = 1 << 18  # 43.7 min at 100 Hz: large enough for speed, small enough for memory
 _DRIFT_GRID_S = 1.0  # time step at which the slow thermal drift is evaluated, s
+_PHASE_UNITS = float(2**40)  # fixed-point units per radian of the mains-frequency wander
 
 
 @dataclass(frozen=True)
@@ -507,6 +508,7 @@ def iter_chunks(
     mains_wander = _Filter(*_first_order_lowpass(mains_corner_hz, fs))
     mains_gain = mains_wander.unit_variance_gain()
     mains_phase = float(rng_phase.uniform(0.0, 2.0 * math.pi))
+    wander_phase_units = 0
     ripple_100hz_phase = float(rng_phase.uniform(0.0, 2.0 * math.pi))
     rest_length_mm = 1000.0 * np.linalg.norm(np.asarray(p.cable_vectors_m), axis=1)
 
@@ -542,10 +544,15 @@ def iter_chunks(
         torque = tension * p.winch_radius_m * gain
 
         # Drives: common supply ripple + broadband, then per-drive noise.
-        wander = mains_gain * mains_wander(rng_mains.standard_normal(n))
-        mains_hz = p.mains_frequency_hz + p.mains_frequency_deviation_hz * wander
-        phase = mains_phase + 2.0 * math.pi * np.cumsum(mains_hz) / fs
-        mains_phase = float(np.mod(phase[-1], 2.0 * math.pi))
+        # Mains phase = nominal part from the absolute sample index + the wander's
+        # integral summed in integers (exact, so independent of the chunking).
+        wander_hz = p.mains_frequency_deviation_hz * mains_gain * mains_wander(
+            rng_mains.standard_normal(n))
+        steps = np.rint(wander_hz * (2.0 * math.pi / fs * _PHASE_UNITS)).astype(np.int64)
+        wander_units = wander_phase_units + np.cumsum(steps)
+        wander_phase_units = int(wander_units[-1])
+        nominal = np.mod(index * (p.mains_frequency_hz / fs), 1.0) * (2.0 * math.pi)
+        phase = mains_phase + nominal + wander_units / _PHASE_UNITS
         broadband = common_gain * common_noise(rng_common.standard_normal(n))
         common = (p.common_broadband_noise_nm * broadband
                   + p.ripple_50hz_nm * np.cos(phase)

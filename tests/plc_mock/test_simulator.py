@@ -47,17 +47,23 @@ def test_same_seed_same_arrays_other_seed_other_arrays() -> None:
     assert not np.array_equal(first.torque_nm, other.torque_nm)
 
 
-def test_chunked_generation_equals_whole_generation_for_any_chunk_size() -> None:
+@pytest.mark.parametrize("unrounded", [False, True])
+def test_chunked_generation_equals_whole_generation_for_any_chunk_size(unrounded: bool) -> None:
+    # Unrounded: no quantisation that could hide floating-point differences.
+    parameters = (replace(CdprParameters(), drive_torque_step_nm=0.0, record_decimals=15)
+                  if unrounded else CdprParameters())
     schedule = (FanInterval(20.0, 80.0, 3), FanInterval(100.0, 130.0, 1))
-    whole = simulate_schedule(schedule, 150.0, 10.0, seed=3)
+    whole = simulate_schedule(schedule, 150.0, 10.0, seed=3, parameters=parameters)
     for chunk_samples in (1, 997, 4096):
         if chunk_samples == 1:
-            chunks = list(iter_chunks(schedule, 2.0, seed=3, chunk_samples=1))
+            chunks = list(iter_chunks(schedule, 2.0, seed=3, parameters=parameters,
+                                      chunk_samples=1))
             np.testing.assert_array_equal(
                 np.concatenate([c.torque_nm for c in chunks]), whole.torque_nm[:200]
             )
             continue
-        chunks = list(iter_chunks(schedule, 150.0, seed=3, chunk_samples=chunk_samples))
+        chunks = list(iter_chunks(schedule, 150.0, seed=3, parameters=parameters,
+                                  chunk_samples=chunk_samples))
         assert [c.start_index for c in chunks] == list(range(0, 15000, chunk_samples))
         np.testing.assert_array_equal(np.concatenate([c.torque_nm for c in chunks]),
                                       whole.torque_nm)

@@ -167,7 +167,8 @@ def test_mutated_recording_is_refused_by_line_or_read_exactly(tmp_path_factory, 
              "swap_lines", "drop_line"]))
         if action == "digit":
             positions = [i for i, b in enumerate(raw) if 48 <= b <= 57]
-            raw[data.draw(st.sampled_from(positions))] = data.draw(st.integers(48, 57))
+            if positions:  # an earlier truncation may have left no digit
+                raw[data.draw(st.sampled_from(positions))] = data.draw(st.integers(48, 57))
         elif action in ("replace", "delete", "insert", "truncate"):
             position = data.draw(st.integers(0, max(0, len(raw) - 1)))
             byte = data.draw(st.integers(0, 255))

@@ -331,8 +331,8 @@ def test_scenario_is_simulated_on_the_fly_like_simulate(mock_plc_start, mock_plc
     from plc_mock.cli import _SIMULATED_START
     from plc_mock.simulator import simulate
 
-    expected = simulate("gust-cycles", seed=3, hours=0.01).torque_nm
-    mock = mock_plc_start(["--scenario", "gust-cycles", "--hours", "0.01", "--seed", "3",
+    expected = simulate("gust-cycles", seed=3, hours=0.02).torque_nm
+    mock = mock_plc_start(["--scenario", "gust-cycles", "--hours", "0.02", "--seed", "3",
                            "--speed", "10", "--no-program"])
     plc = mock_plc_connect(mock)
     samples = collect_samples(plc, mock, 700, timeout_s=20)

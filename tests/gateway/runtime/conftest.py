@@ -7,15 +7,10 @@ gateway); ports are asked from the OS.
 from __future__ import annotations
 
 import itertools
-import os
-import re
-import signal
 import socket
 import struct
 import subprocess
 import sys
-import threading
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,6 +18,11 @@ import numpy as np
 import pytest
 
 from gateway.recordings import read_labels, read_recording
+
+# One ``cdpr-gateway run`` subprocess wrapper for every suite: tests/tools/rel_harness.py
+# (put on sys.path as tests/reliability/conftest.py does; --import-mode=importlib).
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tools"))
+from rel_harness import GatewayProcess  # noqa: E402
 
 _ADDRESSES = itertools.cycle(f"127.0.0.{x}" for x in range(100, 130))
 
@@ -100,67 +100,6 @@ directory = "{models or folder / 'models'}"
 {extra}
 """, encoding="utf-8")
     return path
-
-
-class GatewayProcess:
-    """``cdpr-gateway run`` in a subprocess; its stderr (the log) is collected line by line."""
-
-    def __init__(self, *args: str) -> None:
-        self.process = subprocess.Popen(
-            [sys.executable, "-c", "from gateway.cli import main; main()", "run", *args],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        self.lines: list[str] = []
-        self._changed = threading.Condition()
-        self._pumps = [threading.Thread(target=self._pump, args=(stream,), daemon=True)
-                       for stream in (self.process.stderr, self.process.stdout)]
-        for pump in self._pumps:
-            pump.start()
-
-    def _pump(self, stream) -> None:
-        for line in stream:
-            with self._changed:
-                self.lines.append(line.rstrip("\n"))
-                self._changed.notify_all()
-
-    @property
-    def log(self) -> str:
-        return "\n".join(self.lines)
-
-    def wait_for_line(self, pattern: str, timeout_s: float) -> str:
-        """The first log line matching ``pattern``; AssertionError with the log if none in time."""
-        regex = re.compile(pattern)
-        deadline = time.monotonic() + timeout_s
-        with self._changed:
-            while True:
-                for line in self.lines:
-                    if regex.search(line):
-                        return line
-                left = deadline - time.monotonic()
-                if left <= 0 or self.process.poll() is not None and not self._pumps_alive():
-                    raise AssertionError(f"no log line matching {pattern!r}; log:\n{self.log}")
-                self._changed.wait(min(left, 0.5))
-
-    def _pumps_alive(self) -> bool:
-        return any(p.is_alive() for p in self._pumps)
-
-    def terminate(self, timeout_s: float = 20.0) -> int:
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGTERM)
-        try:
-            code = self.process.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
-            code = self.process.wait(5)
-        for pump in self._pumps:
-            pump.join(5)
-        return code
-
-    def __enter__(self) -> GatewayProcess:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.terminate()
 
 
 @pytest.fixture(scope="session")

@@ -71,6 +71,7 @@ def run(hours: float | None, seed: int, tests: list[int], methods: tuple[str, ..
                 "tn_pct": s.tn_pct,
                 "events_detected": len(detected),
                 "max_latency_s": max((e.latency_s for e in detected), default=None),
+                "events_within_1s": sum(e.latency_s <= 1.0 for e in detected),
                 "false_alarms_per_hour": s.false_alarms_per_hour,
                 "refits": len(r.refit_indices),
                 "wall_s": round(r.wall_s, 3),
@@ -111,12 +112,14 @@ def summary(result: dict, method: str) -> str:
     latency = max((r["max_latency_s"] for r in rows if r["max_latency_s"] is not None),
                   default=None)
     detected = sum(r["events_detected"] for r in rows)
+    within = sum(r.get("events_within_1s", 0) for r in rows)
     alarms = max((r["false_alarms_per_hour"] for r in rows
                   if r["false_alarms_per_hour"] is not None), default=None)
     events = sum(r["events"] for r in result["rows"])
     return (f"{method} {result['overrides']}: TP {np.mean(tp):.2f} ({min(tp):.2f}) "
             f"TN {np.mean(tn):.2f} ({min(tn):.2f}) worst latency {_f(latency, 2)} s "
             f"refits {sum(r['refits'] for r in rows)} events {detected}/{events} "
+            f"(within 1.0 s: {within}) "
             f"worst false alarms/h {_f(alarms)} [{result.get('simulator', '')}]")
 
 

@@ -61,7 +61,7 @@ from gateway.detector.engine import (
     Verdict,
 )
 from gateway.detector.errors import CalibrationError, DetectorError, ModelFileError
-from gateway.detector.model import GmmModel, NormModel, RoughnessModel
+from gateway.detector.model import GmmModel, NormModel, OnsetModel, RoughnessModel
 from gateway.detector.modelfile import FORMAT_VERSION, load_detector, save_detector
 from gateway.detector.params import (
     DEFAULT_METHOD,
@@ -87,6 +87,7 @@ __all__ = [
     "PARAM_HELP",
     "RefitRequest",
     "RoughnessModel",
+    "OnsetModel",
     "VERDICT_DTYPE",
     "Verdict",
     "load_detector",

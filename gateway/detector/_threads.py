@@ -5,22 +5,53 @@ EM is hundreds of tiny LAPACK calls. On the 2-core gateway, multithreaded
 OpenBLAS made them 3-10x slower (measured: distances of a 1-h recording
 0.08 s with one thread vs 0.24 s with two; a calibration fit 0.2 s vs 2.9 s),
 so every entry point runs inside :func:`one_blas_thread`.
+
+Two ways to get there:
+
+- by default (library use: ``evaluate``, benchmarks, tests) each entry point
+  limits BLAS to one thread for its own duration and restores the caller's
+  setting afterwards;
+- a process that is ours from start to end (the gateway runtime, its fit
+  worker) calls :func:`limit_blas_threads_for_process` once at start; from
+  then on :func:`one_blas_thread` does nothing. Entering and leaving the
+  threadpoolctl limit queries every loaded BLAS library (~0.1 ms of CPU per
+  call, 20+ calls a second live: a tenth of a live robot's CPU budget).
 """
 
 from __future__ import annotations
 
+import contextlib
 from contextlib import AbstractContextManager
 
 from threadpoolctl import ThreadpoolController
 
-__all__ = ["one_blas_thread"]
+__all__ = ["limit_blas_threads_for_process", "one_blas_thread"]
 
 _controller: ThreadpoolController | None = None
+_process_limit: object | None = None  # the limiter set for good, kept so it is never undone
+
+
+def limit_blas_threads_for_process() -> None:
+    """Limit BLAS to one thread in this whole process, for good (idempotent).
+
+    Only for a process that owns its thread settings (the gateway, its fit
+    worker). The BLAS libraries numpy, scipy and scikit-learn load are
+    imported first, so the limit covers every one the detector calls.
+    """
+    global _process_limit
+    if _process_limit is not None:
+        return
+    import scipy.linalg  # noqa: F401  (loads scipy's OpenBLAS)
+    import sklearn.mixture  # noqa: F401  (and whatever scikit-learn links)
+
+    _process_limit = ThreadpoolController().limit(limits=1, user_api="blas")
 
 
 def one_blas_thread() -> AbstractContextManager:
-    """Context limiting BLAS to one thread (cheap: ~10 us once set up)."""
+    """Context limiting BLAS to one thread; nothing to do once the process is limited."""
     global _controller
+    if _process_limit is not None:
+        return contextlib.nullcontext()
     if _controller is None:  # created lazily, once numpy/scipy are loaded
         _controller = ThreadpoolController()
     return _controller.limit(limits=1, user_api="blas")

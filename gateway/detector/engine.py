@@ -36,11 +36,14 @@ from gateway.detector.model import (
     N_MOTORS,
     GmmModel,
     NormModel,
+    OnsetModel,
     RoughnessModel,
     fit_gmm,
     fit_norm,
+    fit_onset,
     fit_roughness,
     high_pass,
+    onset_steps,
     quantise,
     roughness_power,
     sliding_mean,
@@ -164,6 +167,7 @@ class Detector:
         self.state_ = DetectorState.CALIBRATING
         self.model_: GmmModel | NormModel | None = None
         self.roughness_: RoughnessModel | None = None
+        self.onset_: OnsetModel | None = None
         self.fault_: DetectorError | None = None
         self.pending_refit: RefitRequest | None = None
         self.last_refit_error_: Exception | None = None
@@ -178,6 +182,7 @@ class Detector:
                 p.calibration_samples,
                 p.M + p.S,
                 p.samples(p.calm_window_s) + p.samples(p.calm_average_s),
+                p.samples(p.onset_s) + p.samples(p.onset_reference_s),
             )
             + 1
         )
@@ -325,6 +330,9 @@ class Detector:
             self.roughness_ = fit_roughness(
                 data, p.samples(p.calm_window_s), p.samples(p.calm_average_s), p.calm_factor
             )
+        if p.onset_threshold > 0:
+            self.onset_ = fit_onset(data, p.samples(p.onset_s), p.samples(p.onset_reference_s),
+                                    p.samples(p.calm_window_s), p.onset_threshold)
         if p.method == "paper":
             self._clean_windows = windows(data, p.M)[-self._clean_capacity() :].copy()
 
@@ -387,6 +395,14 @@ class Detector:
         since_bad = _run_lengths(~bad, self._since_bad)
         fault = since_bad < fault_span
         anomaly = (moving > 1.0) | fault
+        reported = moving
+        if self.onset_ is not None:
+            onset = self._onset(extended, n, since_bad)
+            anomaly |= onset > 1.0
+            # the verdict's distance is the onset test's while it flags, so
+            # anomaly <=> relative distance > 1 still holds; the update rules
+            # below look at the moving average only
+            reported = np.where(onset > 1.0, np.maximum(moving, onset), moving)
         index = np.arange(self.n_seen_, self.n_seen_ + n)
         last_anomaly = np.maximum.accumulate(np.where(anomaly, index, self._last_anomaly))
         since_refit = index - self._last_refit
@@ -395,7 +411,7 @@ class Detector:
         kinds = None
         calm_run = band_run = None
         if p.method == "paper" and self.pending_refit is None:
-            band = (moving > 1.0 - p.gamma) & (moving < 1.0) & ~fault
+            band = (moving > 1.0 - p.gamma) & (moving < 1.0) & ~anomaly
             trigger = band & (since_refit >= p.samples(p.refit_holdoff_s))
         elif p.method == "adaptive":
             calm_run, rough_history = self._calm(extended, n, fault)
@@ -432,7 +448,7 @@ class Detector:
         if hits.size:
             state[-1] = DetectorState.UPDATING
         out["index"] = index[:used]
-        out["relative_distance"] = np.where(fault[:used], np.nan, moving[:used])
+        out["relative_distance"] = np.where(fault[:used], np.nan, reported[:used])
         out["anomaly"] = anomaly[:used]
         out["safe"] = (state == DetectorState.MONITORING) & ~anomaly[:used]
         out["state"] = state
@@ -460,6 +476,16 @@ class Detector:
             kind = "rebaseline" if kinds is not None and kinds[hits[0]] else "drift"
             self._request_refit(kind)
         return used
+
+    def _onset(self, extended: np.ndarray, n: int, since_bad: np.ndarray) -> np.ndarray:
+        """The onset test's value (step / threshold) for each sample of the
+        chunk; 0 until its whole span of history is there and free of bad
+        samples (the fault state covers those)."""
+        span = self.onset_.span
+        steps = onset_steps(self.onset_, extended[max(0, extended.shape[0] - n - span + 1) :])
+        onset = np.zeros(n)
+        onset[n - steps.shape[0] :] = steps
+        return np.where(since_bad >= span, onset, 0.0)
 
     def _calm(self, extended: np.ndarray, n: int,
               fault: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,5 +1,5 @@
 """Fitted models of the calm robot: the windowed GMM, the torque norm, and
-the roughness (calm test) of the adaptive method.
+the roughness (calm test) and onset test of the adaptive method.
 
 Pure numpy / scikit-learn. Every model is a frozen dataclass of arrays so it
 can be built in a worker thread, handed over whole (an atomic swap), saved
@@ -34,9 +34,12 @@ __all__ = [
     "GmmModel",
     "NormModel",
     "RoughnessModel",
+    "OnsetModel",
     "fit_gmm",
     "fit_norm",
     "fit_roughness",
+    "fit_onset",
+    "onset_steps",
     "standardiser",
     "windows",
     "quantise",
@@ -356,3 +359,78 @@ def fit_roughness(torque: np.ndarray, calm_window: int, calm_average: int, facto
     precision_chol = linalg.solve_triangular(cov_chol, np.eye(N_MOTORS), lower=True).T
     rough = sliding_mean(quantise(roughness_power(deviation, precision_chol)), calm_average)
     return RoughnessModel(center, scale, precision_chol, float(factor * rough.max()))
+
+
+def _differential_basis() -> np.ndarray:
+    """Orthonormal 4 x 3 basis of the torque differences (orthogonal to
+    (1, 1, 1, 1)): the part of the torques a force on the platform moves
+    (it takes tension from one cable and gives it to its opposite), without
+    the supply ripple common to all four drives."""
+    q, _ = np.linalg.qr(np.column_stack((np.ones(N_MOTORS), np.eye(N_MOTORS)[:, :3])))
+    return np.ascontiguousarray(q[:, 1:])
+
+
+def _times(rows: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """``rows @ matrix`` as explicit multiply-adds: each output depends only on
+    its own row, whatever the batch (a BLAS product may round differently
+    with the batch size, and the result is quantised for exact sums)."""
+    out = rows[:, :1] * matrix[0]
+    for i in range(1, matrix.shape[0]):
+        out = out + rows[:, i : i + 1] * matrix[i]
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class OnsetModel:
+    """The adaptive method's onset test: the step between the mean torque
+    differences of the last ``short`` samples and of the ``reference``
+    samples just before them, whitened with the calibration's per-sample
+    noise of the differences (white, so its covariance scales by
+    1/short + 1/reference). It looks at the last second only, so drift and a
+    new equilibrium cannot raise it for long; a gust's first second does."""
+
+    basis: np.ndarray  # (4, 3) torque differences, see _differential_basis
+    precision_cholesky: np.ndarray  # (3, 3): delta @ P is whitened
+    short: int  # samples of the recent mean
+    reference: int  # samples of the reference mean
+    threshold: float  # flag when the whitened step is larger
+
+    @property
+    def span(self) -> int:
+        return self.short + self.reference
+
+
+def fit_onset(torque: np.ndarray, short: int, reference: int, high_pass_length: int,
+              threshold: float, what: str = "calibration") -> OnsetModel:
+    """Calibrate the onset test's whitening on calm torques (n x 4, N·m)."""
+    torque = np.asarray(torque, dtype=np.float64)
+    standardiser(torque, what)  # same degenerate-input checks as the GMM
+    basis = _differential_basis()
+    # the per-sample noise: deviation from the trailing mean, so drift and
+    # the rest offset do not count as noise
+    deviation = high_pass(_times(torque, basis), high_pass_length)
+    if deviation.shape[0] < 5 * basis.shape[1]:
+        raise CalibrationError(f"the {what} is too short for the onset test")
+    cov = np.cov(deviation, rowvar=False) * (1.0 / short + 1.0 / reference)
+    cov += 1e-6 * np.trace(cov) / cov.shape[0] * np.eye(cov.shape[0])
+    cov_chol = linalg.cholesky(cov, lower=True)
+    precision_chol = linalg.solve_triangular(cov_chol, np.eye(cov.shape[0]), lower=True).T
+    return OnsetModel(basis, precision_chol, int(short), int(reference), float(threshold))
+
+
+def onset_steps(model: OnsetModel, torque: np.ndarray) -> np.ndarray:
+    """Whitened step of each row of ``torque`` (n x 4, N·m) that has a full
+    history, divided by the threshold: one value per row from row
+    ``model.span - 1`` on. Sums are exact fixed-point integers, so the value
+    of a row does not depend on where the stream was cut."""
+    span = model.span
+    if torque.shape[0] < span:
+        return np.empty(0)
+    sums = np.cumsum(quantise(_times(torque, model.basis)), axis=0)
+    sums = np.concatenate((np.zeros((1, sums.shape[1]), np.int64), sums))
+    end = np.arange(span, torque.shape[0] + 1)  # one past each row's last sample
+    split = end - model.short
+    recent = (sums[end] - sums[split]) / (FIXED_POINT * model.short)
+    before = (sums[split] - sums[split - model.reference]) / (FIXED_POINT * model.reference)
+    whitened = _times(recent - before, model.precision_cholesky)
+    return np.sqrt(np.einsum("nd,nd->n", whitened, whitened)) / model.threshold

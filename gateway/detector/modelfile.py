@@ -6,6 +6,7 @@ The file holds plain arrays only (loaded with ``allow_pickle=False``):
 * ``params``: the DetectorParams as JSON text (the method is one of them);
 * ``gmm_*`` (center, scale, weights, means, precision_cholesky, threshold,
   bic) or ``norm_threshold``; ``rough_*`` for the adaptive calm test;
+  ``onset_*`` for the onset test (version 2 added it);
 * ``stream_*``: the streaming state (recent samples, moving-average
   history, counters, the paper's refit buffer), so that a loaded detector
   with ``resume=True`` gives exactly the verdicts the saved one would have.
@@ -24,13 +25,13 @@ import numpy as np
 
 from gateway.detector.engine import Detector, DetectorState
 from gateway.detector.errors import ModelFileError
-from gateway.detector.model import GmmModel, NormModel, RoughnessModel
+from gateway.detector.model import GmmModel, NormModel, OnsetModel, RoughnessModel
 from gateway.detector.params import DetectorParams
 
 __all__ = ["save_detector", "load_detector", "FORMAT_VERSION"]
 
 FORMAT = "cdpr-gateway-detector"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 _COUNTERS = (
     "n_seen_", "refits_", "_calm_run", "_band_run", "_settled_run", "_same_run", "_since_bad",
@@ -65,6 +66,12 @@ def save_detector(detector: Detector, path: str | Path) -> None:
         for name in ("center", "scale", "precision_cholesky"):
             arrays[f"rough_{name}"] = getattr(rough, name)
         arrays["rough_threshold"] = np.array(rough.threshold)
+    if detector.onset_ is not None:
+        onset = detector.onset_
+        arrays["onset_basis"] = onset.basis
+        arrays["onset_precision_cholesky"] = onset.precision_cholesky
+        arrays["onset_lengths"] = np.array([onset.short, onset.reference], np.int64)
+        arrays["onset_threshold"] = np.array(onset.threshold)
     arrays["stream_tail"] = detector._tail
     arrays["stream_ma_history"] = detector._ma_history
     arrays["stream_rough_history"] = detector._rough_history
@@ -137,6 +144,15 @@ def load_detector(
             )
         elif saved.method == "adaptive":
             raise KeyError("rough_threshold")
+        if saved.onset_threshold > 0:
+            short, reference = (int(v) for v in content["onset_lengths"])
+            detector.onset_ = OnsetModel(
+                basis=content["onset_basis"],
+                precision_cholesky=content["onset_precision_cholesky"],
+                short=short,
+                reference=reference,
+                threshold=float(content["onset_threshold"]),
+            )
         if resume:
             detector._tail = content["stream_tail"]
             detector._ma_history = content["stream_ma_history"]

@@ -55,6 +55,9 @@ class DetectorParams:
     guard_s: float = 30.0  # no drift update on data closer than this to an anomaly
     drift_confirm_s: float = 5.0  # in the update band this long before a drift update
     fast_S: int = 0  # also flag when the average of the last fast_S samples > 1 (0: off)
+    onset_threshold: float = 0.0  # onset test: flag when its whitened step > this (0: off)
+    onset_s: float = 0.75  # onset test: length of the recent mean
+    onset_reference_s: float = 10.0  # onset test: length of the reference mean just before it
     # which behaviours are on; set by the method, not meant for --set
     method: str = field(default="adaptive")
 
@@ -80,6 +83,8 @@ class DetectorParams:
             problems.append(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
         if self.fast_S < 0:
             problems.append(f"fast_S must be >= 0, got {self.fast_S}")
+        if not self.onset_threshold >= 0:
+            problems.append(f"onset_threshold must be >= 0, got {self.onset_threshold}")
         for name in ("M", "S", "K_max", "max_iter", "refit_max_iter"):
             if getattr(self, name) < 1:
                 problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -100,6 +105,8 @@ class DetectorParams:
             "calm_average_s",
             "calm_factor",
             "stuck_s",
+            "onset_s",
+            "onset_reference_s",
         ):
             if not getattr(self, name) > 0:
                 problems.append(f"{name} must be > 0, got {getattr(self, name)}")
@@ -136,12 +143,16 @@ PARAM_HELP: dict[str, str] = {
     "guard_s": "adaptive: no drift update within this long of an anomaly, s (30)",
     "drift_confirm_s": "adaptive: in the update band this long before a drift update, s (5)",
     "fast_S": "also flag when the mean of the last fast_S samples > 1 (adaptive 25; 0 = off)",
+    "onset_threshold": "onset test: flag when the whitened step of the torque differences "
+                       "exceeds this (adaptive 5.0; 0 = off)",
+    "onset_s": "onset test: length of the recent mean in s (0.75)",
+    "onset_reference_s": "onset test: length of the reference mean before it in s (10)",
 }
 
 #: Per-method defaults that differ from the dataclass defaults. The adaptive
 #: values are justified in docs/DETECTOR.md.
 _METHOD_DEFAULTS: dict[str, dict[str, object]] = {
-    "adaptive": {"threshold_mode": "held-out", "fast_S": 25},
+    "adaptive": {"threshold_mode": "held-out", "fast_S": 25, "onset_threshold": 5.0},
     "paper": {},
     "no-update": {},
     "power": {},

@@ -14,8 +14,9 @@ from gateway.detector import (
     DetectorState,
     params_for,
 )
+from gateway.detector.model import onset_steps
 
-from .conftest import make_signal
+from .conftest import WIND_DIRECTION, make_signal
 
 RATE = 100
 
@@ -129,3 +130,48 @@ def test_async_refit_protocol():
     assert (after["state"] == DetectorState.MONITORING).any()
     with pytest.raises(DetectorError, match="not the pending one"):
         d.install(model, request)
+
+
+def _fan_onset(x: np.ndarray, at_s: float, amplitude_nm: float, direction: np.ndarray) -> None:
+    """Add a fan switched on at ``at_s``: first-order spin-up (1.5 s), force ~ speed^2."""
+    t = np.arange(x.shape[0]) / RATE
+    on = t >= at_s
+    x[on] += (amplitude_nm * (1 - np.exp(-(t[on] - at_s) / 1.5)) ** 2)[:, None] * direction
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_adaptive_onset_test_flags_a_spinning_up_fan_within_a_second(seed):
+    """Fails if the onset test is removed: the moving averages alone need
+    1.5-1.9 s for this weak gust; with the onset test it is flagged within 1 s,
+    and the calm minute before it stays safe."""
+    x = make_signal(60.0, seed=seed)
+    _fan_onset(x, 30.0, 0.004, WIND_DIRECTION)
+    _, v = run("adaptive", x)
+    _, without = run("adaptive", x, onset_threshold=0.0)
+    first = np.flatnonzero(v["anomaly"][30 * RATE :])[0] / RATE
+    first_without = np.flatnonzero(without["anomaly"][30 * RATE :])[0] / RATE
+    assert first <= 1.0 < first_without
+    flagged = 30 * RATE + int(first * RATE)
+    assert v["relative_distance"][flagged] > 1.0 and not v["safe"][flagged]
+    assert v["safe"][11 * RATE : 30 * RATE].all()
+
+
+def test_onset_test_ignores_the_common_mode_and_looks_at_the_last_seconds_only():
+    """A step common to all four drives (supply) does not move the onset test;
+    the same step along a cable pair does, and the test forgets it once the
+    step has left its reference window (a new equilibrium is not an onset)."""
+    p = params_for("adaptive")
+    calm = make_signal(40.0, seed=4)
+    d = Detector(p)
+    d.process(calm[: p.calibration_samples])
+    model = d.onset_
+    step = calm.copy()
+    step[2000:] += 0.01 * np.ones(4)
+    assert onset_steps(model, step).max() < 1.0
+    pair = calm.copy()
+    pair[2000:] += 0.002 * WIND_DIRECTION
+    steps = onset_steps(model, pair)
+    at = 2000 - model.span + 1  # steps[k] is the value at sample k + span - 1
+    # flagged from 0.4 s after the step until its reference is a third full
+    assert steps[at + 40 : at + model.short + model.reference // 3].min() > 1.0
+    assert steps[at + model.span :].max() < 1.0  # once the reference holds it: forgotten

@@ -4,16 +4,21 @@
 
 Two simulated recordings (``paper-09``, 0.5 h each, seeds 11 and 12), the
 ``paper`` method, grid M in {3, 5, 8} x gamma in {0.25, 0.5} (12
-evaluations). Each configuration is a warm local cluster (started, workers
-imported and the recordings cached once, before timing); the timed part
-is one :func:`gateway.sweep.sweep` call, the command's own code path.
-Configurations are interleaved run by run (the machine is shared, so a
-load change hits all of them alike); medians of ``RUNS`` runs. Also: 2
-worker processes with one grid point per task and with one task per
-recording (6 points), 1 process with 2 threads (why the default is
-processes), and the wall time of the whole command in a fresh process
-(cluster start included). The CPU time the worker processes got per wall
-second shows how much of the shared 2-core machine the sweep really had.
+evaluations). One configuration at a time: its local cluster is started
+(:func:`gateway.sweep.local_client`, the command's own), warmed (imports on
+every worker, recordings in the parse cache), timed over one
+:func:`gateway.sweep.sweep` call (the command's code path) and closed before
+the next starts, so no idle cluster takes CPU from the one measured.
+Configurations are interleaved run by run (the machine is shared, so a load
+change hits all of them alike); medians of ``RUNS`` runs. Besides the
+command's defaults: one task per recording (6 points), Dask's own worker
+settings (no ``LOCAL_CLUSTER_CONFIG``), 1 process with 2 threads, and the
+same evaluations serially in this process without Dask (the floor: what the
+work costs) and on 2 plain spawned processes without Dask (what 2 processes
+get out of the machine at all). Then the whole command in a fresh process with 1 and with 2
+workers (imports and cluster start included). The CPU time the worker
+processes and this process (scheduler, nannies, client) got per wall second
+shows how much of the shared 2-core machine the sweep really had.
 """
 
 from __future__ import annotations
@@ -24,7 +29,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from contextlib import ExitStack
 from pathlib import Path
 
 RUNS = 3
@@ -32,14 +36,17 @@ HOURS = 0.5
 METHOD = "paper"
 GRID_SPECS = ("M=3,5,8", "gamma=0.25,0.5")
 BIN = Path(sys.executable).parent
+SERIAL = "serial, this process, no Dask"
+POOL = "2 plain processes (concurrent.futures), no Dask"
 
-#: name -> (worker processes, threads per worker, points per task (None = auto))
+#: name -> (worker processes, threads per worker, points per task, the command's settings?)
 CONFIGS = {
-    "1 worker": (1, 1, None),
-    "2 workers": (2, 1, None),
-    "2 workers, 1 point per task": (2, 1, 1),
-    "2 workers, 6 points per task": (2, 1, 6),
-    "1 process x 2 threads": (1, 2, None),
+    "1 worker": (1, 1, 1, True),
+    "2 workers": (2, 1, 1, True),
+    "2 workers, 6 points per task (one task per recording)": (2, 1, 6, True),
+    "1 worker, Dask's default worker settings": (1, 1, 1, False),
+    "2 workers, Dask's default worker settings": (2, 1, 1, False),
+    "1 process x 2 threads": (1, 2, 1, True),
 }
 
 
@@ -54,67 +61,141 @@ def _simulate(folder: Path) -> list[str]:
     return paths
 
 
+def _time_config(config: tuple, recordings: list[str], grid: list[dict]) -> dict:
+    """Start, warm, time one sweep, close; wall and CPU seconds."""
+    from gateway import sweep as sweep_module
+
+    workers, threads, per_task, ours = config
+    environ = dict(os.environ)  # Dask's nanny writes its worker settings into ours
+    settings = {} if not ours else sweep_module.LOCAL_CLUSTER_CONFIG
+    try:
+        with sweep_module.local_client(workers, threads_per_worker=threads,
+                                       config=settings) as client:
+            warm = [client.submit(sweep_module.evaluate_points, r, METHOD, [{"M": 1}],
+                                  pure=False, workers=[w])
+                    for w in client.scheduler_info()["workers"] for r in recordings]
+            client.gather(warm)
+            client.run(sweep_module._forget_last_read)  # the timed sweep reads as a new one
+            worker_cpu_s = sum(client.run(time.process_time).values())
+            own_cpu_s = time.process_time()
+            started = time.perf_counter()
+            rows = sweep_module.sweep(client, recordings, grid, METHOD, points_per_task=per_task)
+            wall_s = time.perf_counter() - started
+            own_cpu_s = time.process_time() - own_cpu_s
+            worker_cpu_s = sum(client.run(time.process_time).values()) - worker_cpu_s
+    finally:
+        os.environ.clear()
+        os.environ.update(environ)
+    assert len(rows) == len(recordings) * len(grid) and not any(r.fault for r in rows)
+    return {"wall_s": wall_s, "worker_cpu_s": worker_cpu_s, "own_cpu_s": own_cpu_s}
+
+
+def _time_serial(recordings: list[str], grid: list[dict]) -> dict:
+    from gateway import sweep as sweep_module
+
+    sweep_module._forget_last_read()
+    cpu_s = time.process_time()
+    started = time.perf_counter()
+    for recording in recordings:
+        for point in grid:
+            sweep_module.evaluate_points(recording, METHOD, [point])
+    wall_s = time.perf_counter() - started
+    cpu_s = time.process_time() - cpu_s
+    return {"wall_s": wall_s, "worker_cpu_s": cpu_s, "own_cpu_s": 0.0}
+
+
+def _time_pool(recordings: list[str], grid: list[dict]) -> dict:
+    """The same tasks, same order, on 2 spawned processes without Dask: what 2
+    processes can get out of this machine at all."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from gateway import sweep as sweep_module
+
+    order = sweep_module.slowest_first(grid)
+    environ = dict(os.environ)
+    os.environ.update({"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                       "OPENBLAS_NUM_THREADS": "1"})  # as Dask's nanny sets them
+    try:
+        with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+            list(pool.map(sweep_module.evaluate_points, recordings, [METHOD] * 2,
+                          [[{"M": 1}]] * 2))  # imports in both processes
+            own_cpu_s = time.process_time()
+            started = time.perf_counter()
+            futures = [pool.submit(_evaluate_timed, r, grid[i]) for r in recordings for i in order]
+            task_cpu_s = [f.result() for f in futures]
+            wall_s = time.perf_counter() - started
+            own_cpu_s = time.process_time() - own_cpu_s
+    finally:
+        os.environ.clear()
+        os.environ.update(environ)
+    return {"wall_s": wall_s, "worker_cpu_s": sum(task_cpu_s), "own_cpu_s": own_cpu_s}
+
+
+def _evaluate_timed(recording: str, point: dict) -> float:
+    """One evaluation in a pool process; its CPU seconds."""
+    from gateway.sweep import evaluate_points
+
+    cpu_s = time.process_time()
+    [row] = evaluate_points(recording, METHOD, [point])
+    assert row.fault is None
+    return time.process_time() - cpu_s
+
+
+def _time_command(recordings: list[str], workers: int) -> float:
+    started = time.perf_counter()
+    subprocess.run([str(BIN / "cdpr-gateway"), "sweep", *recordings, "--method", METHOD,
+                    "--workers", str(workers), *[a for s in GRID_SPECS for a in ("--param", s)],
+                    "--json", os.devnull], check=True, capture_output=True, timeout=900)
+    return time.perf_counter() - started
+
+
+def _summary(samples: list[dict], evaluations: int) -> dict:
+    wall = [s["wall_s"] for s in samples]
+    median = statistics.median(wall)
+    return {
+        "median_s": round(median, 2),
+        "runs_s": [round(v, 2) for v in wall],
+        "points_per_s": round(evaluations / median, 3),
+        "recording_h_per_s": round(evaluations * HOURS / median, 3),
+        "worker_cores_used": round(statistics.median(
+            s["worker_cpu_s"] / s["wall_s"] for s in samples), 2),
+        "scheduler_client_cores_used": round(statistics.median(
+            s["own_cpu_s"] / s["wall_s"] for s in samples), 2),
+        "worker_cpu_s_per_point": round(statistics.median(
+            s["worker_cpu_s"] / evaluations for s in samples), 3),
+    }
+
+
 def run() -> dict:
-    import logging
-
-    from distributed import Client, LocalCluster
-
-    from gateway.sweep import evaluate_points, parse_grid, sweep
+    from gateway.sweep import evaluate_points, parse_grid
 
     grid = parse_grid(GRID_SPECS)
     load_before = os.getloadavg()
-    with tempfile.TemporaryDirectory() as tmp, ExitStack() as stack:
+    loads = []
+    with tempfile.TemporaryDirectory() as tmp:
         recordings = _simulate(Path(tmp))
         evaluations = len(grid) * len(recordings)
-        clients = {}
-        start_s = {}
-        for name, (workers, threads, _) in CONFIGS.items():
-            started = time.perf_counter()
-            cluster = stack.enter_context(LocalCluster(
-                n_workers=workers, threads_per_worker=threads, processes=True,
-                dashboard_address=None, silence_logs=logging.ERROR))
-            client = stack.enter_context(Client(cluster))
-            start_s[name] = time.perf_counter() - started
-            # warm-up: imports on every worker, recordings into the cache
-            warm = [client.submit(evaluate_points, r, METHOD, [{"M": 1}], pure=False,
-                                  workers=[w]) for w in client.scheduler_info()["workers"]
-                    for r in recordings]
-            client.gather(warm)
-            clients[name] = client
-        times: dict[str, list[float]] = {name: [] for name in CONFIGS}
-        cores: dict[str, list[float]] = {name: [] for name in CONFIGS}
+        for recording in recordings:  # this process's imports and the parse cache
+            evaluate_points(recording, METHOD, [{"M": 1}])
+        samples: dict[str, list[dict]] = {name: [] for name in (*CONFIGS, SERIAL, POOL)}
+        commands: dict[int, list[float]] = {1: [], 2: []}
         for _ in range(RUNS):
-            for name, (_, _, per_task) in CONFIGS.items():
-                cpu_before = sum(clients[name].run(time.process_time).values())
-                started = time.perf_counter()
-                rows = sweep(clients[name], recordings, grid, METHOD, points_per_task=per_task)
-                wall_s = time.perf_counter() - started
-                cpu_s = sum(clients[name].run(time.process_time).values()) - cpu_before
-                times[name].append(wall_s)
-                cores[name].append(cpu_s / wall_s)
-                assert len(rows) == evaluations and not any(r.fault for r in rows)
-        # the whole command, fresh process, its own 2-worker cluster (one run: it is slow)
-        started = time.perf_counter()
-        subprocess.run([str(BIN / "cdpr-gateway"), "sweep", *recordings, "--method", METHOD,
-                        "--workers", "2", *[a for s in GRID_SPECS for a in ("--param", s)],
-                        "--json", os.devnull], check=True, capture_output=True, timeout=900)
-        command_s = time.perf_counter() - started
+            loads.append(os.getloadavg()[0])
+            for name, config in CONFIGS.items():
+                samples[name].append(_time_config(config, recordings, grid))
+            samples[SERIAL].append(_time_serial(recordings, grid))
+            samples[POOL].append(_time_pool(recordings, grid))
+            for workers in commands:
+                commands[workers].append(_time_command(recordings, workers))
     load_after = os.getloadavg()
 
-    configs = {}
-    for name, values in times.items():
-        median = statistics.median(values)
-        configs[name] = {
-            "median_s": round(median, 2),
-            "runs_s": [round(v, 2) for v in values],
-            "points_per_s": round(evaluations / median, 3),
-            "recording_h_per_s": round(evaluations * HOURS / median, 3),
-            "cluster_start_s": round(start_s[name], 2),
-            "worker_cores_used": round(statistics.median(cores[name]), 2),
-            "points_per_worker_cpu_s": round(statistics.median(
-                evaluations / (t * c) for t, c in zip(values, cores[name], strict=True)), 3),
-        }
-    one, two = configs["1 worker"]["median_s"], configs["2 workers"]["median_s"]
+    configs = {name: _summary(values, evaluations) for name, values in samples.items()}
+
+    def ratio(slow: str, fast: str) -> float:
+        return round(configs[slow]["median_s"] / configs[fast]["median_s"], 2)
+
+    command_s = {w: statistics.median(v) for w, v in commands.items()}
     return {
         "grid": list(GRID_SPECS),
         "method": METHOD,
@@ -123,40 +204,63 @@ def run() -> dict:
         "evaluations": evaluations,
         "runs": RUNS,
         "configs": configs,
-        "speedup_2_vs_1": round(one / two, 2),
-        "command_2_workers_s": round(command_s, 1),
+        "speedup_2_vs_1": ratio("1 worker", "2 workers"),
+        "speedup_2_vs_1_dask_settings": ratio("1 worker, Dask's default worker settings",
+                                              "2 workers, Dask's default worker settings"),
+        "speedup_2_workers_vs_serial": ratio(SERIAL, "2 workers"),
+        "speedup_2_plain_processes_vs_serial": ratio(SERIAL, POOL),
+        "command_s": {f"{w} worker{'s' if w > 1 else ''}": {
+            "median_s": round(command_s[w], 2), "runs_s": [round(v, 2) for v in commands[w]]}
+            for w in commands},
+        "command_speedup_2_vs_1": round(command_s[1] / command_s[2], 2),
         "load_average_1min_before_after": [round(load_before[0], 1), round(load_after[0], 1)],
+        "load_average_1min_per_run": [round(v, 1) for v in loads],
     }
 
 
 def markdown(result: dict) -> str:
+    loads = result["load_average_1min_per_run"]
     lines = [
         "## Sweep (`cdpr-gateway sweep` on Dask)",
         "",
         f"`.venv/bin/python -m benchmarks sweep`: {result['recordings']} simulated `paper-09` "
         f"recordings of {result['hours_each']} h, method `{result['method']}`, grid "
         f"{' x '.join('`' + g + '`' for g in result['grid'])} = {result['evaluations']} "
-        f"evaluations per sweep; warm local clusters, the timed part is one "
-        f"`gateway.sweep.sweep` call; configurations interleaved, median of {result['runs']} "
-        f"runs. Machine: {result.get('machine', '?')}; shared with other work, 1-min load "
-        f"average {result['load_average_1min_before_after'][0]} before and "
-        f"{result['load_average_1min_before_after'][1]} after.",
+        f"evaluations per sweep. One local cluster at a time (started, warmed, one "
+        f"`gateway.sweep.sweep` call timed, closed); configurations interleaved, median of "
+        f"{result['runs']} runs. Machine: {result.get('machine', '?')}; shared with other "
+        f"work, 1-min load average {result['load_average_1min_before_after'][0]} before, "
+        f"{result['load_average_1min_before_after'][1]} after, "
+        f"{', '.join(map(str, loads))} at the start of each run.",
         "",
-        "| cluster | sweep s (median) | runs s | grid points/s | recording-h/s "
-        "| worker CPU s per wall s | grid points per worker CPU s | cluster start s |",
+        "| configuration | sweep s (median) | runs s | grid points/s | recording-h/s "
+        "| worker CPU s per wall s | scheduler+client CPU s per wall s "
+        "| worker CPU s per point |",
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for name, c in result["configs"].items():
         lines.append(f"| {name} | {c['median_s']} | {', '.join(map(str, c['runs_s']))} | "
                      f"{c['points_per_s']} | {c['recording_h_per_s']} | "
-                     f"{c['worker_cores_used']} | {c['points_per_worker_cpu_s']} | "
-                     f"{c['cluster_start_s']} |")
+                     f"{c['worker_cores_used']} | {c['scheduler_client_cores_used']} | "
+                     f"{c['worker_cpu_s_per_point']} |")
+    commands = result["command_s"]
     lines += [
         "",
-        f"Speed-up of 2 worker processes over 1: **{result['speedup_2_vs_1']}x** (target: "
-        f"about 2x). The whole command in a fresh process (`--workers 2`, cluster start and "
-        f"worker imports included): {result['command_2_workers_s']} s. \"Worker CPU s per "
+        f"Speed-up of 2 worker processes over 1 (the command's settings): "
+        f"**{result['speedup_2_vs_1']}x** (target: about 2x); with Dask's default worker "
+        f"settings {result['speedup_2_vs_1_dask_settings']}x; 2 workers against the same "
+        f"evaluations run serially without Dask: {result['speedup_2_workers_vs_serial']}x; "
+        f"2 plain processes without Dask against serial: "
+        f"{result['speedup_2_plain_processes_vs_serial']}x (what two processes get out of "
+        f"this machine at all). "
+        f"The whole command in a fresh process (imports, cluster start and close "
+        f"included): {commands['1 worker']['median_s']} s with `--workers 1`, "
+        f"{commands['2 workers']['median_s']} s with `--workers 2` "
+        f"({result['command_speedup_2_vs_1']}x; runs "
+        f"{', '.join(map(str, commands['1 worker']['runs_s']))} and "
+        f"{', '.join(map(str, commands['2 workers']['runs_s']))} s). \"Worker CPU s per "
         f"wall s\" is the CPU time the worker processes got during the sweep over its wall "
-        f"time: the cores the sweep actually obtained on the shared machine (2.0 = both).",
+        f"time: the cores the sweep actually obtained on the shared machine (2.0 = both); "
+        f"the scheduler, the nannies and the client run in the benchmark's own process.",
     ]
     return "\n".join(lines)

@@ -1,20 +1,20 @@
 """``cdpr-gateway sweep``: a detector parameter grid over recordings, on Dask.
 
 This module owns the grid (:func:`parse_grid`: the cartesian product of the
-``--param NAME=V1,V2,...`` lists), the Dask task graph (:func:`sweep`) and
-the command. Every grid point is evaluated by
-:func:`gateway.evaluate.evaluate_recording` and turned into JSON by
-:func:`gateway.evaluate.evaluation_json`, the very functions behind
-``cdpr-gateway evaluate``, so a sweep row holds the same numbers as
+``--param NAME=V1,V2,...`` lists), the Dask task graph (:func:`sweep`), the
+local cluster's settings (:func:`local_client`) and the command. Every grid
+point is evaluated by :func:`gateway.evaluate.evaluate_recording` and turned
+into JSON by :func:`gateway.evaluate.evaluation_json`, the very functions
+behind ``cdpr-gateway evaluate``, so a sweep row holds the same numbers as
 ``evaluate --set`` for that point.
 
 Tasks receive recording PATHS, not arrays: each worker reads the file
-itself with :func:`gateway.recordings.read_recording` (content-keyed cache,
-so the second read of a file on a machine is cheap) and its label log
-(``REC.log`` beside ``REC.csv``) with :func:`gateway.recordings.read_labels`.
-One task evaluates several grid points of one recording (one read per task);
-the points of a task are a stride through the grid so that slow points
-(large ``M``) spread over the tasks. docs/SWEEP.md has the measurements.
+itself with :func:`gateway.recordings.read_recording` and its label log
+(``REC.log`` beside ``REC.csv``) with :func:`gateway.recordings.read_labels`,
+and keeps the last recording it read for the next task on the same file.
+By default a task is one grid point (the best balance between workers), the
+slowest points (largest ``M``) of each recording submitted first so that the
+sweep ends on short tasks. docs/SWEEP.md has the measurements.
 """
 
 from __future__ import annotations
@@ -33,13 +33,21 @@ from pathlib import Path
 
 import click
 
-__all__ = ["SweepResult", "evaluate_points", "parse_grid", "plan_tasks", "sweep",
-           "sweep_command", "sweep_json", "local_client"]
+__all__ = ["LOCAL_CLUSTER_CONFIG", "SweepResult", "evaluate_points", "local_client",
+           "parse_grid", "plan_tasks", "slowest_first", "sweep", "sweep_command", "sweep_json"]
 
-#: Tasks per worker when --points-per-task is not given: enough to balance
-#: uneven points (M = 20 takes ~6x as long as M = 1), few enough that each
-#: task reads its recording once for several points.
-_TASKS_PER_WORKER = 4
+#: Dask settings of the local cluster (docs/SWEEP.md, "Cluster settings", has
+#: the measurements). Dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536 in its
+#: workers, which also turns off glibc's adaptive mmap threshold: every
+#: array above 128 KiB is then mmap'ed and page-faulted afresh, and the
+#: detector allocates many: an evaluation took 1.5x the CPU time. The
+#: statistical profiler samples the computing thread's stack every 10 ms
+#: (10 % of the CPU time here); nothing reads its profiles without a dashboard.
+#: OMP/MKL/OPENBLAS_NUM_THREADS=1 stay (one BLAS thread per worker).
+LOCAL_CLUSTER_CONFIG: dict[str, object] = {
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,  # None: not set
+    "distributed.worker.profile.enabled": False,
+}
 
 
 @dataclass(frozen=True)
@@ -102,18 +110,65 @@ def parse_grid(specs: Sequence[str], fixed: Mapping[str, object] | None = None
             for combo in itertools.product(*axes.values())]
 
 
-def plan_tasks(n_recordings: int, n_points: int, workers: int,
-               points_per_task: int | None = None) -> list[list[int]]:
-    """Grid-point indices of each task of one recording.
+def slowest_first(grid: Sequence[Mapping[str, object]]) -> list[int]:
+    """Indices of ``grid``, the points expected to take longest first.
 
-    ``points_per_task`` None: about ``_TASKS_PER_WORKER`` tasks per worker
-    over all recordings. Task ``i`` of ``n`` holds points ``i, i+n, ...``.
+    The expectation is the window length ``M`` (the GMM's dimension is 4 M;
+    in the paper study an evaluation at M = 20 took ~15x as long as at M =
+    1), grid order among equal ``M``. Submitted in this order, the sweep's
+    last tasks are its shortest, so the workers finish close together.
     """
-    if points_per_task is None:
-        wanted_tasks = _TASKS_PER_WORKER * max(1, workers)
-        points_per_task = max(1, (n_recordings * n_points) // wanted_tasks)
-    n_tasks = max(1, math.ceil(n_points / points_per_task))
-    return [list(range(i, n_points, n_tasks)) for i in range(n_tasks)]
+    from gateway.detector import DetectorParams
+
+    default_m = DetectorParams().M
+    return sorted(range(len(grid)), key=lambda i: -int(grid[i].get("M", default_m)))
+
+
+def plan_tasks(order: Sequence[int], points_per_task: int = 1) -> list[list[int]]:
+    """The grid-point indices of each task of one recording, in submission order.
+
+    ``order`` is the points' order (:func:`slowest_first`). With ``n`` tasks,
+    task ``i`` holds ``order[i], order[i + n], ...``: a stride, so every task
+    mixes slow and fast points and the first task is the slowest.
+    """
+    n_tasks = max(1, math.ceil(len(order) / points_per_task))
+    return [list(order[i::n_tasks]) for i in range(n_tasks)]
+
+
+#: ``(identity of the recording and label files, Recording, labels)`` of the
+#: last read in this process: a worker running several tasks of a recording
+#: in a row reads it once (a cached read is a SHA-256 of the whole file).
+_last_read: tuple[tuple, object, object] | None = None
+
+
+def _file_identity(path: Path) -> tuple | None:
+    try:
+        stat = path.stat()
+    except FileNotFoundError:
+        return None
+    return (str(path), stat.st_ino, stat.st_size, stat.st_mtime_ns)
+
+
+def _read(path: Path, use_cache: bool) -> tuple[object, object]:
+    """The recording at ``path`` and its label log (None without one)."""
+    from gateway.recordings import read_labels, read_recording
+
+    global _last_read
+    labels_path = path.with_suffix(".log")
+    key = (use_cache, _file_identity(path), _file_identity(labels_path))
+    if _last_read is not None and _last_read[0] == key:
+        return _last_read[1], _last_read[2]
+    _last_read = None  # let the previous recording go before reading the next
+    rec = read_recording(path, use_cache=use_cache)
+    truth = read_labels(labels_path) if labels_path.is_file() else None
+    _last_read = (key, rec, truth)
+    return rec, truth
+
+
+def _forget_last_read() -> None:
+    """Free the kept recording (run on every worker when a sweep ends)."""
+    global _last_read
+    _last_read = None
 
 
 def evaluate_points(recording: str, method: str, points: Sequence[Mapping[str, object]],
@@ -121,15 +176,12 @@ def evaluate_points(recording: str, method: str, points: Sequence[Mapping[str, o
     """Evaluate ``method`` at each of ``points`` on one recording (a Dask task).
 
     Runs where the worker runs: reads ``recording`` and the label log beside
-    it there. Raises RecordingError / OSError naming the file.
+    it there (or reuses them if this process's last read was of the same,
+    unchanged files). Raises RecordingError / OSError naming the file.
     """
     from gateway.evaluate import evaluate_recording, evaluation_json
-    from gateway.recordings import read_labels, read_recording
 
-    path = Path(recording)
-    rec = read_recording(path, use_cache=use_cache)
-    labels_path = path.with_suffix(".log")
-    truth = read_labels(labels_path) if labels_path.is_file() else None
+    rec, truth = _read(Path(recording), use_cache)
     results = []
     for point in points:
         overrides = dict(point)
@@ -144,20 +196,21 @@ def evaluate_points(recording: str, method: str, points: Sequence[Mapping[str, o
 
 
 def sweep(client, recordings: Sequence[str], grid: Sequence[Mapping[str, object]],
-          method: str, *, points_per_task: int | None = None, use_cache: bool = True,
+          method: str, *, points_per_task: int = 1, use_cache: bool = True,
           on_done: Callable[[int], None] | None = None) -> list[SweepResult]:
     """Run every grid point on every recording as Dask tasks on ``client``.
 
-    ``recordings`` are paths as the WORKERS see them. Results come back in
-    order (recordings, then grid points), whatever order the tasks finish
-    in; ``on_done(n)`` is called with the number of grid points of each
+    ``recordings`` are paths as the WORKERS see them. Tasks are submitted
+    recording by recording (a worker then reads each recording about once),
+    the slowest points of each first. Results come back in order
+    (recordings, then grid points), whatever order the tasks finish in;
+    ``on_done(n)`` is called with the number of grid points of each
     finished task. A task's exception (unreadable recording) is raised
     here, after the remaining tasks are cancelled.
     """
     from distributed import as_completed
 
-    workers = max(1, len(client.scheduler_info(n_workers=-1).get("workers", {})))
-    plan = plan_tasks(len(recordings), len(grid), workers, points_per_task)
+    plan = plan_tasks(slowest_first(grid), points_per_task)
     futures = {}
     for r, recording in enumerate(recordings):
         for indices in plan:
@@ -174,6 +227,7 @@ def sweep(client, recordings: Sequence[str], grid: Sequence[Mapping[str, object]
                 on_done(len(indices))
     finally:
         client.cancel([f for f in futures if not f.done()])
+    client.run(_forget_last_read)
     return [table[r, i] for r in range(len(recordings)) for i in range(len(grid))]
 
 
@@ -183,16 +237,22 @@ def sweep_json(results: Sequence[SweepResult], method: str) -> dict:
 
 
 @contextmanager
-def local_client(workers: int) -> Iterator[object]:
-    """A Dask client on a fresh local cluster of ``workers`` processes with one
-    thread each: the detector is numpy/sklearn code that partly holds the
-    GIL, so threads would not scale (docs/SWEEP.md)."""
+def local_client(workers: int, *, threads_per_worker: int = 1,
+                 config: Mapping[str, object] = LOCAL_CLUSTER_CONFIG) -> Iterator[object]:
+    """A Dask client on a fresh local cluster of ``workers`` processes, no
+    dashboard, Dask ``config`` (:data:`LOCAL_CLUSTER_CONFIG`) applied while it
+    starts. One thread per worker: the detector is numpy/sklearn code that
+    partly holds the GIL, so threads would not scale (docs/SWEEP.md; the
+    benchmark passes other values)."""
+    import dask
     from distributed import Client, LocalCluster
 
-    with warnings.catch_warnings():  # its HTTP port taken by another cluster: it takes another
+    with warnings.catch_warnings(), dask.config.set(dict(config)):
+        # its HTTP port taken by another cluster: it takes another
         warnings.filterwarnings("ignore", message="Port .* is already in use")
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                               dashboard_address=None, silence_logs=logging.ERROR)
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=threads_per_worker,
+                               processes=True, dashboard_address=None,
+                               silence_logs=logging.ERROR)
     with cluster, Client(cluster) as client:
         yield client
 
@@ -263,16 +323,15 @@ class _SweepCommand(click.Command):
                    "Default: a local cluster of --workers processes.")
 @click.option("--workers", type=click.IntRange(min=1), default=None,
               help="Worker processes of the local cluster. Default: the number of cores.")
-@click.option("--points-per-task", type=click.IntRange(min=1), default=None,
-              help="Grid points evaluated per task (one recording read each). "
-                   f"Default: about {_TASKS_PER_WORKER} tasks per worker.")
+@click.option("--points-per-task", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Grid points evaluated per task.")
 @click.option("--json", "json_out", metavar="PATH|-",
               help="Write the results as JSON ('-': stdout).")
 @click.option("--no-cache", is_flag=True,
               help="Workers parse the recording text even if a parsed copy is cached.")
 def sweep_command(recordings: tuple[Path, ...], grid_specs: tuple[str, ...],
                   assignments: tuple[str, ...], method: str, scheduler: str | None,
-                  workers: int | None, points_per_task: int | None, json_out: str | None,
+                  workers: int | None, points_per_task: int, json_out: str | None,
                   no_cache: bool) -> None:
     """Evaluate a detector parameter grid over recordings (REC.csv ...) as Dask
     tasks, each scored against the label log beside it (REC.log) when there

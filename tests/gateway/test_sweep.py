@@ -16,7 +16,7 @@ import pytest
 from click.testing import CliRunner
 
 from gateway.cli import main
-from gateway.sweep import parse_grid, plan_tasks
+from gateway.sweep import parse_grid, plan_tasks, slowest_first
 
 BIN = Path(sys.executable).parent
 TIMING_KEYS = {"wall_s"}  # the only key allowed to differ between sweep and evaluate
@@ -89,7 +89,8 @@ def test_local_cluster_rows_equal_evaluate(recordings, tmp_path):
 def test_existing_scheduler_with_fixed_set(recordings, cluster, tmp_path):
     report = tmp_path / "sweep.json"
     done = sweep(*map(str, recordings), "--scheduler", cluster.scheduler_address,
-                 "--param", "S=50,100", "--set", "refit_holdoff_s=20", "--json", str(report))
+                 "--param", "S=50,100", "--set", "refit_holdoff_s=20", "--points-per-task", "2",
+                 "--json", str(report))
     assert done.returncode == 0, done.stderr
     lines = done.stdout.splitlines()  # the table, when JSON goes to a file
     assert lines[0].split()[:4] == ["recording", "refit_holdoff_s", "S", "TP"]
@@ -141,11 +142,33 @@ def test_missing_recording_is_refused(tmp_path):
 def test_grid_is_the_cartesian_product_and_tasks_cover_it():
     grid = parse_grid(["M=1,2,3", "gamma=0.5,0.9"], {"S": 50})
     assert grid == [{"S": 50, "M": m, "gamma": g} for m in (1, 2, 3) for g in (0.5, 0.9)]
-    for workers in (1, 2, 7):
-        for per_task in (None, 1, 4, 100):
-            tasks = plan_tasks(3, len(grid), workers, per_task)
-            assert sorted(i for task in tasks for i in task) == list(range(len(grid)))
-    assert plan_tasks(1, 6, 1, 2) == [[0, 3], [1, 4], [2, 5]]  # strides mix slow and fast
+    order = slowest_first(grid)
+    assert order == [4, 5, 2, 3, 0, 1]  # largest M first, grid order among equal M
+    for per_task in (1, 4, 100):
+        tasks = plan_tasks(order, per_task)
+        assert sorted(i for task in tasks for i in task) == list(range(len(grid)))
+        assert len(tasks) == -(-len(grid) // per_task)  # as few tasks as the limit allows
+        assert max(map(len, tasks)) - min(map(len, tasks)) <= 1  # of even sizes
+    assert plan_tasks(order) == [[i] for i in order]  # default: one point per task
+    assert plan_tasks(order, 2) == [[4, 3], [5, 0], [2, 1]]  # strides mix slow and fast
+    assert slowest_first(parse_grid(["gamma=0.5,0.9"])) == [0, 1]  # no M axis: grid order
+
+
+def test_worker_rereads_a_recording_that_changed(recordings, tmp_path):
+    """A worker keeps its last recording for the next task on that file, but
+    never serves it once the file (or its label log) was replaced."""
+    from gateway.sweep import evaluate_points
+
+    path = tmp_path / "rec.csv"
+    for source in (*recordings, recordings[0]):
+        shutil.copy(source, path.with_name("new.csv"))
+        shutil.copy(source.with_suffix(".log"), path.with_name("new.log"))
+        path.with_name("new.csv").replace(path)  # a new file under the same name
+        path.with_name("new.log").replace(path.with_suffix(".log"))
+        [row] = evaluate_points(str(path), "paper", [{"M": 5}])
+        entry = evaluate_entry(str(path), "paper", {"M": 5})
+        assert {k: v for k, v in row.scores.items() if k not in TIMING_KEYS} == {
+            k: v for k, v in entry.items() if k not in TIMING_KEYS}
 
 
 def test_method_choices_are_the_detector_methods():

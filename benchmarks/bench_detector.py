@@ -148,10 +148,12 @@ def markdown(result: dict) -> str:
         f"Measured on {result.get('machine', '?')}, {result.get('measured_on', '?')}; "
         "`.venv/bin/python -m benchmarks detector` (`CDPR_BENCH_LONG=1` adds 12 h). "
         f"Simulated `paper-09` seed 11; medians of {result['runs']} runs (best in brackets). "
-        "The machine was shared: 1-min load average "
+        "1-min load average "
         f"{result['load_average'][0]} at the start and {result['load_average'][1]} at the end "
-        "on 2 cores, so figures are pessimistic and noisy. The authors' script needs about "
-        "87 s per recorded hour (41 x real time).",
+        "on 2 cores"
+        + (" (shared machine: figures pessimistic and noisy)"
+           if max(result["load_average"]) > 1.5 else "")
+        + ". The authors' script needs about 87 s per recorded hour (41 x real time).",
         "",
     ]
     for rec in result["recordings"]:
@@ -182,7 +184,35 @@ def markdown(result: dict) -> str:
             f"peak memory {rec['evaluate_all_peak_rss_mib']:.0f} MiB",
             "",
         ]
-    return "\n".join(lines)
+    return "\n".join(lines + _against_targets(result["recordings"]))
+
+
+def _against_targets(recordings: list[dict]) -> list[str]:
+    """Issue 3's speed figures: 100 x the authors' 87 s per recorded hour
+    (0.87 s), and detector + scoring at >= 5,000 x real time."""
+    one = next(r for r in recordings if r["hours"] == 1.0)
+    slowest = min(m["x_real_time"] for r in recordings for m in r["methods"].values())
+    lines = [
+        "### Against the targets",
+        "",
+        f"- detector + scoring, slowest method on any recording: {slowest:,} x real time "
+        f"(target >= 5,000 x: {'met' if slowest >= 5000 else 'not met'})",
+        f"- whole `evaluate --method all` process on the 1 h recording: "
+        f"{one['evaluate_all_cold_wall_s']:.2f} s cold, {one['evaluate_all_warm_wall_s']:.2f} s "
+        f"cached (target 0.9 s: {'met' if one['evaluate_all_warm_wall_s'] <= 0.9 else 'not met'}"
+        f"); {one['evaluate_all_imports_s']:.2f} s of it is the interpreter importing numpy, "
+        "scipy and scikit-learn, a fixed cost whatever the recording's length",
+    ]
+    for long in (r for r in recordings if r["hours"] > 1.0):
+        span = long["hours"] - 1.0
+        for label, key in (("cold", "evaluate_all_cold_wall_s"),
+                           ("cached", "evaluate_all_warm_wall_s")):
+            per_hour = (long[key] - one[key]) / span
+            lines.append(
+                f"- per recorded hour, {label} (({long['hours']:g} h - 1 h) / {span:g}): "
+                f"{per_hour:.2f} s, {87.0 / per_hour:.0f} x faster than the authors' script "
+                f"(target 100 x, 0.87 s: {'met' if per_hour <= 0.87 else 'not met'})")
+    return lines + [""]
 
 
 if __name__ == "__main__":

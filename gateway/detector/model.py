@@ -370,16 +370,6 @@ def _differential_basis() -> np.ndarray:
     return np.ascontiguousarray(q[:, 1:])
 
 
-def _times(rows: np.ndarray, matrix: np.ndarray) -> np.ndarray:
-    """``rows @ matrix`` as explicit multiply-adds: each output depends only on
-    its own row, whatever the batch (a BLAS product may round differently
-    with the batch size, and the result is quantised for exact sums)."""
-    out = rows[:, :1] * matrix[0]
-    for i in range(1, matrix.shape[0]):
-        out = out + rows[:, i : i + 1] * matrix[i]
-    return out
-
-
 @dataclass(frozen=True, eq=False)
 class OnsetModel:
     """The adaptive method's onset test: the step between the mean torque
@@ -408,7 +398,7 @@ def fit_onset(torque: np.ndarray, short: int, reference: int, high_pass_length: 
     basis = _differential_basis()
     # the per-sample noise: deviation from the trailing mean, so drift and
     # the rest offset do not count as noise
-    deviation = high_pass(_times(torque, basis), high_pass_length)
+    deviation = high_pass(torque @ basis, high_pass_length)
     if deviation.shape[0] < 5 * basis.shape[1]:
         raise CalibrationError(f"the {what} is too short for the onset test")
     cov = np.cov(deviation, rowvar=False) * (1.0 / short + 1.0 / reference)
@@ -421,16 +411,18 @@ def fit_onset(torque: np.ndarray, short: int, reference: int, high_pass_length: 
 def onset_steps(model: OnsetModel, torque: np.ndarray) -> np.ndarray:
     """Whitened step of each row of ``torque`` (n x 4, N·m) that has a full
     history, divided by the threshold: one value per row from row
-    ``model.span - 1`` on. Sums are exact fixed-point integers, so the value
-    of a row does not depend on where the stream was cut."""
+    ``model.span - 1`` on. The means come from exact fixed-point sums of the
+    torques (the projection onto the differences is linear, so it is applied
+    to the step), so a row's value does not depend on where the stream was cut."""
     span = model.span
     if torque.shape[0] < span:
         return np.empty(0)
-    sums = np.cumsum(quantise(_times(torque, model.basis)), axis=0)
-    sums = np.concatenate((np.zeros((1, sums.shape[1]), np.int64), sums))
-    end = np.arange(span, torque.shape[0] + 1)  # one past each row's last sample
-    split = end - model.short
-    recent = (sums[end] - sums[split]) / (FIXED_POINT * model.short)
-    before = (sums[split] - sums[split - model.reference]) / (FIXED_POINT * model.reference)
-    whitened = _times(recent - before, model.precision_cholesky)
+    sums = np.cumsum(quantise(torque), axis=0)
+    sums = np.concatenate((np.zeros((1, N_MOTORS), np.int64), sums))
+    end = sums[span:]  # the sum up to and including each row with a full history
+    split = sums[span - model.short : sums.shape[0] - model.short]
+    start = sums[: sums.shape[0] - span]
+    step = (end - split) / (FIXED_POINT * model.short) - (split - start) / (
+        FIXED_POINT * model.reference)
+    whitened = step @ (model.basis @ model.precision_cholesky)
     return np.sqrt(np.einsum("nd,nd->n", whitened, whitened)) / model.threshold

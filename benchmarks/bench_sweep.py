@@ -11,14 +11,15 @@ every worker, recordings in the parse cache), timed over one
 the next starts, so no idle cluster takes CPU from the one measured.
 Configurations are interleaved run by run (the machine is shared, so a load
 change hits all of them alike); medians of ``RUNS`` runs. Besides the
-command's defaults: one task per recording (6 points), Dask's own worker
-settings (no ``LOCAL_CLUSTER_CONFIG``), 1 process with 2 threads, and the
+command's defaults: one task per recording (6 points), Dask's own settings
+(``local_client(config={})`` instead of ``LOCAL_CLUSTER_CONFIG``), and the
 same evaluations serially in this process without Dask (the floor: what the
 work costs) and on 2 plain spawned processes without Dask (what 2 processes
-get out of the machine at all). Then the whole command in a fresh process with 1 and with 2
-workers (imports and cluster start included). The CPU time the worker
-processes and this process (scheduler, nannies, client) got per wall second
-shows how much of the shared 2-core machine the sweep really had.
+get out of the machine at all). Then the whole command in a fresh process
+with 1 and with 2 workers (imports, cluster start and close included). The
+CPU time the worker processes and this process (scheduler, nannies, client)
+got per wall second shows how much of the shared 2-core machine the sweep
+really had; the rest of the machine's busy time (/proc/stat) is other jobs.
 """
 
 from __future__ import annotations
@@ -39,14 +40,13 @@ BIN = Path(sys.executable).parent
 SERIAL = "serial, this process, no Dask"
 POOL = "2 plain processes (concurrent.futures), no Dask"
 
-#: name -> (worker processes, threads per worker, points per task, the command's settings?)
+#: name -> (worker processes, points per task, the command's cluster settings?)
 CONFIGS = {
-    "1 worker": (1, 1, 1, True),
-    "2 workers": (2, 1, 1, True),
-    "2 workers, 6 points per task (one task per recording)": (2, 1, 6, True),
-    "1 worker, Dask's default worker settings": (1, 1, 1, False),
-    "2 workers, Dask's default worker settings": (2, 1, 1, False),
-    "1 process x 2 threads": (1, 2, 1, True),
+    "1 worker": (1, 1, True),
+    "2 workers": (2, 1, True),
+    "2 workers, 6 points per task (one task per recording)": (2, 6, True),
+    "1 worker, Dask's default settings": (1, 1, False),
+    "2 workers, Dask's default settings": (2, 1, False),
 }
 
 
@@ -61,16 +61,22 @@ def _simulate(folder: Path) -> list[str]:
     return paths
 
 
+def _machine_busy_s() -> float:
+    """CPU seconds all processes of the machine have used (Linux /proc/stat)."""
+    fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    idle = fields[3] + fields[4]  # idle, iowait
+    return (sum(fields[:8]) - idle) / os.sysconf("SC_CLK_TCK")
+
+
 def _time_config(config: tuple, recordings: list[str], grid: list[dict]) -> dict:
     """Start, warm, time one sweep, close; wall and CPU seconds."""
     from gateway import sweep as sweep_module
 
-    workers, threads, per_task, ours = config
+    workers, per_task, ours = config
     environ = dict(os.environ)  # Dask's nanny writes its worker settings into ours
-    settings = {} if not ours else sweep_module.LOCAL_CLUSTER_CONFIG
+    settings = sweep_module.LOCAL_CLUSTER_CONFIG if ours else {}
     try:
-        with sweep_module.local_client(workers, threads_per_worker=threads,
-                                       config=settings) as client:
+        with sweep_module.local_client(workers, config=settings) as client:
             warm = [client.submit(sweep_module.evaluate_points, r, METHOD, [{"M": 1}],
                                   pure=False, workers=[w])
                     for w in client.scheduler_info()["workers"] for r in recordings]
@@ -78,16 +84,19 @@ def _time_config(config: tuple, recordings: list[str], grid: list[dict]) -> dict
             client.run(sweep_module._forget_last_read)  # the timed sweep reads as a new one
             worker_cpu_s = sum(client.run(time.process_time).values())
             own_cpu_s = time.process_time()
+            busy_s = _machine_busy_s()
             started = time.perf_counter()
             rows = sweep_module.sweep(client, recordings, grid, METHOD, points_per_task=per_task)
             wall_s = time.perf_counter() - started
+            busy_s = _machine_busy_s() - busy_s
             own_cpu_s = time.process_time() - own_cpu_s
             worker_cpu_s = sum(client.run(time.process_time).values()) - worker_cpu_s
     finally:
         os.environ.clear()
         os.environ.update(environ)
     assert len(rows) == len(recordings) * len(grid) and not any(r.fault for r in rows)
-    return {"wall_s": wall_s, "worker_cpu_s": worker_cpu_s, "own_cpu_s": own_cpu_s}
+    return {"wall_s": wall_s, "worker_cpu_s": worker_cpu_s, "own_cpu_s": own_cpu_s,
+            "busy_s": busy_s}
 
 
 def _time_serial(recordings: list[str], grid: list[dict]) -> dict:
@@ -95,13 +104,15 @@ def _time_serial(recordings: list[str], grid: list[dict]) -> dict:
 
     sweep_module._forget_last_read()
     cpu_s = time.process_time()
+    busy_s = _machine_busy_s()
     started = time.perf_counter()
     for recording in recordings:
         for point in grid:
             sweep_module.evaluate_points(recording, METHOD, [point])
     wall_s = time.perf_counter() - started
+    busy_s = _machine_busy_s() - busy_s
     cpu_s = time.process_time() - cpu_s
-    return {"wall_s": wall_s, "worker_cpu_s": cpu_s, "own_cpu_s": 0.0}
+    return {"wall_s": wall_s, "worker_cpu_s": cpu_s, "own_cpu_s": 0.0, "busy_s": busy_s}
 
 
 def _time_pool(recordings: list[str], grid: list[dict]) -> dict:
@@ -121,15 +132,18 @@ def _time_pool(recordings: list[str], grid: list[dict]) -> dict:
             list(pool.map(sweep_module.evaluate_points, recordings, [METHOD] * 2,
                           [[{"M": 1}]] * 2))  # imports in both processes
             own_cpu_s = time.process_time()
+            busy_s = _machine_busy_s()
             started = time.perf_counter()
             futures = [pool.submit(_evaluate_timed, r, grid[i]) for r in recordings for i in order]
             task_cpu_s = [f.result() for f in futures]
             wall_s = time.perf_counter() - started
+            busy_s = _machine_busy_s() - busy_s
             own_cpu_s = time.process_time() - own_cpu_s
     finally:
         os.environ.clear()
         os.environ.update(environ)
-    return {"wall_s": wall_s, "worker_cpu_s": sum(task_cpu_s), "own_cpu_s": own_cpu_s}
+    return {"wall_s": wall_s, "worker_cpu_s": sum(task_cpu_s), "own_cpu_s": own_cpu_s,
+            "busy_s": busy_s}
 
 
 def _evaluate_timed(recording: str, point: dict) -> float:
@@ -164,6 +178,10 @@ def _summary(samples: list[dict], evaluations: int) -> dict:
             s["own_cpu_s"] / s["wall_s"] for s in samples), 2),
         "worker_cpu_s_per_point": round(statistics.median(
             s["worker_cpu_s"] / evaluations for s in samples), 3),
+        # the rest of the machine's CPU use: other people's jobs (and the ticks' rounding)
+        "other_processes_cores_used": round(statistics.median(
+            max(0.0, s["busy_s"] - s["worker_cpu_s"] - s["own_cpu_s"]) / s["wall_s"]
+            for s in samples), 2),
     }
 
 
@@ -205,8 +223,8 @@ def run() -> dict:
         "runs": RUNS,
         "configs": configs,
         "speedup_2_vs_1": ratio("1 worker", "2 workers"),
-        "speedup_2_vs_1_dask_settings": ratio("1 worker, Dask's default worker settings",
-                                              "2 workers, Dask's default worker settings"),
+        "speedup_2_vs_1_dask_settings": ratio("1 worker, Dask's default settings",
+                                              "2 workers, Dask's default settings"),
         "speedup_2_workers_vs_serial": ratio(SERIAL, "2 workers"),
         "speedup_2_plain_processes_vs_serial": ratio(SERIAL, POOL),
         "command_s": {f"{w} worker{'s' if w > 1 else ''}": {
@@ -235,14 +253,14 @@ def markdown(result: dict) -> str:
         "",
         "| configuration | sweep s (median) | runs s | grid points/s | recording-h/s "
         "| worker CPU s per wall s | scheduler+client CPU s per wall s "
-        "| worker CPU s per point |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| other processes' CPU s per wall s | worker CPU s per point |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for name, c in result["configs"].items():
         lines.append(f"| {name} | {c['median_s']} | {', '.join(map(str, c['runs_s']))} | "
                      f"{c['points_per_s']} | {c['recording_h_per_s']} | "
                      f"{c['worker_cores_used']} | {c['scheduler_client_cores_used']} | "
-                     f"{c['worker_cpu_s_per_point']} |")
+                     f"{c['other_processes_cores_used']} | {c['worker_cpu_s_per_point']} |")
     commands = result["command_s"]
     lines += [
         "",

@@ -43,10 +43,14 @@ __all__ = ["LOCAL_CLUSTER_CONFIG", "SweepResult", "evaluate_points", "local_clie
 #: detector allocates many: an evaluation took 1.5x the CPU time. The
 #: statistical profiler samples the computing thread's stack every 10 ms
 #: (10 % of the CPU time here); nothing reads its profiles without a dashboard.
+#: Worker saturation 1.0: a worker holds only the task it runs, so the next
+#: task goes to whichever worker frees first instead of waiting behind a
+#: running one (Dask's 1.1 rounds up to two tasks per 1-thread worker).
 #: OMP/MKL/OPENBLAS_NUM_THREADS=1 stay (one BLAS thread per worker).
 LOCAL_CLUSTER_CONFIG: dict[str, object] = {
     "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,  # None: not set
     "distributed.worker.profile.enabled": False,
+    "distributed.scheduler.worker-saturation": 1.0,
 }
 
 
@@ -237,22 +241,21 @@ def sweep_json(results: Sequence[SweepResult], method: str) -> dict:
 
 
 @contextmanager
-def local_client(workers: int, *, threads_per_worker: int = 1,
+def local_client(workers: int, *,
                  config: Mapping[str, object] = LOCAL_CLUSTER_CONFIG) -> Iterator[object]:
-    """A Dask client on a fresh local cluster of ``workers`` processes, no
-    dashboard, Dask ``config`` (:data:`LOCAL_CLUSTER_CONFIG`) applied while it
-    starts. One thread per worker: the detector is numpy/sklearn code that
-    partly holds the GIL, so threads would not scale (docs/SWEEP.md; the
-    benchmark passes other values)."""
+    """A Dask client on a fresh local cluster of ``workers`` processes with one
+    thread each, no dashboard, and the Dask ``config`` applied while it starts
+    (:data:`LOCAL_CLUSTER_CONFIG`; the benchmark also measures ``{}``, Dask's
+    defaults). Processes, not threads: the detector is numpy/sklearn code that
+    partly holds the GIL, so threads of one process would not scale."""
     import dask
     from distributed import Client, LocalCluster
 
     with warnings.catch_warnings(), dask.config.set(dict(config)):
         # its HTTP port taken by another cluster: it takes another
         warnings.filterwarnings("ignore", message="Port .* is already in use")
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=threads_per_worker,
-                               processes=True, dashboard_address=None,
-                               silence_logs=logging.ERROR)
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                               dashboard_address=None, silence_logs=logging.ERROR)
     with cluster, Client(cluster) as client:
         yield client
 

@@ -15,11 +15,13 @@ command's defaults: one task per recording (6 points), Dask's own settings
 (``local_client(config={})`` instead of ``LOCAL_CLUSTER_CONFIG``), and the
 same evaluations serially in this process without Dask (the floor: what the
 work costs) and on 2 plain spawned processes without Dask (what 2 processes
-get out of the machine at all). Then the whole command in a fresh process
-with 1 and with 2 workers (imports, cluster start and close included). The
-CPU time the worker processes and this process (scheduler, nannies, client)
-got per wall second shows how much of the shared 2-core machine the sweep
-really had; the rest of the machine's busy time (/proc/stat) is other jobs.
+get out of the machine at all). Then 1 and 2 workers on a bigger grid (30
+evaluations, closer to a real study: the tail of uneven tasks weighs less).
+Then the whole command in a fresh process with 1 and with 2 workers
+(imports, cluster start and close included). The CPU time the worker
+processes and this process (scheduler, nannies, client) got per wall second
+shows how much of the shared 2-core machine the sweep really had; the rest
+of the machine's busy time (/proc/stat) is other jobs.
 """
 
 from __future__ import annotations
@@ -36,6 +38,8 @@ RUNS = 3
 HOURS = 0.5
 METHOD = "paper"
 GRID_SPECS = ("M=3,5,8", "gamma=0.25,0.5")
+#: a bigger grid, closer to a real study, for 1 and 2 workers only (time budget)
+BIG_GRID_SPECS = ("M=2,3,5,8,10", "gamma=0.25,0.5,0.75")
 BIN = Path(sys.executable).parent
 SERIAL = "serial, this process, no Dask"
 POOL = "2 plain processes (concurrent.futures), no Dask"
@@ -47,6 +51,10 @@ CONFIGS = {
     "2 workers, 6 points per task (one task per recording)": (2, 6, True),
     "1 worker, Dask's default settings": (1, 1, False),
     "2 workers, Dask's default settings": (2, 1, False),
+}
+BIG_CONFIGS = {
+    "1 worker, bigger grid": (1, 1, True),
+    "2 workers, bigger grid": (2, 1, True),
 }
 
 
@@ -189,6 +197,7 @@ def run() -> dict:
     from gateway.sweep import evaluate_points, parse_grid
 
     grid = parse_grid(GRID_SPECS)
+    big_grid = parse_grid(BIG_GRID_SPECS)
     load_before = os.getloadavg()
     loads = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -196,7 +205,8 @@ def run() -> dict:
         evaluations = len(grid) * len(recordings)
         for recording in recordings:  # this process's imports and the parse cache
             evaluate_points(recording, METHOD, [{"M": 1}])
-        samples: dict[str, list[dict]] = {name: [] for name in (*CONFIGS, SERIAL, POOL)}
+        samples: dict[str, list[dict]] = {
+            name: [] for name in (*CONFIGS, SERIAL, POOL, *BIG_CONFIGS)}
         commands: dict[int, list[float]] = {1: [], 2: []}
         for _ in range(RUNS):
             loads.append(os.getloadavg()[0])
@@ -204,11 +214,15 @@ def run() -> dict:
                 samples[name].append(_time_config(config, recordings, grid))
             samples[SERIAL].append(_time_serial(recordings, grid))
             samples[POOL].append(_time_pool(recordings, grid))
+            for name, config in BIG_CONFIGS.items():
+                samples[name].append(_time_config(config, recordings, big_grid))
             for workers in commands:
                 commands[workers].append(_time_command(recordings, workers))
     load_after = os.getloadavg()
 
-    configs = {name: _summary(values, evaluations) for name, values in samples.items()}
+    big_evaluations = len(big_grid) * len(recordings)
+    configs = {name: _summary(values, big_evaluations if name in BIG_CONFIGS else evaluations)
+               for name, values in samples.items()}
 
     def ratio(slow: str, fast: str) -> float:
         return round(configs[slow]["median_s"] / configs[fast]["median_s"], 2)
@@ -220,6 +234,8 @@ def run() -> dict:
         "recordings": len(recordings),
         "hours_each": HOURS,
         "evaluations": evaluations,
+        "big_grid": list(BIG_GRID_SPECS),
+        "big_grid_evaluations": big_evaluations,
         "runs": RUNS,
         "configs": configs,
         "speedup_2_vs_1": ratio("1 worker", "2 workers"),
@@ -227,6 +243,7 @@ def run() -> dict:
                                               "2 workers, Dask's default settings"),
         "speedup_2_workers_vs_serial": ratio(SERIAL, "2 workers"),
         "speedup_2_plain_processes_vs_serial": ratio(SERIAL, POOL),
+        "speedup_2_vs_1_big_grid": ratio("1 worker, bigger grid", "2 workers, bigger grid"),
         "command_s": {f"{w} worker{'s' if w > 1 else ''}": {
             "median_s": round(command_s[w], 2), "runs_s": [round(v, 2) for v in commands[w]]}
             for w in commands},
@@ -244,8 +261,11 @@ def markdown(result: dict) -> str:
         f"`.venv/bin/python -m benchmarks sweep`: {result['recordings']} simulated `paper-09` "
         f"recordings of {result['hours_each']} h, method `{result['method']}`, grid "
         f"{' x '.join('`' + g + '`' for g in result['grid'])} = {result['evaluations']} "
-        f"evaluations per sweep. One local cluster at a time (started, warmed, one "
-        f"`gateway.sweep.sweep` call timed, closed); configurations interleaved, median of "
+        f"evaluations per sweep (the \"bigger grid\" rows: "
+        f"{' x '.join('`' + g + '`' for g in result['big_grid'])} = "
+        f"{result['big_grid_evaluations']} evaluations). One local cluster at a time "
+        f"(started, warmed, one `gateway.sweep.sweep` call timed, closed); configurations "
+        f"interleaved, median of "
         f"{result['runs']} runs. Machine: {result.get('machine', '?')}; shared with other "
         f"work, 1-min load average {result['load_average_1min_before_after'][0]} before, "
         f"{result['load_average_1min_before_after'][1]} after, "
@@ -270,7 +290,8 @@ def markdown(result: dict) -> str:
         f"evaluations run serially without Dask: {result['speedup_2_workers_vs_serial']}x; "
         f"2 plain processes without Dask against serial: "
         f"{result['speedup_2_plain_processes_vs_serial']}x (what two processes get out of "
-        f"this machine at all). "
+        f"this machine at all); on the bigger grid 2 workers against 1: "
+        f"**{result['speedup_2_vs_1_big_grid']}x**. "
         f"The whole command in a fresh process (imports, cluster start and close "
         f"included): {commands['1 worker']['median_s']} s with `--workers 1`, "
         f"{commands['2 workers']['median_s']} s with `--workers 2` "

@@ -13,9 +13,10 @@ Variants, each timed per call with ``time.perf_counter`` in the calling thread:
 - ``two_reads``: nSampleCount first, then aTorqueBuffer (two requests).
 - ``four_reads``: the same plus bAtStop and nStopId, what a poll without sum
   read really needs.
-- ``read_state``: the ADS ReadState liveness check done before each sum read.
+- ``read_state``: the ADS ReadState liveness check (the gateway asks it only
+  after a poll whose count did not move).
 - ``poll``: ``AdsSource.poll()`` end to end (asyncio -> worker thread ->
-  read state + sum read -> decode -> gap accounting).
+  sum read by handle -> decode -> gap accounting).
 - ``write``: ``AdsSink.write()`` of ST_GatewayStatus by handle.
 - ``cpu``: process CPU share while one robot's source and sink run as the
   runtime drives them (the mock PLC, another process, is not counted).

@@ -5,13 +5,15 @@ thread that runs every blocking pyads call (one AMS port has one pending
 request at a time, so calls are serialised there), the resolved symbols and
 the reconnect backoff. On top of it:
 
-- :class:`AdsSource` polls every ``poll_interval_s``: ADS ReadState (must be
-  RUN; ``is_open`` lies), ONE ADS sum read of ``nSampleCount``,
-  ``aTorqueBuffer``, ``bAtStop`` and ``nStopId`` (one request: all four from
-  the same PLC cycle), then the symbol version (unchanged = the addresses
-  read still meant those symbols). It yields :class:`~gateway.plc.stream.SampleBatch`
-  values with exact gap accounting, and link events when the link breaks and
-  comes back.
+- :class:`AdsSource` polls every ``poll_interval_s`` with ONE ADS request
+  while the PLC runs: a sum read, by handle, of ``nSampleCount``,
+  ``aTorqueBuffer``, ``bAtStop`` and ``nStopId`` (all four from the same PLC
+  cycle; a handle an online change invalidated answers an error), plus the
+  symbol version where the PLC serves it in a sum read (a change: symbols
+  rebuilt). ADS ReadState (must be RUN; ``is_open`` lies) is asked after a
+  poll whose count did not move: a PLC task only counts in RUN. It yields
+  :class:`~gateway.plc.stream.SampleBatch` values with exact gap accounting,
+  and link events when the link breaks and comes back.
 - :class:`AdsSink` writes ``ST_GatewayStatus`` in ONE ADS write by handle,
   owns the heartbeat (+1 on every write, skipping 0), and writes a last
   not-safe verdict on shutdown.
@@ -121,22 +123,73 @@ class _Session:
         try:
             self.connection.set_timeout(int(link.request_timeout_s * 1000))
             self.check_running()
-            requests = []
             self.symbol_version = self._read_symbol_version(link.check_symbol_version)
-            for name in _POLLED_SYMBOLS:
-                entry = self._symbol_entry(name)
-                requests.append((entry.iGroup, entry.iOffs, SYMBOL_SIZES[name]))
-            self._sum_request = (SAdsSumRequest * len(requests))()
-            for slot, (group, offset, size) in zip(self._sum_request, requests, strict=True):
-                slot.iGroup, slot.iOffset, slot.size = group, offset, size
-            self._sizes = [size for _, _, size in requests]
             self.handles: dict[str, int] = {}
-            for name in sorted(WRITABLE_SYMBOLS):
-                self._symbol_entry(name)  # size check before we ever write
+            for name in (*_POLLED_SYMBOLS, *sorted(WRITABLE_SYMBOLS)):
+                self._symbol_entry(name)  # size check before we ever read or write
                 self.handles[name] = self.connection.get_handle(name)
+            # Polled by handle: the PLC resolves a handle to its symbol's current
+            # address, and answers an error once an online change invalidated it.
+            requests = [(constants.ADSIGRP_SYM_VALBYHND, self.handles[name], SYMBOL_SIZES[name])
+                        for name in _POLLED_SYMBOLS]
+            self._sizes = [size for _, _, size in requests]
+            self._sum_request = self._make_sum_request(requests)
+            # The symbol version (bumped when the PLC's symbols are rebuilt) as the last
+            # sub-read of the same sum read, where the PLC serves it there (one request
+            # per poll); else, only if required, as a plain read after the sum read.
+            self.version_in_sum_read = False
+            self._version_read_apart = False
+            if self.symbol_version is not None:
+                self.version_in_sum_read = self._sum_read_serves_version(requests)
+                self._version_read_apart = (not self.version_in_sum_read
+                                            and link.check_symbol_version is True)
+            self._last_count: int | None = None  # nSampleCount of this session's last read
         except BaseException:
             self.close()
             raise
+
+    @staticmethod
+    def _make_sum_request(requests: list[tuple[int, int, int]]):
+        sum_request = (SAdsSumRequest * len(requests))()
+        for slot, (group, offset, size) in zip(sum_request, requests, strict=True):
+            slot.iGroup, slot.iOffset, slot.size = group, offset, size
+        return sum_request
+
+    def _sum_read(self, sum_request, sizes: list[int]) -> tuple[np.ndarray, list[bytes]]:
+        """One ADSIGRP_SUMUP_READ: (error code per sub-read, data per sub-read)."""
+        response = self.connection.read_write(
+            constants.ADSIGRP_SUMUP_READ,
+            len(sum_request),
+            None,
+            sum_request,
+            None,
+            check_length=False,
+        )
+        data = bytes(response)
+        n = len(sizes)
+        errors = np.frombuffer(data, dtype="<u4", count=n)
+        offsets = np.cumsum([4 * n, *sizes])
+        return errors, [data[offsets[i] : offsets[i + 1]] for i in range(n)]
+
+    def _sum_read_serves_version(self, requests: list[tuple[int, int, int]]) -> bool:
+        """Try the sum read with the symbol version appended; keep it if the PLC serves it.
+
+        A server that refuses that sub-read (the mock PLC serves the version only
+        as a plain read) gets it as a separate request after each sum read instead.
+        """
+        with_version = [*requests, (constants.ADSIGRP_SYM_VERSION, 0, 1)]
+        sum_request = self._make_sum_request(with_version)
+        sizes = [*self._sizes, 1]
+        try:
+            errors, parts = self._sum_read(sum_request, sizes)
+        except pyads.ADSError as error:
+            if getattr(error, "err_code", None) in _NOT_SERVED:
+                return False
+            raise
+        if errors[-1] or parts[-1][0] != self.symbol_version:
+            return False
+        self._sum_request, self._sizes = sum_request, sizes
+        return True
 
     def _symbol_entry(self, name: str) -> SAdsSymbolEntry:
         entry = self.connection.read_write(
@@ -173,38 +226,33 @@ class _Session:
             raise PlcNotRunning(f"PLC ADS state is {ads_state}, not RUN ({ADS_STATE_RUN})")
 
     def read_snapshot(self) -> _Snapshot:
-        self.check_running()
-        response = self.connection.read_write(
-            constants.ADSIGRP_SUMUP_READ,
-            len(self._sum_request),
-            None,
-            self._sum_request,
-            None,
-            check_length=False,
-        )
-        data = bytes(response)
-        n = len(self._sizes)
-        errors = np.frombuffer(data, dtype="<u4", count=n)
+        errors, parts = self._sum_read(self._sum_request, self._sizes)
         if errors.any():
             refused = ", ".join(
                 f"{name}: ADS error {int(code):#x}"
-                for name, code in zip(_POLLED_SYMBOLS, errors, strict=True)
+                for name, code in zip((*_POLLED_SYMBOLS, "symbol version"), errors, strict=False)
                 if code
             )
             raise PlcProtocolError(f"sum read refused: {refused}")
-        offsets = np.cumsum([4 * n, *self._sizes])
-        count, ring, at_stop, stop_id = (data[offsets[i] : offsets[i + 1]] for i in range(n))
-        if self.symbol_version is not None:
-            # Read after the data: unchanged means the addresses just read still
-            # belonged to the symbols resolved at connect.
-            version = self._read_symbol_version(True)
+        count, ring, at_stop, stop_id = parts[:4]
+        if self.version_in_sum_read or self._version_read_apart:
+            # In the same snapshot, or read right after it: unchanged means the
+            # handles just read still belong to the symbols resolved at connect.
+            version = parts[4][0] if self.version_in_sum_read else self._read_symbol_version(True)
             if version != self.symbol_version:
                 raise PlcProtocolError(
                     f"PLC symbol version changed {self.symbol_version} -> {version} "
-                    "(online change): symbols must be resolved again"
+                    "(symbols rebuilt): symbols must be resolved again"
                 )
+        sample_count = int.from_bytes(count, "little")
+        if sample_count == self._last_count:
+            # No PLC cycle since the last read: stopped, or just polled early. Only
+            # then can the ADS state be other than RUN (the PLC task that counts runs
+            # only in RUN), so ReadState is asked here, not on every poll.
+            self.check_running()
+        self._last_count = sample_count
         return _Snapshot(
-            sample_count=int.from_bytes(count, "little"),
+            sample_count=sample_count,
             ring=decode_ring(ring),
             at_stop=bool(at_stop[0]),
             stop_id=int.from_bytes(stop_id, "little"),
@@ -235,10 +283,13 @@ class AdsLink:
     within one poll plus this. ``local_ams_net_id`` sets this process's AMS Net
     ID (Linux AdsLib router, process-wide; the PLC needs a route to it).
     ``check_symbol_version``: True requires the PLC's symbol version
-    (ADSIGRP_SYM_VERSION, read after every sum read: a change means an online change),
-    None (default) uses it when the server serves it (TwinCAT always does;
-    the mock PLC may not), False never reads it (for servers that drop the
-    connection on unknown index groups, like the stock pyads test server).
+    (ADSIGRP_SYM_VERSION, checked with every poll: a change means the symbols were
+    rebuilt), as a sub-read of the poll's sum read where the PLC serves it there,
+    else as a plain read after it; None (default) uses it when the server serves
+    it, but only inside the sum read (the handles already catch online changes;
+    the mock PLC serves the version only as a plain read); False never reads it
+    (for servers that drop the connection on unknown index groups, like the stock
+    pyads test server).
 
     One AdsLink per PLC per process: the Linux AdsLib router keeps one route
     per AMS Net ID, and closing a second connection would drop the first's.
@@ -309,7 +360,7 @@ class AdsLink:
         return _Session(self)
 
     async def read_snapshot(self) -> _Snapshot:
-        """One sum read of the polled symbols after an ADS state check."""
+        """One sum read of the polled symbols (ReadState too if the count stood still)."""
         session = self._require_session()
         return await self._checked(f"{self}: read", session, session.read_snapshot)
 

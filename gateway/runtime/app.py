@@ -21,18 +21,17 @@ import asyncio
 import contextlib
 import gc
 import logging
-import multiprocessing
 import os
 import signal
 import sys
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 
 from gateway.config import GatewayConfig, RobotConfig
+from gateway.detector._threads import limit_blas_threads_for_process
 from gateway.opcua_server import FlagServer, FlagServerError
 from gateway.plc import robot_link
 from gateway.runtime.metrics import GatewayMetrics
-from gateway.runtime.pipeline import RobotPipeline, detector_params, warm_up
+from gateway.runtime.pipeline import RobotPipeline, detector_params, fit_worker_pool, warm_up
 from gateway.runtime.robot import RobotRuntime, WriteObserver
 
 __all__ = ["GatewayFailed", "GatewayStartError", "configure_logging", "run_gateway", "scaled_robot"]
@@ -97,6 +96,8 @@ async def run_gateway(
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
             loop.add_signal_handler(signum, _on_signal, stop, signum)
     params = detector_params(config.detector)
+    # This process is ours: one BLAS thread for good, instead of a limit per detector call.
+    limit_blas_threads_for_process()
     _set_local_ams_net_id(os.environ.get(LOCAL_AMS_NET_ID_ENV) or config.runtime.local_ams_net_id)
     metrics = GatewayMetrics()
     if config.metrics.enabled:
@@ -110,7 +111,7 @@ async def run_gateway(
                   config.metrics.port)
     # One worker process for every fit of every robot: GMM fits are CPU-bound and,
     # in a thread, would hold the interpreter lock long enough to delay heartbeats.
-    fit_pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+    fit_pool = fit_worker_pool()
     fit_pool.submit(warm_up)
     robots: list[RobotRuntime] = []
     by_name: dict[str, RobotRuntime] = {}

@@ -66,6 +66,7 @@ from gateway.detector import (
     params_for,
     save_detector,
 )
+from gateway.detector._threads import limit_blas_threads_for_process
 from gateway.plc.stream import Gap, LinkDown, LinkUp, SampleBatch, SourceEvent
 from gateway.status import DetectorState, RobotStatus
 
@@ -74,6 +75,7 @@ __all__ = [
     "RobotPipeline",
     "calibrated_detector",
     "detector_params",
+    "fit_worker_pool",
     "model_path",
     "warm_up",
 ]
@@ -102,6 +104,16 @@ def calibrated_detector(params: DetectorParams, samples: np.ndarray) -> Detector
     detector = Detector(params, refit="async")
     detector.process(samples)
     return detector
+
+
+def fit_worker_pool() -> ProcessPoolExecutor:
+    """The one fit worker process (spawned: no state inherited from the gateway's loop).
+
+    The worker limits BLAS to one thread for good when it starts, so the fits
+    it runs do not pay for a thread limit per call (docs/RUNTIME.md).
+    """
+    return ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=limit_blas_threads_for_process)
 
 
 def warm_up() -> bool:
@@ -267,8 +279,7 @@ class RobotPipeline:
         except BrokenExecutor as error:
             _log.error("event=fit_worker_failed robot=%s error=%r action=new_worker_process",
                        self.robot, str(error))
-            self._own_pool = ProcessPoolExecutor(
-                max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+            self._own_pool = fit_worker_pool()
             self.fit_pool = self._own_pool
             return self.fit_pool.submit(fn, *args)
 

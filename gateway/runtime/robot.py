@@ -13,7 +13,11 @@
   anomaly, state) wakes the writer at once;
 - **writer**: one ADS write of ST_GatewayStatus every ``write_interval_s``
   and at once on a verdict change, then the same status (with the heartbeat
-  just written) to the OPC-UA flag server and the metrics.
+  just written) to the OPC-UA flag server and the metrics. The periodic write
+  is phased right after a judged poll (the judge wakes the writer once the
+  write is due within half a poll), so it carries the newest verdict and
+  shares the poll's wake-up; only when no poll comes does the writer's own
+  timer write.
 
 :meth:`RobotRuntime.finish` (shutdown) stops the tasks and writes a last
 not-safe verdict (OFFLINE) to the PLC.
@@ -81,8 +85,9 @@ class RobotRuntime:
         self.output: PipelineOutput = pipeline.output
         self.last_record: GatewayStatusRecord | None = None
         self._queue: asyncio.Queue[SourceEvent] = asyncio.Queue()
-        self._changed = asyncio.Event()
+        self._write_now = asyncio.Event()  # set by the judge: a change, or a write is due
         self._change: PipelineOutput | None = None  # a verdict change not yet written
+        self._write_due_s = -math.inf  # time.monotonic() when the next periodic write is due
         self._observed: PipelineOutput | None = None  # output whose latency was observed
         self._write_failing = False
         self._stale_logged: PipelineOutput | None = None  # stale "safe" already logged
@@ -177,27 +182,37 @@ class RobotRuntime:
                 self.metrics.model_fits.labels(self.name).inc(fits)
             if output.verdict != before.verdict:
                 self._change = output  # logged, with its latency, when it is written
-                self._changed.set()
+                self._write_now.set()
+            elif self._periodic_write_due():
+                self._write_now.set()
 
     # ------------------------------------------------------------------ writer
+    def _periodic_write_due(self) -> bool:
+        """The periodic write falls due before the next poll: do it now, after this one."""
+        return self._write_due_s - time.monotonic() <= self.config.poll_interval_s / 2
+
     async def _write_loop(self) -> None:
         interval_s = self.config.write_interval_s
-        next_due_s = time.monotonic()
+        # While polls come, the judge wakes the writer right after a poll (the phase
+        # follows the polls); the timer then waits half a poll longer, so a poll that is
+        # a little late still goes first. Without polls the timer keeps the exact period.
+        grace_s = 0.0
         while True:
-            wait_s = next_due_s - time.monotonic()
-            if wait_s > 0 and not self._changed.is_set():
+            wait_s = self._write_due_s + grace_s - time.monotonic()
+            if wait_s > 0 and not self._write_now.is_set():
                 try:
-                    await asyncio.wait_for(self._changed.wait(), wait_s)
+                    await asyncio.wait_for(self._write_now.wait(), wait_s)
                 except TimeoutError:
                     pass
-            self._changed.clear()
-            late_s = time.monotonic() - next_due_s
-            if late_s > interval_s:
+            grace_s = self.config.poll_interval_s / 2 if self._write_now.is_set() else 0.0
+            self._write_now.clear()
+            started_s = time.monotonic()
+            late_s = started_s - self._write_due_s
+            if interval_s < late_s < math.inf:
                 _log.warning("event=write_late robot=%s late_ms=%.0f", self.name, 1000 * late_s)
             await self._write_once()
-            if time.monotonic() >= next_due_s:
-                # Fixed-rate schedule; after a stall start afresh instead of bursting.
-                next_due_s = max(next_due_s + interval_s, time.monotonic())
+            # Fixed rate from this write; after a stall start afresh instead of bursting.
+            self._write_due_s = max(started_s + interval_s, time.monotonic())
 
     async def _write_once(self) -> None:
         output = self.output

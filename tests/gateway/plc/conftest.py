@@ -10,6 +10,7 @@ keep clear of the other test suites' mock PLCs.
 
 from __future__ import annotations
 
+import collections
 import itertools
 import struct
 
@@ -34,23 +35,70 @@ DC_TICKS_PER_SAMPLE = 100_000  # 10 ms in 100 ns units
 
 
 class _StateHandler(AdvancedHandler):
-    """AdvancedHandler whose ADS state can be set (the stock one always says RUN),
-    and which answers unknown addresses with ADS error 0x702 like TwinCAT
-    (the stock one drops the connection)."""
+    """AdvancedHandler made closer to TwinCAT where the gateway relies on it.
+
+    - its ADS state can be set (the stock one always says RUN);
+    - unknown addresses get ADS error 0x702 (the stock one drops the connection);
+    - a sum read resolves every sub-read on its own, by index group/offset or by
+      handle (``ADSIGRP_SYM_VALBYHND``), with an error code per sub-read (the stock
+      one knows no handles there and fails the whole request);
+    - with ``version_in_sum_read = False`` the symbol version is refused inside a
+      sum read (0x702), as the mock PLC does; plain reads still serve it;
+    - ``invalid_handles``: handles answered with 0x710 (what TwinCAT does with a
+      handle an online change invalidated), until the next handle is created;
+    - ``commands`` counts the requests by ADS command id.
+    """
 
     ads_state = constants.ADSSTATE_RUN
+    version_in_sum_read = True
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.commands: collections.Counter[int] = collections.Counter()
+        self.invalid_handles: set[int] = set()
 
     def handle_request(self, request):
         command = struct.unpack("<H", request.ams_header.command_id)[0]
+        self.commands[command] += 1
+        state = struct.pack("<H", struct.unpack("<H", request.ams_header.state_flags)[0] | 1)
+        if command == constants.ADSCOMMAND_READWRITE:
+            data = bytes(request.ams_header.data)
+            group = struct.unpack_from("<I", data)[0]
+            if group == constants.ADSIGRP_SUMUP_READ:
+                return AmsResponseData(state, bytes(4), self._sum_read(data))
+            if group == constants.ADSIGRP_SYM_HNDBYNAME:
+                self.invalid_handles.clear()  # a new session resolves its symbols again
         try:
             response = super().handle_request(request)
         except KeyError:
-            state = struct.pack("<H", struct.unpack("<H", request.ams_header.state_flags)[0] | 1)
             return AmsResponseData(state, bytes(4), struct.pack("<II", 0x702, 0))
         if command == constants.ADSCOMMAND_READSTATE:
             data = bytes(response.data[:4]) + struct.pack("<HH", self.ads_state, 0)
             response = response._replace(data=data)
         return response
+
+    def _sum_read(self, data: bytes) -> bytes:
+        _group, count, _read_length, _write_length = struct.unpack_from("<IIII", data)
+        results, values = [], []
+        for i in range(count):
+            group, offset, size = struct.unpack_from("<III", data, 16 + 12 * i)
+            code, value = self._sub_read(group, offset)
+            results.append(code)
+            values.append(value[:size] if code == 0 else bytes(size))
+        read_data = struct.pack(f"<{count}I", *results) + b"".join(values)
+        return struct.pack("<II", 0, len(read_data)) + read_data
+
+    def _sub_read(self, group: int, offset: int) -> tuple[int, bytes]:
+        try:
+            if group == constants.ADSIGRP_SYM_VALBYHND:
+                if offset in self.invalid_handles:
+                    return 0x710, b""
+                return 0, self.get_variable_by_handle(offset).value
+            if group == constants.ADSIGRP_SYM_VERSION and not self.version_in_sum_read:
+                return 0x702, b""
+            return 0, self.get_variable_by_indices(group, offset).value
+        except KeyError:
+            return 0x702, b""
 
 
 class FakePlc:
@@ -62,10 +110,12 @@ class FakePlc:
         *,
         ring_size: int = RING_LENGTH * SAMPLE_DTYPE.itemsize,
         serve_symbol_version: bool = True,
+        version_in_sum_read: bool = True,
     ):
         self.ip = ip
         self.ams_net_id = f"{ip}.1.1"
         self.handler = _StateHandler()
+        self.handler.version_in_sum_read = version_in_sum_read
         self.ring = np.zeros(RING_LENGTH, dtype=SAMPLE_DTYPE)
         self.sample_count = 0
         self.dc_base = 133_000_000_000_000_000  # some day in 2022, 100 ns since 1601
@@ -130,7 +180,14 @@ class FakePlc:
         self._vars[SAMPLE_COUNT].value = bytes(4)
 
     def online_change(self) -> None:
+        """The PLC's symbols rebuilt: the symbol version goes up (handles kept here, so
+        that the version check is what a test of it sees)."""
         self.symbol_version.value = bytes([(self.symbol_version.value[0] + 1) % 256])
+
+    def invalidate_handles(self) -> None:
+        """An online change that leaves the symbol version alone, as TwinCAT does on
+        port 851: reads by the handles resolved so far fail until new ones are made."""
+        self.handler.invalid_handles = {var.handle for var in self.handler._data.values()}
 
     def set_stop(self, at_stop: bool, stop_id: int) -> None:
         self._vars[AT_STOP].value = bytes([at_stop])

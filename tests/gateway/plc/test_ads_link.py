@@ -171,6 +171,86 @@ async def test_online_change_recreates_the_session(fake_plc, link):
     assert batch.seq.tolist() == [3] and link.reconnects == 1
 
 
+async def test_a_poll_with_new_samples_is_one_ads_request(fake_plc, link):
+    source = AdsSource(link)
+    fake_plc.produce(3)
+    await source.poll()
+    fake_plc.handler.commands.clear()
+    fake_plc.produce(5)
+    batch = await source.poll()
+    # the sum read carries the symbol version; no ReadState while the count advances
+    assert batch.seq.tolist() == [3, 4, 5, 6, 7]
+    assert dict(fake_plc.handler.commands) == {constants.ADSCOMMAND_READWRITE: 1}
+
+
+async def test_a_poll_without_new_samples_asks_the_ads_state(fake_plc, link):
+    source = AdsSource(link)
+    fake_plc.produce(3)
+    await source.poll()
+    fake_plc.handler.commands.clear()
+    batch = await source.poll()
+    assert len(batch) == 0
+    assert dict(fake_plc.handler.commands) == {constants.ADSCOMMAND_READWRITE: 1,
+                                               constants.ADSCOMMAND_READSTATE: 1}
+
+
+async def test_a_plc_stopping_is_caught_at_the_first_poll_its_count_stands(fake_plc, link):
+    source = AdsSource(link)
+    fake_plc.produce(3)
+    await source.poll()
+    fake_plc.produce(2)  # two more cycles, then the PLC leaves RUN: its count stops
+    fake_plc.handler.ads_state = constants.ADSSTATE_STOP
+    batch = await source.poll()
+    assert batch.seq.tolist() == [3, 4]  # taken while it ran
+    with pytest.raises(PlcNotRunning, match="not RUN"):
+        await source.poll()
+    assert not link.connected
+
+
+async def test_an_online_change_is_caught_by_the_handles_it_invalidates(fake_plc, link):
+    # TwinCAT's port 851 leaves the symbol version alone on an online change; the
+    # polled symbols are read by handle, and a handle it invalidated answers an error.
+    source = AdsSource(link)
+    fake_plc.produce(3)
+    await source.poll()
+    fake_plc.invalidate_handles()
+    fake_plc.produce(1)
+    with pytest.raises(PlcProtocolError, match=r"sum read refused: GVL_CDPR.nSampleCount"):
+        await source.poll()
+    assert not link.connected
+    await asyncio.sleep(link.seconds_until_retry())
+    fake_plc.produce(1)
+    batch = await source.poll()  # new session, new handles
+    assert batch.seq.tolist() == [3, 4] and batch.gaps == Gap.NONE
+
+
+async def test_version_outside_the_sum_read_is_read_apart_only_if_required(
+        make_plc, plc_address):
+    plc = make_plc(plc_address, version_in_sum_read=False).start()
+    auto, strict = make_link(plc), make_link(plc, check_symbol_version=True)
+    try:
+        for link, requests in ((auto, {constants.ADSCOMMAND_READWRITE: 1}),
+                               (strict, {constants.ADSCOMMAND_READWRITE: 1,
+                                         constants.ADSCOMMAND_READ: 1})):
+            source = AdsSource(link)
+            plc.produce(3)
+            await source.poll()
+            plc.handler.commands.clear()
+            plc.produce(1)
+            assert len(await source.poll()) == 1
+            assert dict(plc.handler.commands) == requests
+            await link.close()
+        source = AdsSource(strict)
+        await source.poll()
+        plc.online_change()
+        plc.produce(1)
+        with pytest.raises(PlcProtocolError, match="symbol version changed 1 -> 2"):
+            await source.poll()
+    finally:
+        await auto.aclose()
+        await strict.aclose()
+
+
 async def test_symbol_version_is_optional_unless_required(make_plc, plc_address):
     plc = make_plc(plc_address, serve_symbol_version=False).start()
     plc.produce(2)

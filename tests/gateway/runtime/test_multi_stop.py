@@ -38,14 +38,40 @@ CALIBRATION_S = 4.0
 
 
 class _Handler(AdvancedHandler):
-    """Answers unknown addresses with ADS error 0x702 like TwinCAT (the stock one hangs up)."""
+    """AdvancedHandler closer to TwinCAT: unknown addresses get ADS error 0x702 (the
+    stock one hangs up), and a sum read resolves each sub-read on its own, by handle
+    (``ADSIGRP_SYM_VALBYHND``, how the gateway polls) or by address, with an error
+    code per sub-read (the stock one knows no handles there)."""
 
     def handle_request(self, request):
+        state = struct.pack("<H", struct.unpack("<H", request.ams_header.state_flags)[0] | 1)
+        data = bytes(request.ams_header.data)
+        command = struct.unpack("<H", request.ams_header.command_id)[0]
+        if (command == constants.ADSCOMMAND_READWRITE
+                and struct.unpack_from("<I", data)[0] == constants.ADSIGRP_SUMUP_READ):
+            return AmsResponseData(state, bytes(4), self._sum_read(data))
         try:
             return super().handle_request(request)
         except KeyError:
-            state = struct.pack("<H", struct.unpack("<H", request.ams_header.state_flags)[0] | 1)
             return AmsResponseData(state, bytes(4), struct.pack("<II", 0x702, 0))
+
+    def _sum_read(self, data: bytes) -> bytes:
+        count = struct.unpack_from("<I", data, 4)[0]
+        results, values = [], []
+        for i in range(count):
+            group, offset, size = struct.unpack_from("<III", data, 16 + 12 * i)
+            try:
+                var = (self.get_variable_by_handle(offset)
+                       if group == constants.ADSIGRP_SYM_VALBYHND
+                       else self.get_variable_by_indices(group, offset))
+            except KeyError:
+                results.append(0x702)
+                values.append(bytes(size))
+            else:
+                results.append(0)
+                values.append(var.value[:size].ljust(size, b"\0"))
+        read_data = struct.pack(f"<{count}I", *results) + b"".join(values)
+        return struct.pack("<II", 0, len(read_data)) + read_data
 
 
 class ToolpathPlc:
@@ -115,7 +141,9 @@ def _config(ip: str, port: int, models) -> GatewayConfig:
     return GatewayConfig.model_validate({
         "opcua": {"endpoint": f"opc.tcp://{ip}:{port}/cdpr-gateway",
                   "allow_insecure_read": True, "security_policies": []},
-        "detector": {"calibration_s": CALIBRATION_S},
+        # the onset test's reference (10 s by default) shortened, so that a return to a
+        # stop refills its history within the test's few seconds there
+        "detector": {"calibration_s": CALIBRATION_S, "params": {"onset_reference_s": 2.0}},
         "robots": [{"name": "cdpr1", "ip": ip}],
         "metrics": {"enabled": False},
         "models": {"directory": str(models)},

@@ -30,8 +30,14 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
+
+if TYPE_CHECKING:  # the reader pulls in numpy: imported where a task runs, not for --help
+    from gateway.recordings import Recording
+
+_Labels = list[tuple[float, float]]
 
 __all__ = ["LOCAL_CLUSTER_CONFIG", "SweepResult", "evaluate_points", "local_client",
            "parse_grid", "plan_tasks", "slowest_first", "sweep", "sweep_command", "sweep_json"]
@@ -142,7 +148,7 @@ def plan_tasks(order: Sequence[int], points_per_task: int = 1) -> list[list[int]
 #: ``(identity of the recording and label files, Recording, labels)`` of the
 #: last read in this process: a worker running several tasks of a recording
 #: in a row reads it once (a cached read is a SHA-256 of the whole file).
-_last_read: tuple[tuple, object, object] | None = None
+_last_read: tuple[tuple, Recording, _Labels | None] | None = None
 
 
 def _file_identity(path: Path) -> tuple | None:
@@ -153,7 +159,7 @@ def _file_identity(path: Path) -> tuple | None:
     return (str(path), stat.st_ino, stat.st_size, stat.st_mtime_ns)
 
 
-def _read(path: Path, use_cache: bool) -> tuple[object, object]:
+def _read(path: Path, use_cache: bool) -> tuple[Recording, _Labels | None]:
     """The recording at ``path`` and its label log (None without one)."""
     from gateway.recordings import read_labels, read_recording
 

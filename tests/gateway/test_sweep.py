@@ -101,6 +101,27 @@ def test_existing_scheduler_with_fixed_set(recordings, cluster, tmp_path):
     assert_rows_match_evaluate(doc, "adaptive", 4)
 
 
+def test_local_cluster_settings_reach_the_workers(monkeypatch):
+    """The command's cluster settings are in force in its workers (a Dask
+    upgrade renaming a key would otherwise silently bring back the slow
+    defaults)."""
+    from gateway.sweep import local_client
+
+    # a cluster with Dask's defaults earlier in this process leaves the variable in
+    # our environment, which the workers would inherit: the command never has one
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
+    with local_client(1) as client:
+        [settings] = client.run(lambda: (
+            __import__("os").environ.get("MALLOC_TRIM_THRESHOLD_"),
+            __import__("os").environ.get("OMP_NUM_THREADS"),
+            __import__("dask").config.get("distributed.worker.profile.enabled"),
+        )).values()
+        scheduler_saturation = client.run_on_scheduler(
+            lambda dask_scheduler: dask_scheduler.WORKER_SATURATION)
+    assert settings == (None, "1", False)
+    assert scheduler_saturation == 1.0
+
+
 def test_unreadable_recording_on_the_worker_names_the_file(cluster, tmp_path):
     broken = tmp_path / "broken.csv"
     broken.write_text("this is not a recording\n")

@@ -177,13 +177,16 @@ class Detector:
         self._calibration: list[np.ndarray] = []
         self._calibrated_samples = 0
         self._tail = np.empty((0, N_MOTORS))
+        # a loaded model monitors once this much history is back; the onset
+        # test's longer span is kept too, but it sits out until it is there
+        # rather than hold the robot longer at a stop
+        self._history_needed = max(
+            p.calibration_samples,
+            p.M + p.S,
+            p.samples(p.calm_window_s) + p.samples(p.calm_average_s),
+        )
         self._tail_length = (
-            max(
-                p.calibration_samples,
-                p.M + p.S,
-                p.samples(p.calm_window_s) + p.samples(p.calm_average_s),
-                p.samples(p.onset_s) + p.samples(p.onset_reference_s),
-            )
+            max(self._history_needed, p.samples(p.onset_s) + p.samples(p.onset_reference_s))
             + 1
         )
         self._ma_history = np.zeros(0, dtype=np.int64)
@@ -279,7 +282,7 @@ class Detector:
         p = self.params
         needed = p.calibration_samples - self._calibrated_samples
         if self.model_ is not None:  # loaded model: only refill the history
-            needed = self._tail_length - 1 - self._calibrated_samples
+            needed = self._history_needed - self._calibrated_samples
         take = min(needed, samples.shape[0])
         part = samples[:take]
         self._calibration.append(part.copy())

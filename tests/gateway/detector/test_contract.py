@@ -118,15 +118,19 @@ def test_model_only_load_refills_history_before_it_is_safe(method, tmp_path):
     d.process(SIGNAL[:600])
     save_detector(d, tmp_path / "m.npz")
     fresh = load_detector(tmp_path / "m.npz", resume=False)
-    v = fresh.process(SIGNAL[600:1800])
+    v = fresh.process(SIGNAL[600:3000])
     calibrating = v["state"] == DetectorState.CALIBRATING
     assert calibrating[0] and not v["safe"][calibrating].any()
     assert (v["state"][~calibrating] != DetectorState.CALIBRATING).all()
-    # once the history is refilled, the model gives the verdicts the saved
-    # detector would have given, until either refits
+    assert calibrating.sum() == fresh._history_needed  # not the onset test's longer span
+    # once the history is refilled (and the onset test's span, which sits out
+    # until then), the model gives the verdicts the saved detector would have
+    # given, until either refits
     saved_refits = d.refits_
-    original = d.process(SIGNAL[600:1800])
-    same_model = ~calibrating & (v["refits"] == 0) & (original["refits"] == saved_refits)
+    original = d.process(SIGNAL[600:3000])
+    onset_span = fresh.onset_.span if fresh.onset_ is not None else 0
+    refilled = np.arange(v.shape[0]) >= max(calibrating.sum(), onset_span)
+    same_model = refilled & (v["refits"] == 0) & (original["refits"] == saved_refits)
     assert same_model.sum() > 100
     np.testing.assert_allclose(v["relative_distance"][same_model],
                                original["relative_distance"][same_model], rtol=1e-9)

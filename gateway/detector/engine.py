@@ -135,6 +135,10 @@ class RefitRequest:
 def _run_lengths(mask: np.ndarray, carry: int) -> np.ndarray:
     """Length of the run of True ending at each position (0 where False);
     ``carry`` is the run length before the first position."""
+    if mask.all():  # the live path's usual cases, without the scan
+        return np.arange(carry + 1, carry + 1 + mask.size)
+    if not mask.any():
+        return np.zeros(mask.size, dtype=np.int64)
     index = np.arange(mask.size)
     last_false = np.maximum.accumulate(np.where(mask, -1, index))
     runs = index - last_false

@@ -16,13 +16,13 @@ Distances use the precision Cholesky factors of scikit-learn
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import warnings
 from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
 from scipy import linalg
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.mixture import GaussianMixture
@@ -77,9 +77,12 @@ def standardiser(torque: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]
 def windows(z: np.ndarray, m: int) -> np.ndarray:
     """All windows of ``m`` consecutive rows of ``z`` (n x 4), as (n-m+1) x 4m,
     the window ending at row k at position k-m+1."""
-    if z.shape[0] < m:
+    rows = z.shape[0] - m + 1
+    if rows < 1:
         return np.empty((0, z.shape[1] * m))
-    return sliding_window_view(z, (m, z.shape[1]))[:, 0].reshape(-1, z.shape[1] * m)
+    # block i of a window is its i-th sample: one copy per sample offset
+    # (cheaper than a strided view for the live path's few rows)
+    return np.hstack([z[i : i + rows] for i in range(m)])
 
 
 @dataclass(frozen=True, eq=False)
@@ -102,6 +105,15 @@ class GmmModel:
     def window(self) -> int:
         return int(self.means.shape[1] // N_MOTORS)
 
+    @functools.cached_property
+    def _whitening(self) -> tuple[np.ndarray, np.ndarray]:
+        """All components in one product: windows @ stacked - offsets is
+        (n, K*dim), each component's whitened offsets side by side."""
+        dim = self.means.shape[1]
+        stacked = self.precision_cholesky.transpose(1, 0, 2).reshape(dim, -1)
+        offsets = np.einsum("kd,kde->ke", self.means, self.precision_cholesky).reshape(-1)
+        return stacked, offsets
+
     def standardise(self, torque: np.ndarray) -> np.ndarray:
         return (torque - self.center) / self.scale
 
@@ -122,9 +134,7 @@ class GmmModel:
         """As :meth:`distances`, for standardised windows ``x`` (n x 4M)."""
         n, dim = x.shape
         k = self.n_components
-        # all components in one product: (n, dim) @ (dim, K*dim)
-        stacked = self.precision_cholesky.transpose(1, 0, 2).reshape(dim, k * dim)
-        offsets = np.einsum("kd,kde->ke", self.means, self.precision_cholesky).reshape(-1)
+        stacked, offsets = self._whitening
         y = (x @ stacked - offsets).reshape(n, k, dim)
         squared = np.einsum("nkd,nkd->nk", y, y)
         nearest = squared.argmin(axis=1) if k > 1 else np.zeros(n, dtype=np.intp)
@@ -140,7 +150,7 @@ class GmmModel:
             centred = x[rows] - self.means[comp]
             # Sigma^-1 (x - mu) = P (P' (x - mu)) = P y
             solved = y[rows, comp] @ self.precision_cholesky[comp].T
-            terms = np.clip(centred * solved, 0.0, None)
+            terms = np.maximum(centred * solved, 0.0)
             share[rows] = terms.reshape(rows.size, -1, N_MOTORS).sum(axis=1)
         total = share.sum(axis=1, keepdims=True)
         share = np.divide(share, total, out=np.full_like(share, 0.25), where=total > 0)
@@ -310,8 +320,10 @@ def quantise(values: np.ndarray) -> np.ndarray:
     """Values as int64 fixed point (2^-24); non-finite values become 0 (the
     caller tracks them). Integer sums are exact, so a sliding mean does not
     depend on where the stream was cut into batches."""
-    finite = np.where(np.isfinite(values), values, 0.0)
-    return np.rint(np.clip(finite, -_CLIP, _CLIP) * FIXED_POINT).astype(np.int64)
+    fixed = np.where(np.isfinite(values), values, 0.0)  # a new array: safe to edit in place
+    np.minimum(np.maximum(fixed, -_CLIP, out=fixed), _CLIP, out=fixed)
+    fixed *= FIXED_POINT
+    return np.rint(fixed, out=fixed).astype(np.int64)
 
 
 def sliding_mean(quantised: np.ndarray, length: int) -> np.ndarray:

@@ -250,10 +250,11 @@ Median over {RUNS} runs of {CALLS_PER_RUN} calls of each run's median and p99.
 | --- | --- | --- |
 {rows}
 
-`sum_read` = one ADS sum read of nSampleCount, aTorqueBuffer (14 336 B), bAtStop,
-nStopId; `two_reads` = nSampleCount then aTorqueBuffer; `four_reads` = the same plus
-bAtStop and nStopId; `poll` = `AdsSource.poll()` (ReadState + sum read + symbol
-version + decode + gap accounting, through the worker thread);
+`sum_read` = one ADS sum read (by address) of nSampleCount, aTorqueBuffer (14 336 B),
+bAtStop, nStopId; `two_reads` = nSampleCount then aTorqueBuffer; `four_reads` = the same
+plus bAtStop and nStopId; `poll` = `AdsSource.poll()` (the sum read by handle, plus
+ReadState here since the count does not move between back-to-back calls, + decode + gap
+accounting, through the worker thread);
 `write` = `AdsSink.write()` of ST_GatewayStatus (16 B, by handle).
 
 One robot's link as the runtime drives it (batches every 50 ms, a write every

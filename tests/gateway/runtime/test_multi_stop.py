@@ -141,9 +141,7 @@ def _config(ip: str, port: int, models) -> GatewayConfig:
     return GatewayConfig.model_validate({
         "opcua": {"endpoint": f"opc.tcp://{ip}:{port}/cdpr-gateway",
                   "allow_insecure_read": True, "security_policies": []},
-        # the onset test's reference (10 s by default) shortened, so that a return to a
-        # stop refills its history within the test's few seconds there
-        "detector": {"calibration_s": CALIBRATION_S, "params": {"onset_reference_s": 2.0}},
+        "detector": {"calibration_s": CALIBRATION_S},
         "robots": [{"name": "cdpr1", "ip": ip}],
         "metrics": {"enabled": False},
         "models": {"directory": str(models)},

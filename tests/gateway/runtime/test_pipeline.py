@@ -20,9 +20,7 @@ from gateway.plc.stream import Gap, LinkDown, LinkUp, SampleBatch
 from gateway.runtime.pipeline import RobotPipeline, model_path
 from gateway.status import DetectorState
 
-# 400 samples: short tests; the onset test's 10 s reference shortened too, so that a
-# refill after a gap or a return to a stop is the C seconds these tests wait for
-PARAMS = params_for("adaptive", calibration_s=4.0, onset_reference_s=2.0)
+PARAMS = params_for("adaptive", calibration_s=4.0)  # 400 samples: short tests
 BATCH = 5  # samples per poll, as at 100 Hz every 50 ms
 
 

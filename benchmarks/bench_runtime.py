@@ -20,8 +20,11 @@ times per run.
   the window: share of one core.
 - **Lost samples**: ``cdpr_samples_lost_total`` scraped from the metrics
   endpoint at the end, and the number of ``event=gap`` log lines.
+- The CPU share again with the default method (``adaptive``: calm test,
+  onset test, quick look), in short runs that end after the CPU window.
 
-``python -m benchmarks runtime`` (about 2.5 minutes per run, 2 runs).
+``python -m benchmarks runtime`` (about 2.5 minutes per run, 2 runs, then 2
+runs of 50 s).
 """
 
 from __future__ import annotations
@@ -39,6 +42,8 @@ import urllib.request
 from pathlib import Path
 
 import numpy as np
+
+from gateway.detector import DEFAULT_METHOD
 
 IP = "127.0.0.129"
 RUNS = 2
@@ -74,7 +79,7 @@ def _recording(folder: Path) -> Path:
     return path
 
 
-def _config(folder: Path, metrics_port: int) -> Path:
+def _config(folder: Path, metrics_port: int, method: str) -> Path:
     path = folder / "bench.toml"
     path.write_text(f"""
 [opcua]
@@ -82,7 +87,7 @@ endpoint = "opc.tcp://{IP}:{_free_port()}/cdpr-gateway"
 allow_insecure_read = true
 security_policies = []
 [detector]
-method = "no-update"
+method = "{method}"
 [[robots]]
 name = "cdpr1"
 ip = "{IP}"
@@ -114,11 +119,12 @@ def _cpu_s(pid: int) -> float:
     return total
 
 
-def _one_run(folder: Path, recording: Path) -> dict:
+def _one_run(folder: Path, recording: Path, method: str = "no-update",
+             duration_s: float = DURATION_S) -> dict:
     from plc_mock.process import start_mock
 
     metrics_port = _free_port()
-    config = _config(folder, metrics_port)
+    config = _config(folder, metrics_port, method)
     log_path = folder / "gateway.log"
     with log_path.open("w") as log:
         gateway = subprocess.Popen(
@@ -136,7 +142,7 @@ def _one_run(folder: Path, recording: Path) -> dict:
             cpu0, wall0 = _cpu_s(gateway.pid), time.monotonic()
             time.sleep(CPU_WINDOW_S[1] - CPU_WINDOW_S[0])
             cpu1, wall1 = _cpu_s(gateway.pid), time.monotonic()
-            time.sleep(max(0.0, DURATION_S - (time.monotonic() - started) - 1.0))
+            time.sleep(max(0.0, duration_s - (time.monotonic() - started) - 1.0))
             with urllib.request.urlopen(f"http://{IP}:{metrics_port}/metrics", timeout=5) as r:
                 scrape = r.read().decode()
             gateway.send_signal(signal.SIGTERM)
@@ -167,6 +173,9 @@ def run() -> dict:
         folder = Path(tmp)
         recording = _recording(folder)
         runs = [_one_run(folder, recording) for _ in range(RUNS)]
+        # the default method, for the CPU figure only (its models follow the shifts)
+        default_cpu = [_one_run(folder, recording, DEFAULT_METHOD, CPU_WINDOW_S[1] + 3.0)["cpu_pct"]
+                       for _ in range(RUNS)]
     latencies = np.array([x for r in runs for x in r["latency_ms"]])
     return {
         "runs": RUNS,
@@ -176,6 +185,8 @@ def run() -> dict:
         "latency_max_ms": float(latencies.max()) if latencies.size else None,
         "cpu_pct_median": statistics.median(r["cpu_pct"] for r in runs),
         "cpu_pct_runs": [round(r["cpu_pct"], 2) for r in runs],
+        "default_method_cpu_pct_median": statistics.median(default_cpu),
+        "default_method_cpu_pct_runs": [round(c, 2) for c in default_cpu],
         "samples_lost": sum(r["samples_lost"] for r in runs),
         "samples_processed": sum(r["samples_processed"] for r in runs),
         "gap_lines": sum(r["gap_lines"] for r in runs),
@@ -193,6 +204,10 @@ def markdown(result: dict) -> str:
     cpu_row = (f"| CPU of one robot at 100 Hz (gateway + fit worker, 30 s window) | {cpu:.1f} % "
                f"of one core (runs: {result['cpu_pct_runs']}) | <= {TARGET_CPU_PCT:g} %: "
                f"{ok(cpu <= TARGET_CPU_PCT)} |")
+    default = result["default_method_cpu_pct_median"]
+    default_row = (f"| the same with the default method `{DEFAULT_METHOD}` | {default:.1f} % "
+                   f"(runs: {result['default_method_cpu_pct_runs']}) | <= {TARGET_CPU_PCT:g} %: "
+                   f"{ok(default <= TARGET_CPU_PCT)} |")
     lost_row = (f"| samples lost while the PLC ran | {result['samples_lost']:.0f} of "
                 f"{result['samples_processed']:.0f} judged ({result['gap_lines']} gap log lines)"
                 f" | 0: {ok(result['samples_lost'] == 0)} |")
@@ -212,6 +227,7 @@ Machine: {result['machine']}, {result['measured_on']}; 1-minute load average at 
 | verdict change, p99 | {p99:.1f} ms | <= {TARGET_P99_MS:g} ms: {ok(p99 <= TARGET_P99_MS)} |
 | verdict change, max | {result['latency_max_ms']:.1f} ms | |
 {cpu_row}
+{default_row}
 {lost_row}
 
 The latency is the gateway's own estimate per change (`written_after_ms` in its

@@ -253,6 +253,10 @@ class PlcAdsHandler(AdvancedHandler):
         return self.table.locate(group, offset, length)
 
     def read_address(self, group: int, offset: int, length: int) -> bytes | int:
+        if group == constants.ADSIGRP_SYM_VERSION:
+            # TwinCAT bumps this byte on an online change; the mock never has one.
+            # Served here, so a sum read can carry it as well as a plain read.
+            return bytes([SYMBOL_VERSION])[:length]
         resolved = self._address(group, offset, length)
         if isinstance(resolved, int):
             return resolved
@@ -317,9 +321,6 @@ class PlcAdsHandler(AdvancedHandler):
             return self._with_length(info + b"\0" * 16)  # TwinCAT adds datatype counts
         if group == constants.ADSIGRP_SYM_UPLOAD:
             return self._with_length(self._upload()[:length])
-        if group == constants.ADSIGRP_SYM_VERSION:
-            # TwinCAT bumps this byte on an online change; the mock never has one.
-            return self._with_length(bytes([SYMBOL_VERSION])[:length])
         return self._with_length(self.read_address(group, offset, length))
 
     def _command_write(self, data: bytes) -> bytes:

@@ -205,10 +205,11 @@ serves them all). Refit time from the log: `refit_started` to
 {table}
 
 The fits run in another process, so the 100 Hz path waits for none of them; what a
-busy fit worker takes from the path is CPU on a 2-core machine (a few per cent of a
-core here). In these runs the latency tails of the default and the forced-refit
-configuration are alike: both are set by the machine's load (11-13 on 2 cores), not
-by the refits. Machine:
+busy fit worker takes from the path is CPU on a 2-core machine (the fit worker
+column). Compare the two configurations' verdict-change and sample-to-write tails
+above, at the load averages in the last column: on a quiet machine, forced refits
+(8 robots asking every 2 s) raised the verdict-change p99 by some 25 ms and kept it
+under 75 ms; under heavy load both tails are set by the load. Machine:
 {result.get('machine', '?')}, {result.get('measured_on', '?')}; `uptime` at the end:
 `{result.get('uptime', '?')}`.
 

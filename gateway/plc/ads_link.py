@@ -174,8 +174,8 @@ class _Session:
     def _sum_read_serves_version(self, requests: list[tuple[int, int, int]]) -> bool:
         """Try the sum read with the symbol version appended; keep it if the PLC serves it.
 
-        A server that refuses that sub-read (the mock PLC serves the version only
-        as a plain read) gets it as a separate request after each sum read instead.
+        A server that refuses that sub-read gets it as a separate request after
+        each sum read instead, but only with ``check_symbol_version=True``.
         """
         with_version = [*requests, (constants.ADSIGRP_SYM_VERSION, 0, 1)]
         sum_request = self._make_sum_request(with_version)
@@ -286,8 +286,8 @@ class AdsLink:
     (ADSIGRP_SYM_VERSION, checked with every poll: a change means the symbols were
     rebuilt), as a sub-read of the poll's sum read where the PLC serves it there,
     else as a plain read after it; None (default) uses it when the server serves
-    it, but only inside the sum read (the handles already catch online changes;
-    the mock PLC serves the version only as a plain read); False never reads it
+    it, but only inside the sum read (TwinCAT and the mock PLC serve it there;
+    the handles already catch online changes); False never reads it
     (for servers that drop the connection on unknown index groups, like the stock
     pyads test server).
 

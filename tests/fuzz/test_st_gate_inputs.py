@@ -16,7 +16,7 @@ import struct
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import HealthCheck, Phase, example, given, settings
 from hypothesis import strategies as st
 
 from plc_mock.plc import place_platform_at_stop_1
@@ -62,6 +62,15 @@ def _healthy(status: tuple, sample_count: int) -> bool:
 @settings(max_examples=25, deadline=None, phases=[Phase.explicit, Phase.generate, Phase.shrink],
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(script=scripts)
+# found by this test in CI: a heartbeat of 0 (then backwards) after one was seen used to
+# count towards tMinSafeTime while the heartbeat timeout ran
+@example(script=[
+    {"kind": "healthy", "lag": 1, "anomaly": 0, "safe": 1, "state": 2, "heartbeat_step": 1,
+     "cycles": 2},
+    {"kind": "healthy", "lag": 1, "anomaly": 0, "safe": 1, "state": 2,
+     "heartbeat_step": 2**32 - 1, "cycles": 27},
+    {"kind": "steady", "cycles": 174},
+])
 def test_may_proceed_only_on_fresh_healthy_evidence(project, script) -> None:
     plc = project.instantiate(programs=["MAIN"])
     place_platform_at_stop_1(plc)

@@ -351,6 +351,15 @@ def roughness_power(deviation: np.ndarray, precision_chol: np.ndarray) -> np.nda
     return np.einsum("nd,nd->n", whitened, whitened)
 
 
+def _precision_cholesky(cov: np.ndarray) -> np.ndarray:
+    """P with P P' = cov^-1 (``x @ P`` is whitened), after a regularisation
+    scaled to the data, via a triangular solve (no inverse)."""
+    size = cov.shape[0]
+    cov = cov + 1e-6 * np.trace(cov) / size * np.eye(size)
+    cov_chol = linalg.cholesky(cov, lower=True)
+    return linalg.solve_triangular(cov_chol, np.eye(size), lower=True).T
+
+
 def fit_roughness(torque: np.ndarray, calm_window: int, calm_average: int, factor: float,
                   what: str = "calibration") -> RoughnessModel:
     """Calibrate the calm test on calm torques (n x 4, N·m)."""
@@ -364,11 +373,7 @@ def fit_roughness(torque: np.ndarray, calm_window: int, calm_average: int, facto
             "shorten calm_window_s / calm_average_s"
         )
     deviation = high_pass(z, calm_window)
-    cov = np.cov(deviation, rowvar=False)
-    cov += 1e-6 * np.trace(cov) / N_MOTORS * np.eye(N_MOTORS)
-    cov_chol = linalg.cholesky(cov, lower=True)
-    # precision Cholesky P with P P' = cov^-1, via a triangular solve (no inverse)
-    precision_chol = linalg.solve_triangular(cov_chol, np.eye(N_MOTORS), lower=True).T
+    precision_chol = _precision_cholesky(np.cov(deviation, rowvar=False))
     rough = sliding_mean(quantise(roughness_power(deviation, precision_chol)), calm_average)
     return RoughnessModel(center, scale, precision_chol, float(factor * rough.max()))
 
@@ -388,8 +393,9 @@ class OnsetModel:
     differences of the last ``short`` samples and of the ``reference``
     samples just before them, whitened with the calibration's per-sample
     noise of the differences (white, so its covariance scales by
-    1/short + 1/reference). It looks at the last second only, so drift and a
-    new equilibrium cannot raise it for long; a gust's first second does."""
+    1/short + 1/reference). It looks at the last ``short + reference``
+    samples only (10.75 s by default), so drift and a new equilibrium cannot
+    raise it for long; a gust's first second does."""
 
     basis: np.ndarray  # (4, 3) torque differences, see _differential_basis
     precision_cholesky: np.ndarray  # (3, 3): delta @ P is whitened
@@ -413,10 +419,8 @@ def fit_onset(torque: np.ndarray, short: int, reference: int, high_pass_length: 
     deviation = high_pass(torque @ basis, high_pass_length)
     if deviation.shape[0] < 5 * basis.shape[1]:
         raise CalibrationError(f"the {what} is too short for the onset test")
-    cov = np.cov(deviation, rowvar=False) * (1.0 / short + 1.0 / reference)
-    cov += 1e-6 * np.trace(cov) / cov.shape[0] * np.eye(cov.shape[0])
-    cov_chol = linalg.cholesky(cov, lower=True)
-    precision_chol = linalg.solve_triangular(cov_chol, np.eye(cov.shape[0]), lower=True).T
+    precision_chol = _precision_cholesky(
+        np.cov(deviation, rowvar=False) * (1.0 / short + 1.0 / reference))
     return OnsetModel(basis, precision_chol, int(short), int(reference), float(threshold))
 
 

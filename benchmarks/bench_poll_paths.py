@@ -1,4 +1,4 @@
-"""Where one robot's CPU goes: the same 100 Hz poll path built three ways.
+"""Where one robot's CPU goes: the same 100 Hz poll path built four ways.
 
 Issue 6 asks for at most 5 % of one core per robot; ``bench_runtime`` measures
 the gateway at 5.6-7 % on this 2-core VM. This benchmark measures how much of
@@ -22,7 +22,7 @@ replaying the robot at rest (a fresh mock per run), and reads the ring every
 
 CPU share: utime + stime of the process (and its fit worker) over a 25 s
 window after 15 s of warm-up, divided by the window. ``python -m benchmarks
-poll_paths`` (about 4 minutes).
+poll_paths`` (about 6 minutes).
 """
 
 from __future__ import annotations
@@ -249,7 +249,7 @@ def markdown(result: dict) -> str:
     med, runs = result["cpu_pct_median"], result["cpu_pct_runs"]
     rows = "\n".join(
         f"| `{v}` | {med[v]:.2f} % (runs: {runs[v]}) |" for v in VARIANTS)
-    return f"""## One robot's poll path, three ways (`bench_poll_paths`)
+    return f"""## One robot's poll path, four ways (`bench_poll_paths`)
 
 The same 50 ms polls of one mock PLC (ST program, speed 1, robot at rest),
 each variant in its own process; CPU share of one core over {WINDOW_S:g} s.

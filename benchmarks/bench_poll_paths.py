@@ -76,16 +76,8 @@ def _window(pid: int | None = None) -> float:
 
 def _gateway(config_path: Path) -> float:
     log_path = config_path.with_name("gateway.log")
-    with log_path.open("w") as log:
-        gateway = subprocess.Popen(
-            [sys.executable, "-c", "from gateway.cli import main; main()", "run", "--config",
-             str(config_path)], stdout=subprocess.DEVNULL, stderr=log)
+    gateway = bench_runtime.start_gateway(config_path, log_path, timeout_s=60.0)
     try:
-        deadline = time.monotonic() + 60
-        while "event=robot_start" not in log_path.read_text():
-            if gateway.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"gateway did not start:\n{log_path.read_text()[-2000:]}")
-            time.sleep(0.1)
         share = _window(gateway.pid)
         if "state=MONITORING" not in log_path.read_text():
             raise RuntimeError("the gateway did not reach MONITORING")
@@ -173,7 +165,7 @@ def _thread_pipeline(config_path: Path) -> float:
         await flags.start()
         session = _connect()
         tracker = SequenceTracker()
-        written: list = [None]
+        written_verdict = None
 
         async def publish(status) -> None:
             metrics.safe.labels("cdpr1").set(int(status.safe_to_proceed))
@@ -182,21 +174,25 @@ def _thread_pipeline(config_path: Path) -> float:
             await flags.publish("cdpr1", status)
 
         def step(polls: int) -> None:
+            nonlocal written_verdict
             snapshot = session.read_snapshot()
             batch = tracker.take(snapshot.sample_count, snapshot.ring, at_stop=snapshot.at_stop,
                                  stop_id=snapshot.stop_id, read_monotonic_s=time.monotonic())
             output = pipeline.handle([batch])
-            if polls % 2 == 0 or output.verdict != written[0]:
-                written[0] = output.verdict
+            if polls % 2 == 0 or output.verdict != written_verdict:
+                written_verdict = output.verdict
                 session.write(GATEWAY_STATUS, _status_bytes(
                     polls, output.status, output.evaluated_seq or 0))
                 status = dataclasses.replace(output.status, heartbeat=polls)
                 loop.call_soon_threadsafe(lambda: loop.create_task(publish(status)))
 
         stop = threading.Event()
-        threading.Thread(target=_thread_loop, args=(step, stop), daemon=True).start()
+        poller = threading.Thread(target=_thread_loop, args=(step, stop), daemon=True)
+        poller.start()
         share = await loop.run_in_executor(None, _window)
         stop.set()
+        await loop.run_in_executor(None, poller.join)  # no publish after the server stopped
+        await asyncio.sleep(0)  # let the last publish task run
         state = pipeline.output.status.state.name
         await flags.stop()
         pipeline.close()

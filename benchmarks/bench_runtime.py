@@ -119,6 +119,22 @@ def _cpu_s(pid: int) -> float:
     return total
 
 
+def start_gateway(config: Path, log_path: Path, timeout_s: float = 90.0) -> subprocess.Popen:
+    """``cdpr-gateway run --config config``, logging to ``log_path``; returns once it
+    logged ``event=robot_start`` (the caller stops it)."""
+    with log_path.open("w") as log:
+        gateway = subprocess.Popen(
+            [sys.executable, "-c", "from gateway.cli import main; main()", "run", "--config",
+             str(config)], stdout=subprocess.DEVNULL, stderr=log)
+    deadline = time.monotonic() + timeout_s
+    while "event=robot_start" not in log_path.read_text():
+        if gateway.poll() is not None or time.monotonic() > deadline:
+            gateway.kill()
+            raise RuntimeError(f"gateway did not start:\n{log_path.read_text()[-2000:]}")
+        time.sleep(0.1)
+    return gateway
+
+
 def _one_run(folder: Path, recording: Path, method: str = "no-update",
              duration_s: float = DURATION_S) -> dict:
     from plc_mock.process import start_mock
@@ -126,16 +142,8 @@ def _one_run(folder: Path, recording: Path, method: str = "no-update",
     metrics_port = _free_port()
     config = _config(folder, metrics_port, method)
     log_path = folder / "gateway.log"
-    with log_path.open("w") as log:
-        gateway = subprocess.Popen(
-            [sys.executable, "-c", "from gateway.cli import main; main()", "run", "--config",
-             str(config)], stdout=subprocess.DEVNULL, stderr=log)
+    gateway = start_gateway(config, log_path)
     try:
-        deadline = time.monotonic() + 90
-        while "event=robot_start" not in log_path.read_text():
-            if gateway.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"gateway did not start:\n{log_path.read_text()[-2000:]}")
-            time.sleep(0.1)
         with start_mock(["--recording", str(recording), "--ip", IP, "--linger", "30"]):
             started = time.monotonic()
             time.sleep(CPU_WINDOW_S[0])

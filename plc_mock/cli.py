@@ -92,6 +92,10 @@ def simulate(scenario_name: str, out_path: Path, hours: float | None, seed: int)
 @click.option("--toolpath", is_flag=True,
               help="Let the ST toolpath travel its stops 1..4 (each move gated by"
                    " FB_AnomalyGate) instead of resting at stop 1.")
+@click.option("--project", "project_dir", default=None, metavar="DIR",
+              type=click.Path(file_okay=False, path_type=Path),
+              help="TwinCAT sources whose ST the mock runs, e.g. a copy with your own"
+                   " GVL_Config tuning (default: this project's twincat_st/).")
 @click.option("--loop", is_flag=True, help="Start the source over at its end (nSeq keeps rising).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of --scenario.")
 @click.option("--hours", type=float, default=None,
@@ -102,8 +106,8 @@ def simulate(scenario_name: str, out_path: Path, hours: float | None, seed: int)
               show_default=True, help="Seconds to keep serving after the last sample.")
 def serve(recording_path: Path | None, scenario_name: str | None, speed: float, ip: str,
           ads_port: int, ams_net_id: str | None, opcua_endpoint: str | None, no_program: bool,
-          toolpath: bool, loop: bool, seed: int, hours: float | None, cycles: int | None,
-          linger_s: float) -> None:
+          toolpath: bool, project_dir: Path | None, loop: bool, seed: int, hours: float | None,
+          cycles: int | None, linger_s: float) -> None:
     """Serve a mock CX5130 (ADS, optionally OPC-UA) replaying a recording or a scenario
     at 100 samples/s. Prints a READY line when serving and a summary on exit."""
     import ipaddress
@@ -111,7 +115,7 @@ def serve(recording_path: Path | None, scenario_name: str | None, speed: float, 
     import sys
     import threading
 
-    from plc_mock.plc import BindError, ServeConfig, dc_time_100ns
+    from plc_mock.plc import DEFAULT_PROJECT_DIR, BindError, ServeConfig, dc_time_100ns
     from plc_mock.plc import serve as serve_mock
     from plc_mock.replay import TorqueFeed, TorqueSourceError, chunks_of_scenario
     from plc_mock.st import StError
@@ -136,6 +140,8 @@ def serve(recording_path: Path | None, scenario_name: str | None, speed: float, 
     if opcua_endpoint is not None and not opcua_endpoint.startswith("opc.tcp://"):
         raise click.ClickException(f"--opcua-endpoint {opcua_endpoint!r} must start with "
                                    "opc.tcp://")
+    if project_dir is not None and not project_dir.is_dir():
+        raise click.ClickException(f"--project {project_dir}: no such folder")
     started_at = dt.datetime.now(dt.UTC)
     if recording_path is not None:
         from gateway.recordings import RecordingError, read_recording
@@ -161,7 +167,7 @@ def serve(recording_path: Path | None, scenario_name: str | None, speed: float, 
     config = ServeConfig(ip=ip, ads_port=ads_port, ams_net_id=ams_net_id,
                          opcua_endpoint=opcua_endpoint, speed=speed,
                          run_program=not no_program, toolpath=toolpath, cycles=cycles,
-                         linger_s=linger_s)
+                         linger_s=linger_s, project_dir=project_dir or DEFAULT_PROJECT_DIR)
     stop = threading.Event()
     for signal_number in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signal_number, lambda *_: stop.set())

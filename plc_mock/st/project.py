@@ -314,6 +314,10 @@ class Project:
             self.c.gvls[name.lower()] = (name, layout, gvars, "qualified_only" in pragmas)
             for g in item.items:
                 w = Where(where.file, getattr(g.meta, "line", None) or where.line)
+                if not isinstance(g, tf.GlobalVariableDeclaration):
+                    # blark accepts a declaration without its ';'; TwinCAT does not.
+                    raise StCompileError(f"{w}: '{str(g).splitlines()[-1].strip()}' is not a "
+                                         "global variable declaration (missing ';'?)")
                 vtype = self.c.resolve_init_type(g.init, w)
                 init_value = getattr(g.init, "value", None)
                 if isinstance(g.init, tf.InitializedStructure):

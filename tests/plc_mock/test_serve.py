@@ -338,3 +338,36 @@ def test_scenario_is_simulated_on_the_fly_like_simulate(mock_plc_start, mock_plc
     samples = collect_samples(plc, mock, 700, timeout_s=20)
     assert sorted(samples) == list(range(700)), "gaps in the samples read back"
     assert_rows_match(samples, expected, dc_time_100ns(_SIMULATED_START))
+
+
+def test_project_runs_a_copy_of_the_st_with_its_own_tuning(mock_plc_recording, mock_plc_start,
+                                                           mock_plc_connect, tmp_path):
+    import shutil
+
+    from plc_mock.plc import DEFAULT_PROJECT_DIR
+
+    project = tmp_path / "tuned"
+    shutil.copytree(DEFAULT_PROJECT_DIR, project)
+    gvl = project / "CDPR" / "GVLs" / "GVL_Config.TcGVL"
+    source = gvl.read_text(encoding="utf-8")
+    assert "tMinSafeTime      : TIME := T#2S;" in source
+    gvl.write_text(source.replace("tMinSafeTime      : TIME := T#2S;",
+                                  "tMinSafeTime      : TIME := T#7S;"), encoding="utf-8")
+    recording = mock_plc_recording(3000)
+    tuned = mock_plc_connect(mock_plc_start(["--recording", str(recording.path),
+                                             "--project", str(project)]))
+    assert tuned.read_by_name("GVL_Config.tMinSafeTime", pyads.PLCTYPE_TIME) == 7000
+    default = mock_plc_connect(mock_plc_start(["--recording", str(recording.path)]))
+    assert default.read_by_name("GVL_Config.tMinSafeTime", pyads.PLCTYPE_TIME) == 2000
+
+    missing = _serve_error("--recording", str(recording.path), "--project",
+                           str(tmp_path / "nowhere"), "--ip", "127.0.0.251")
+    assert missing.returncode != 0
+    assert f"--project {tmp_path / 'nowhere'}: no such folder" in missing.stderr
+    broken = tmp_path / "broken"
+    shutil.copytree(DEFAULT_PROJECT_DIR, broken)
+    (broken / "CDPR" / "GVLs" / "GVL_Config.TcGVL").write_text(
+        source.replace("T#2S;", "T#2S"), encoding="utf-8")  # a missing semicolon
+    bad = _serve_error("--recording", str(recording.path), "--project", str(broken),
+                       "--ip", "127.0.0.251")
+    assert bad.returncode != 0 and "GVL_Config.TcGVL" in bad.stderr, bad.stderr

@@ -2,15 +2,21 @@
 
 The mock PLC runs the project's ST program with ``--toolpath``: FB_CdprToolpath
 travels its stops, each move gated by FB_AnomalyGate, which is fed by
-``cdpr-gateway run``. The recording is calm for the 10 s the gateway calibrates
-stop 1, then a gust starts at 10.5 s, before the gate's minimum safe time
-(2 s) has passed, so the toolpath must wait at stop 1 until the gust is over
-and the verdict has been safe again for that long. An independent pyads
-client watches GVL_CDPR.
+``cdpr-gateway run``. An independent pyads client watches GVL_CDPR.
+
+The gateway starts calibrating stop 1 when its link comes up, somewhere in the
+first ~2 s of wall time after the mock is up (its reconnect backoff), which is
+up to ~6 s of PLC time at --speed 3. So the gust starts at 19 s, after the
+latest calibration (10 s) has ended, and the mock runs a copy of the ST with
+GVL_Config.tMinSafeTime raised to 12 s, so that even the earliest calibration
+cannot have released the toolpath before the gust: it must wait at stop 1 until
+the gust and the platform's sway after it are over and the verdict has been
+safe for 12 s.
 """
 
 from __future__ import annotations
 
+import shutil
 import struct
 import time
 
@@ -18,12 +24,14 @@ import pyads
 import pytest
 
 from gateway.recordings import write_labels, write_recording
+from plc_mock.plc import DEFAULT_PROJECT_DIR
 from plc_mock.process import start_mock
 from plc_mock.simulator import FanInterval, simulate_schedule
 
 SPEED = 3
-GUST = FanInterval(start_s=10.5, end_s=30.0, level=3)
-DURATION_S = 80.0
+GUST = FanInterval(start_s=19.0, end_s=30.0, level=3)
+DURATION_S = 95.0
+MIN_SAFE_TIME = "T#12S"
 GATEWAY_STATUS = struct.Struct("<IIBBhf")
 HEARTBEAT_LOST, STALE_VERDICT = 10, 11
 
@@ -37,13 +45,20 @@ def toolpath_run(tmp_path_factory, gateway_config, start_gateway, addresses):
     write_recording(recording, rec.time_s, rec.torque_nm, rec.calibration_s,
                     duration_s=rec.duration_s)
     write_labels(folder / "gust.log", rec.labels)
+    project = folder / "twincat_st"
+    shutil.copytree(DEFAULT_PROJECT_DIR, project)
+    gvl = project / "CDPR" / "GVLs" / "GVL_Config.TcGVL"
+    default = "tMinSafeTime      : TIME := T#2S;"
+    assert default in gvl.read_text(encoding="utf-8")
+    gvl.write_text(gvl.read_text(encoding="utf-8").replace(
+        default, f"tMinSafeTime      : TIME := {MIN_SAFE_TIME};"), encoding="utf-8")
     ip = next_address()
     config = gateway_config(folder, ip, opcua_port=free_port(ip), metrics_port=free_port(ip))
     gateway = start_gateway("--config", str(config), "--speed", str(SPEED))
     gateway.wait_for_line("event=robot_start", timeout_s=60)
     views = []
     with start_mock(["--recording", str(recording), "--toolpath", "--speed", str(SPEED),
-                     "--ip", ip, "--linger", "2"]) as mock:
+                     "--project", str(project), "--ip", ip, "--linger", "2"]) as mock:
         plc = pyads.Connection(mock.ams_net_id, mock.ams_port, mock.ip)
         plc.open()
         try:
@@ -92,7 +107,10 @@ def describe(views) -> str:
 def test_the_toolpath_waits_at_stop_1_through_the_gust_then_moves_on(toolpath_run):
     views, _ = toolpath_run
     seen = describe(views)
-    flagged = [v for v in views if v["anomaly"]]
+    monitoring = next((v for v in views if v["stop"] == 1 and v["state"] == 2), None)
+    assert monitoring is not None and monitoring["plc_s"] < GUST.start_s, (
+        "the gateway was not monitoring stop 1 before the gust (it connected late?):\n" + seen)
+    flagged = [v for v in views if v["anomaly"] and v["plc_s"] >= GUST.start_s]
     assert flagged, "the gust was never flagged:\n" + seen
     assert flagged[0]["plc_s"] < GUST.start_s + 2.0, seen
     arrived = next(i for i, v in enumerate(views) if v["at_stop"] and v["stop"] == 1)

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import asyncio
 import ctypes
+import functools
 import logging
 import random
 import time
@@ -316,7 +317,6 @@ class AdsLink:
         self.reconnects = 0  # successful connects after the first
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"ads-{ip}")
         self._session: _Session | None = None
-        self._connect_lock = asyncio.Lock()
         self._retry_at_s = 0.0  # time.monotonic() before which no reconnect is tried
         self._last_error: PlcLinkError | None = None
         self._ever_connected = False
@@ -332,39 +332,35 @@ class AdsLink:
     def seconds_until_retry(self) -> float:
         return max(0.0, self._retry_at_s - time.monotonic())
 
-    async def ensure_connected(self, *, ignore_backoff: bool = False) -> None:
+    # Blocking calls: made by one thread at a time, the link's worker (the async methods
+    # below and in_worker()), so one AMS port has one pending request at a time.
+    def connect_blocking(self, *, ignore_backoff: bool = False) -> None:
         """Connect if not connected, unless the backoff says not yet.
 
         Raises PlcUnreachable immediately while waiting out the backoff (with
         the last error as cause), or the error of the connect attempt.
         """
-        async with self._connect_lock:
-            if self._session is not None:
-                return
-            if not ignore_backoff and time.monotonic() < self._retry_at_s:
-                raise PlcUnreachable(
-                    f"{self}: link down, next reconnect in {self.seconds_until_retry():.2f} s"
-                ) from self._last_error
-            try:
-                self._session = await self._in_worker(f"{self}: connect", self._open_session)
-            except PlcLinkError as error:
-                self._note_failure(error)
-                raise
-            if self._ever_connected:
-                self.reconnects += 1
-            self._ever_connected = True
+        if self._session is not None:
+            return
+        if not ignore_backoff and time.monotonic() < self._retry_at_s:
+            raise PlcUnreachable(
+                f"{self}: link down, next reconnect in {self.seconds_until_retry():.2f} s"
+            ) from self._last_error
+        try:
+            self._session = _converted(f"{self}: connect", self._open_session)
+        except PlcLinkError as error:
+            self._note_failure(error)
+            raise
+        if self._ever_connected:
+            self.reconnects += 1
+        self._ever_connected = True
 
-    def _open_session(self) -> _Session:
-        if self.local_ams_net_id is not None:
-            pyads.set_local_address(self.local_ams_net_id)
-        return _Session(self)
-
-    async def read_snapshot(self) -> _Snapshot:
+    def read_snapshot_blocking(self) -> _Snapshot:
         """One sum read of the polled symbols (ReadState too if the count stood still)."""
         session = self._require_session()
-        return await self._checked(f"{self}: read", session, session.read_snapshot)
+        return self._checked(f"{self}: read", session, session.read_snapshot)
 
-    async def write_symbol(self, name: str, data: bytes) -> None:
+    def write_symbol_blocking(self, name: str, data: bytes) -> None:
         """Write ``data`` to a whitelisted symbol in one ADS write by handle.
 
         Raises WriteNotAllowed (nothing sent) for any other symbol, ValueError
@@ -377,51 +373,77 @@ class AdsLink:
         if len(data) != SYMBOL_SIZES[name]:
             raise ValueError(f"{name}: {len(data)} bytes given, symbol has {SYMBOL_SIZES[name]}")
         session = self._require_session()
-        await self._checked(f"{self}: write {name}", session, session.write, name, data)
+        self._checked(f"{self}: write {name}", session, session.write, name, data)
+
+    def close_blocking(self) -> None:
+        """Close the connection (the link can connect again later)."""
+        session, self._session = self._session, None
+        if session is not None:
+            session.close()
+
+    # The same from the event loop, each one hop to the worker thread.
+    async def in_worker(self, fn, *args):
+        """``fn(*args)`` in the link's worker thread, the one that makes its ADS calls."""
+        return await asyncio.get_running_loop().run_in_executor(self._executor, fn, *args)
+
+    async def ensure_connected(self, *, ignore_backoff: bool = False) -> None:
+        """:meth:`connect_blocking`, in the worker."""
+        await self.in_worker(functools.partial(self.connect_blocking,
+                                               ignore_backoff=ignore_backoff))
+
+    async def read_snapshot(self) -> _Snapshot:
+        """:meth:`read_snapshot_blocking`, in the worker."""
+        return await self.in_worker(self.read_snapshot_blocking)
+
+    async def write_symbol(self, name: str, data: bytes) -> None:
+        """:meth:`write_symbol_blocking`, in the worker."""
+        await self.in_worker(self.write_symbol_blocking, name, data)
 
     async def close(self) -> None:
-        """Close the connection (the link can connect again later)."""
-        async with self._connect_lock:
-            session, self._session = self._session, None
-            if session is not None:
-                await asyncio.get_running_loop().run_in_executor(self._executor, session.close)
+        """:meth:`close_blocking`, in the worker."""
+        await self.in_worker(self.close_blocking)
 
     async def aclose(self) -> None:
         """Close the connection and stop the worker thread for good."""
         await self.close()
         self._executor.shutdown(wait=False)  # close() above drained the queue
 
+    def _open_session(self) -> _Session:
+        if self.local_ams_net_id is not None:
+            pyads.set_local_address(self.local_ams_net_id)
+        return _Session(self)
+
     def _require_session(self) -> _Session:
         if self._session is None:
             raise PlcUnreachable(f"{self}: not connected") from self._last_error
         return self._session
 
-    async def _checked(self, doing: str, session: _Session, fn, *args):
-        """Run ``fn`` of ``session`` in the worker; on a link error drop that session
-        (not a newer one another task may have opened meanwhile), then re-raise."""
+    def _checked(self, doing: str, session: _Session, fn, *args):
+        """``fn(*args)`` of ``session``; on a link error drop the session, then re-raise."""
         try:
-            result = await self._in_worker(doing, fn, *args)
+            result = _converted(doing, fn, *args)
         except PlcLinkError as error:
             if self._session is session:
                 self._session = None
                 self._note_failure(error)
-            await asyncio.get_running_loop().run_in_executor(self._executor, session.close)
+            session.close()
             raise
         self.backoff.reset()  # a real exchange worked: the next outage starts small
         return result
 
-    async def _in_worker(self, doing: str, fn, *args):
-        loop = asyncio.get_running_loop()
-        try:
-            return await loop.run_in_executor(self._executor, fn, *args)
-        except PlcLinkError:
-            raise
-        except (pyads.ADSError, OSError) as error:
-            raise from_ads_error(error, doing) from error
-
     def _note_failure(self, error: PlcLinkError) -> None:
         self._last_error = error
         self._retry_at_s = time.monotonic() + self.backoff.next_delay_s()
+
+
+def _converted(doing: str, fn, *args):
+    """``fn(*args)``, with pyads and socket errors as the link errors of gateway.plc.errors."""
+    try:
+        return fn(*args)
+    except PlcLinkError:
+        raise
+    except (pyads.ADSError, OSError) as error:
+        raise from_ads_error(error, doing) from error
 
 
 class AdsSource:
@@ -434,14 +456,15 @@ class AdsSource:
         self.poll_interval_s = poll_interval_s
         self._tracker = SequenceTracker()
 
-    async def poll(self) -> SampleBatch:
+    def poll_blocking(self) -> SampleBatch:
         """Connect if needed (subject to backoff), read once, return the new samples.
 
         Raises a PlcLinkError if the PLC cannot be read; the batch of the next
-        successful poll then accounts for whatever was lost meanwhile.
+        successful poll then accounts for whatever was lost meanwhile. Call it
+        from the link's worker thread (as :meth:`poll` does).
         """
-        await self.link.ensure_connected()
-        snapshot = await self.link.read_snapshot()
+        self.link.connect_blocking()
+        snapshot = self.link.read_snapshot_blocking()
         return self._tracker.take(
             snapshot.sample_count,
             snapshot.ring,
@@ -449,6 +472,10 @@ class AdsSource:
             stop_id=snapshot.stop_id,
             read_monotonic_s=time.monotonic(),
         )
+
+    async def poll(self) -> SampleBatch:
+        """:meth:`poll_blocking`, in the link's worker."""
+        return await self.link.in_worker(self.poll_blocking)
 
     def batches(self) -> AsyncIterator[SourceEvent]:
         """Poll forever: a SampleBatch per poll (possibly empty), LinkDown once per
@@ -482,7 +509,7 @@ class AdsSink:
         self.heartbeat = self.heartbeat % (UDINT_MODULUS - 1) + 1
         return self.heartbeat
 
-    async def write(
+    def write_blocking(
         self, status: RobotStatus, evaluated_seq: int, *, ignore_backoff: bool = False
     ) -> GatewayStatusRecord:
         """One ADS write of ST_GatewayStatus; returns what was written.
@@ -490,7 +517,8 @@ class AdsSink:
         ``evaluated_seq`` is the nSeq of the newest sample the verdict covers.
         The status's own ``heartbeat`` is ignored: the sink owns the counter.
         Connects first if needed (subject to backoff unless ``ignore_backoff``).
-        Raises a PlcLinkError if the write did not succeed.
+        Raises a PlcLinkError if the write did not succeed. Call it from the
+        link's worker thread (as :meth:`write` does).
         """
         record = GatewayStatusRecord(
             heartbeat=self._next_heartbeat(),
@@ -500,11 +528,18 @@ class AdsSink:
             state=status.state,
             relative_distance=status.relative_distance,
         )
-        await self.link.ensure_connected(ignore_backoff=ignore_backoff)
-        await self.link.write_symbol(GATEWAY_STATUS, encode_gateway_status(record))
+        self.link.connect_blocking(ignore_backoff=ignore_backoff)
+        self.link.write_symbol_blocking(GATEWAY_STATUS, encode_gateway_status(record))
         self.writes += 1
         self.last_written = record
         return record
+
+    async def write(
+        self, status: RobotStatus, evaluated_seq: int, *, ignore_backoff: bool = False
+    ) -> GatewayStatusRecord:
+        """:meth:`write_blocking`, in the link's worker."""
+        return await self.link.in_worker(functools.partial(
+            self.write_blocking, status, evaluated_seq, ignore_backoff=ignore_backoff))
 
     async def write_final_unsafe(
         self, state: DetectorState = DetectorState.OFFLINE

@@ -1,26 +1,29 @@
 """One robot's task: PLC source -> detector pipeline -> PLC sink and OPC-UA flags.
 
-:class:`RobotRuntime` runs three asyncio tasks joined by explicit hand-offs:
+With ``source = "ads"`` (the default) one job in the ADS link's worker
+thread does the whole per-poll path, every ``poll_interval_s``: the sum read
+of the ring, the detector pipeline (:class:`~gateway.runtime.pipeline.RobotPipeline`;
+every fit runs in the pipeline's worker process) and, when the verdict
+changed or the periodic write falls due, the ADS write of ST_GatewayStatus.
+It writes every ``write_interval_s`` and at once on a verdict change; the
+periodic write follows right after a poll (when it is due within half a
+poll), so it carries the newest verdict and shares the poll's wake-up; only
+when no poll comes (link down) does its own timer write. Doing all of it in
+one pass while the code is warm costs about a fifth less CPU than handing each
+step between the event loop and a thread (docs/RUNTIME.md).
 
-- **reader**: iterates the source's events (a batch every ``poll_interval_s``,
-  LinkDown/LinkUp) into an unbounded queue, so polling never waits for the
-  detector: a slow step (the first calibration fit) only delays judging,
-  never reading, and the PLC's 512-sample ring is drained on time;
-- **judge**: takes every queued event, hands them to the
-  :class:`~gateway.runtime.pipeline.RobotPipeline` (in the loop: a 50 ms
-  batch costs well under a millisecond, and every fit runs in the pipeline's
-  worker process) and keeps the newest output; a changed verdict (safe,
-  anomaly, state) wakes the writer at once;
-- **writer**: one ADS write of ST_GatewayStatus every ``write_interval_s``
-  and at once on a verdict change, then the same status (with the heartbeat
-  just written) to the OPC-UA flag server and the metrics. The periodic write
-  is phased right after a judged poll (the judge wakes the writer once the
-  write is due within half a poll), so it carries the newest verdict and
-  shares the poll's wake-up; only when no poll comes does the writer's own
-  timer write.
+With ``source = "opcua"`` (asyncua, event-loop only) three asyncio tasks do
+the same: a reader iterating the source's events into a queue, a judge
+running the pipeline, and a writer doing the writes on the same schedule.
 
-:meth:`RobotRuntime.finish` (shutdown) stops the tasks and writes a last
-not-safe verdict (OFFLINE) to the PLC.
+Either way the event loop publishes every written status (with the heartbeat
+just written) to the OPC-UA flag server and the metrics, in write order, and a
+watchdog there publishes "not safe" when no write has finished for three write
+periods (FB_AnomalyGate's heartbeat timeout: the PLC's gate holds by then), so
+HMIs never keep showing a "safe" the PLC no longer has.
+
+:meth:`RobotRuntime.finish` (shutdown) writes a last not-safe verdict
+(OFFLINE) to the PLC.
 """
 
 from __future__ import annotations
@@ -29,12 +32,21 @@ import asyncio
 import dataclasses
 import logging
 import math
+import threading
 import time
 from collections.abc import Callable
 
 from gateway.config import RobotConfig
 from gateway.opcua_server import FlagServer, FlagServerError
-from gateway.plc import LinkDown, LinkUp, PlcLinkError, RobotLink, SampleBatch, SourceEvent
+from gateway.plc import (
+    AdsSource,
+    LinkDown,
+    LinkUp,
+    PlcLinkError,
+    RobotLink,
+    SampleBatch,
+    SourceEvent,
+)
 from gateway.plc.layout import GatewayStatusRecord
 from gateway.runtime.metrics import GatewayMetrics
 from gateway.runtime.pipeline import PipelineOutput, RobotPipeline
@@ -47,9 +59,13 @@ _log = logging.getLogger("gateway.runtime")
 #: A "safe" is written only on samples read at most this many sample periods ago.
 _MAX_EVIDENCE_SAMPLES = 50
 
-#: A write slower than this many write periods outlasts FB_AnomalyGate's heartbeat timeout
-#: (tHeartbeatTimeout 300 ms = 3 writes of 100 ms): the gate holds; say so in the log.
+#: No write finished for this many write periods outlasts FB_AnomalyGate's heartbeat
+#: timeout (tHeartbeatTimeout 300 ms = 3 writes of 100 ms): the gate holds; say so.
 _SLOW_WRITE_PERIODS = 3
+
+#: After a failed poll, wait at least this long before the next one (the backoff's own
+#: delay when it is longer).
+_MIN_RETRY_WAIT_S = 0.01
 
 #: Called after every successful write with (robot, record written, status published).
 WriteObserver = Callable[[str, GatewayStatusRecord, RobotStatus], None]
@@ -84,16 +100,19 @@ class RobotRuntime:
         self.on_write = on_write
         self.output: PipelineOutput = pipeline.output
         self.last_record: GatewayStatusRecord | None = None
-        self._queue: asyncio.Queue[SourceEvent] = asyncio.Queue()
-        self._write_now = asyncio.Event()  # set by the judge: a change, or a write is due
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._outbox: asyncio.Queue[tuple[RobotStatus, GatewayStatusRecord | None]] | None = None
         self._change: PipelineOutput | None = None  # a verdict change not yet written
         self._write_due_s = -math.inf  # time.monotonic() when the next periodic write is due
+        self._write_ended_s = time.monotonic()  # the last write attempt finished then
         self._observed: PipelineOutput | None = None  # output whose latency was observed
         self._write_failing = False
         self._stale_logged: PipelineOutput | None = None  # stale "safe" already logged
-        self._write_slow = False
+        self._write_slow = False  # set by the watchdog, cleared by the next prompt write
         self._reconnects = 0
-        self._tasks: list[asyncio.Task] = []
+        # OPC-UA source only: the reader's queue and the judge's wake-up of the writer.
+        self._queue: asyncio.Queue[SourceEvent] = asyncio.Queue()
+        self._write_now = asyncio.Event()
         for counter in (metrics.samples_processed, metrics.samples_lost, metrics.model_fits,
                         metrics.reconnects, metrics.link_outages, metrics.write_failures):
             counter.labels(self.name)  # scraped as 0 before the first event, not missing
@@ -105,13 +124,19 @@ class RobotRuntime:
         self.pipeline.request_recalibration()
 
     async def run(self) -> None:
-        """Run until cancelled; an unexpected error in one task ends the others."""
+        """Run until cancelled; an unexpected error in one part ends the others."""
+        self._loop = asyncio.get_running_loop()
+        self._outbox = asyncio.Queue()
+        self._write_ended_s = time.monotonic()
         async with asyncio.TaskGroup() as group:
-            self._tasks = [
-                group.create_task(self._read(), name=f"read-{self.name}"),
-                group.create_task(self._judge(), name=f"judge-{self.name}"),
-                group.create_task(self._write_loop(), name=f"write-{self.name}"),
-            ]
+            group.create_task(self._publisher(), name=f"publish-{self.name}")
+            group.create_task(self._watch_writes(), name=f"watchdog-{self.name}")
+            if isinstance(self.link.source, AdsSource):
+                group.create_task(self._run_poll_job(), name=f"poll-{self.name}")
+            else:
+                group.create_task(self._read(), name=f"read-{self.name}")
+                group.create_task(self._judge(), name=f"judge-{self.name}")
+                group.create_task(self._write_loop(), name=f"write-{self.name}")
 
     async def finish(self) -> None:
         """Write a last not-safe verdict (OFFLINE) and close the link."""
@@ -134,65 +159,89 @@ class RobotRuntime:
             _log.warning("event=link_close_failed robot=%s error=%r", self.name, str(error))
         self.pipeline.close()
 
-    # ------------------------------------------------------------------ reader
+    # -------------------------------------------------- ADS: one job per poll period
+    async def _run_poll_job(self) -> None:
+        """Run :meth:`_poll_judge_write` in the ADS link's worker until cancelled."""
+        stop = threading.Event()
+        job = asyncio.ensure_future(self.link.ads.in_worker(self._poll_judge_write, stop))
+        try:
+            await asyncio.shield(job)
+        finally:
+            stop.set()  # cancelled: the job ends after its current step (at most a request)
+            await asyncio.wait([job])
+
+    def _poll_judge_write(self, stop: threading.Event) -> None:
+        """Poll, judge and write on schedule until ``stop`` is set (the link's worker)."""
+        source, ads = self.link.source, self.link.ads
+        poll_s = self.config.poll_interval_s
+        next_poll_s = time.monotonic()
+        down = False
+        while True:
+            # While polls come the periodic write waits half a poll longer than due,
+            # so a poll that is a little late still goes first and the write follows it.
+            write_at_s = self._write_due_s + (0.0 if down else poll_s / 2)
+            if stop.wait(max(0.0, min(next_poll_s, write_at_s) - time.monotonic())):
+                return
+            events: list[SourceEvent] = []
+            if time.monotonic() >= next_poll_s:
+                try:
+                    batch = source.poll_blocking()
+                except PlcLinkError as error:
+                    next_poll_s = time.monotonic() + max(ads.seconds_until_retry(),
+                                                         _MIN_RETRY_WAIT_S)
+                    if not down:
+                        down = True
+                        events.append(LinkDown(error, time.monotonic()))
+                else:
+                    if down:
+                        down = False
+                        events.append(LinkUp(time.monotonic(), ads.reconnects))
+                    events.append(batch)
+                    # Fixed-rate schedule; after a stall, start afresh instead of bursting.
+                    next_poll_s = max(next_poll_s + poll_s, time.monotonic())
+            changed = False
+            if events:
+                for event in events:
+                    self._note_link_event(event)
+                changed = self._take(self._handle(events))
+            if changed or self._periodic_write_due():
+                self._write_blocking()
+
+    def _write_blocking(self) -> None:
+        output = self.output
+        status, started_s = self._status_to_write(output), time.monotonic()
+        try:
+            record = self.link.sink.write_blocking(status, output.evaluated_seq or 0)
+        except PlcLinkError as error:
+            self._write_failed(error, output)
+        else:
+            self._written(output, status, record, started_s)
+        self._write_ended(started_s)
+
+    # ------------------------------------------------------------- OPC-UA source
     async def _read(self) -> None:
         async for event in self.link.source.batches():
-            if isinstance(event, LinkDown):
-                self.metrics.link_outages.labels(self.name).inc()
-                _log.error("event=link_down robot=%s error=%r", self.name, str(event.error))
-                # Tell HMIs at once; the writer's own attempt may wait out a request timeout.
-                await self._publish_unwritten(self.output.status)
-            elif isinstance(event, LinkUp):
-                self.metrics.reconnects.labels(self.name).inc(
-                    max(0, event.reconnects - self._reconnects))
-                self._reconnects = event.reconnects
-                _log.warning("event=link_up robot=%s reconnects=%d", self.name, event.reconnects)
+            self._note_link_event(event)
             self._queue.put_nowait(event)
 
-    # ------------------------------------------------------------------- judge
     async def _judge(self) -> None:
         while True:
             events = [await self._queue.get()]
-            before = self.output
             while True:
                 await asyncio.sleep(0)  # let a due write go first
                 while not self._queue.empty():
                     events.append(self._queue.get_nowait())
-                started_s = time.monotonic()
-                output = self.pipeline.handle(events)
-                took_s = time.monotonic() - started_s
-                if took_s > self.config.write_interval_s:
-                    _log.warning("event=slow_step robot=%s events=%d took_ms=%.0f", self.name,
-                                 len(events), 1000 * took_s)
-                lost = sum(e.lost for e in events if isinstance(e, SampleBatch))
-                if lost:
-                    self.metrics.samples_lost.labels(self.name).inc(lost)
+                output = self._handle(events)
                 if self._queue.empty():
                     break
                 # A slow step (a calibration fit) left a backlog: judge it before
                 # publishing, so no verdict goes out that is older than the PLC's
                 # stale limit (FB_AnomalyGate: nMaxSeqLag) while claiming MONITORING.
                 events = []
-            self.output = output
-            processed = output.status.samples_processed - before.status.samples_processed
-            if processed > 0:
-                self.metrics.samples_processed.labels(self.name).inc(processed)
-            fits = output.status.model_updates - before.status.model_updates
-            if fits > 0:
-                self.metrics.model_fits.labels(self.name).inc(fits)
-            if output.verdict != before.verdict:
-                self._change = output  # logged, with its latency, when it is written
+            if self._take(output) or self._periodic_write_due():
                 self._write_now.set()
-            elif self._periodic_write_due():
-                self._write_now.set()
-
-    # ------------------------------------------------------------------ writer
-    def _periodic_write_due(self) -> bool:
-        """The periodic write falls due before the next poll: do it now, after this one."""
-        return self._write_due_s - time.monotonic() <= self.config.poll_interval_s / 2
 
     async def _write_loop(self) -> None:
-        interval_s = self.config.write_interval_s
         # While polls come, the judge wakes the writer right after a poll (the phase
         # follows the polls); the timer then waits half a poll longer, so a poll that is
         # a little late still goes first. Without polls the timer keeps the exact period.
@@ -206,49 +255,80 @@ class RobotRuntime:
                     pass
             grace_s = self.config.poll_interval_s / 2 if self._write_now.is_set() else 0.0
             self._write_now.clear()
-            started_s = time.monotonic()
-            late_s = started_s - self._write_due_s
-            if interval_s < late_s < math.inf:
-                _log.warning("event=write_late robot=%s late_ms=%.0f", self.name, 1000 * late_s)
-            await self._write_once()
-            # Fixed rate from this write; after a stall start afresh instead of bursting.
-            self._write_due_s = max(started_s + interval_s, time.monotonic())
+            output = self.output
+            status, started_s = self._status_to_write(output), time.monotonic()
+            try:
+                record = await self.link.sink.write(status, output.evaluated_seq or 0)
+            except PlcLinkError as error:
+                self._write_failed(error, output)
+            else:
+                self._written(output, status, record, started_s)
+            self._write_ended(started_s)
 
-    async def _write_once(self) -> None:
-        output = self.output
+    # ------------------------------------------------- shared by both (any thread)
+    def _note_link_event(self, event: SourceEvent) -> None:
+        if isinstance(event, LinkDown):
+            self.metrics.link_outages.labels(self.name).inc()
+            _log.error("event=link_down robot=%s error=%r", self.name, str(event.error))
+            # Tell HMIs at once; the next write may wait out a request timeout.
+            self._emit_unwritten(self.output.status)
+        elif isinstance(event, LinkUp):
+            self.metrics.reconnects.labels(self.name).inc(
+                max(0, event.reconnects - self._reconnects))
+            self._reconnects = event.reconnects
+            _log.warning("event=link_up robot=%s reconnects=%d", self.name, event.reconnects)
+
+    def _handle(self, events: list[SourceEvent]) -> PipelineOutput:
+        """The pipeline's verdict on ``events`` (not yet taken as the current output)."""
+        started_s = time.monotonic()
+        output = self.pipeline.handle(events)
+        took_s = time.monotonic() - started_s
+        if took_s > self.config.write_interval_s:
+            _log.warning("event=slow_step robot=%s events=%d took_ms=%.0f", self.name,
+                         len(events), 1000 * took_s)
+        lost = sum(e.lost for e in events if isinstance(e, SampleBatch))
+        if lost:
+            self.metrics.samples_lost.labels(self.name).inc(lost)
+        return output
+
+    def _take(self, output: PipelineOutput) -> bool:
+        """Make ``output`` the current one; True if its verdict changed (write at once)."""
+        before, self.output = self.output, output
+        processed = output.status.samples_processed - before.status.samples_processed
+        if processed > 0:
+            self.metrics.samples_processed.labels(self.name).inc(processed)
+        fits = output.status.model_updates - before.status.model_updates
+        if fits > 0:
+            self.metrics.model_fits.labels(self.name).inc(fits)
+        if output.verdict == before.verdict:
+            return False
+        self._change = output  # logged, with its latency, when it is written
+        return True
+
+    def _periodic_write_due(self) -> bool:
+        """The periodic write falls due before the next poll: do it now, after this one."""
+        return self._write_due_s - time.monotonic() <= self.config.poll_interval_s / 2
+
+    def _status_to_write(self, output: PipelineOutput) -> RobotStatus:
         status = output.status
         if status.safe_to_proceed and not self._evidence_fresh(output):
-            # After a stall (the process was stopped, the loop blocked) the newest verdict
-            # is old: never repeat an old "safe"; the next judged batch brings it back.
+            # After a stall (the process was stopped, the thread held up) the newest
+            # verdict is old: never repeat an old "safe"; the next judged batch brings it back.
             status = dataclasses.replace(status, safe_to_proceed=False)
             if output is not self._stale_logged:
                 self._stale_logged = output
                 _log.warning("event=stale_verdict robot=%s age_s=%.3f action=write_not_safe",
                              self.name, time.monotonic() - output.read_monotonic_s
                              if output.read_monotonic_s is not None else math.inf)
-        slow_s = _SLOW_WRITE_PERIODS * self.config.write_interval_s
-        started_s = time.monotonic()
-        write = asyncio.ensure_future(self.link.sink.write(status, output.evaluated_seq or 0))
-        try:
-            done, _ = await asyncio.wait([write], timeout=slow_s)
-            if not done:
-                # Slower than the PLC's heartbeat timeout: its gate holds already, so HMIs
-                # hear "not safe" now rather than after the request timeout.
-                if not self._write_slow:
-                    self._write_slow = True
-                    _log.error("event=write_slow robot=%s limit_ms=%.0f (the PLC's heartbeat "
-                               "timeout: its gate holds)", self.name, 1000 * slow_s)
-                await self._publish_unwritten(output.status)
-            record = await write
-        except PlcLinkError as error:
-            self.metrics.write_failures.labels(self.name).inc()
-            if not self._write_failing:
-                self._write_failing = True
-                _log.error("event=write_failed robot=%s error=%r", self.name, str(error))
-            await self._publish_unwritten(output.status)
-            return
+        late_s = time.monotonic() - self._write_due_s
+        if self.config.write_interval_s < late_s < math.inf:
+            _log.warning("event=write_late robot=%s late_ms=%.0f", self.name, 1000 * late_s)
+        return status
+
+    def _written(self, output: PipelineOutput, status: RobotStatus,
+                 record: GatewayStatusRecord, started_s: float) -> None:
         written_s = time.monotonic()
-        if self._write_slow and written_s - started_s <= slow_s:
+        if self._write_slow:
             self._write_slow = False
             _log.warning("event=write_fast_again robot=%s write_ms=%.0f", self.name,
                          1000 * (written_s - started_s))
@@ -258,14 +338,30 @@ class RobotRuntime:
                          record.heartbeat)
         self.last_record = record
         self._observe_latency(output, written_s)
-        await self._publish(dataclasses.replace(status, heartbeat=record.heartbeat), record)
+        self._emit(dataclasses.replace(status, heartbeat=record.heartbeat), record)
 
-    async def _publish_unwritten(self, status: RobotStatus) -> None:
+    def _write_failed(self, error: PlcLinkError, output: PipelineOutput) -> None:
+        self.metrics.write_failures.labels(self.name).inc()
+        if not self._write_failing:
+            self._write_failing = True
+            _log.error("event=write_failed robot=%s error=%r", self.name, str(error))
+        self._emit_unwritten(output.status)
+
+    def _write_ended(self, started_s: float) -> None:
+        self._write_ended_s = time.monotonic()
+        # Fixed rate from this write; after a stall start afresh instead of bursting.
+        self._write_due_s = max(started_s + self.config.write_interval_s, self._write_ended_s)
+
+    def _emit_unwritten(self, status: RobotStatus) -> None:
         """The PLC did not get a verdict: OPC-UA and metrics must not keep showing the last
         one written (possibly "safe"). The heartbeat stays, so it stops rising."""
         heartbeat = self.last_record.heartbeat if self.last_record is not None else 0
-        await self._publish(dataclasses.replace(status, safe_to_proceed=False,
-                                                heartbeat=heartbeat), None)
+        self._emit(dataclasses.replace(status, safe_to_proceed=False, heartbeat=heartbeat),
+                   None)
+
+    def _emit(self, status: RobotStatus, record: GatewayStatusRecord | None) -> None:
+        """Hand ``status`` to the event loop's publisher (from any thread, in order)."""
+        self._loop.call_soon_threadsafe(self._outbox.put_nowait, (status, record))
 
     def _evidence_fresh(self, output: PipelineOutput) -> bool:
         """The samples behind ``output`` were read less than the PLC's stale limit ago
@@ -294,6 +390,28 @@ class RobotRuntime:
                   "relative_distance=%.3f cause_seq=%s written_after_ms=%s", self.name,
                   status.stop_id, status.state.name, status.safe_to_proceed, status.anomaly,
                   status.relative_distance, change.cause_seq, age_ms)
+
+    # ------------------------------------------------------------ the event loop
+    async def _publisher(self) -> None:
+        while True:
+            status, record = await self._outbox.get()
+            await self._publish(status, record)
+
+    async def _watch_writes(self) -> None:
+        """Publish "not safe" when no write has finished for ``_SLOW_WRITE_PERIODS``."""
+        limit_s = _SLOW_WRITE_PERIODS * self.config.write_interval_s
+        while True:
+            overdue_s = time.monotonic() - self._write_ended_s - limit_s
+            if overdue_s < 0:
+                await asyncio.sleep(-overdue_s)
+                continue
+            if not self._write_slow:
+                self._write_slow = True
+                _log.error("event=write_slow robot=%s limit_ms=%.0f (no write finished for "
+                           "the PLC's heartbeat timeout: its gate holds)", self.name,
+                           1000 * limit_s)
+                self._emit_unwritten(self.output.status)
+            await asyncio.sleep(limit_s)
 
     async def _publish(self, status: RobotStatus, record: GatewayStatusRecord | None) -> None:
         m = self.metrics

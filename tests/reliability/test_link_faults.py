@@ -6,7 +6,8 @@ One gateway lives through four faults in turn, each held ~2 s (inside the
 5.12 s the ring bridges) and then healed:
 
 - **delay** (0.2 s per chunk each way): heartbeats arrive too late, the gate
-  holds; the gateway logs that its writes are late or its verdict stale;
+  holds; the gateway logs that its writes are late or slow, and says not safe
+  on OPC-UA within 1 s;
 - **black-hole** (connections stay open, nothing passes): requests time out,
   the gateway logs link_down and says not safe on OPC-UA within 1 s;
 - **reset** (every connection RST, new ones too) and **drop** (FIN): the same.
@@ -137,8 +138,10 @@ def test_a_log_line_names_the_fault(link_run: LinkRun, fault: str) -> None:
     assert link_run.faults[fault].log_lines, link_run.log[-4000:]
 
 
-@pytest.mark.parametrize("fault", ["blackhole", "reset", "drop"])
-def test_opcua_says_not_safe_within_1_s_of_an_outage(link_run: LinkRun, fault: str) -> None:
+@pytest.mark.parametrize("fault", FAULTS)
+def test_opcua_says_not_safe_within_1_s_of_a_fault(link_run: LinkRun, fault: str) -> None:
+    # delay: every request still answers, but no write finishes within the PLC's
+    # heartbeat timeout, so the gate holds; the write watchdog tells HMIs the same.
     after_s = link_run.faults[fault].opcua_unsafe_after_s
     assert after_s is not None and after_s < 1.0, link_run.faults[fault]
 

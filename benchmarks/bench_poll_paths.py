@@ -1,24 +1,27 @@
 """Where one robot's CPU goes: the same 100 Hz poll path built four ways.
 
-Issue 6 asks for at most 5 % of one core per robot; ``bench_runtime`` measures
-the gateway at 5.6-7 % on this 2-core VM. This benchmark measures how much of
-that is the shape of the poll path rather than its work. Each variant runs in
-its own process against one ``cdpr-plc-mock serve`` (ST program, speed 1)
-replaying the robot at rest (a fresh mock per run), and reads the ring every
-50 ms:
+Issue 6 asks for at most 5 % of one core per robot. This benchmark measured
+how much of the gateway's CPU was the shape of the poll path rather than its
+work, and led to the runtime's one-job design (docs/RUNTIME.md, "Where one
+robot's CPU goes"). Each variant runs in its own process against one
+``cdpr-plc-mock serve`` (ST program, speed 1) replaying the robot at rest (a
+fresh mock per run), and reads the ring every 50 ms:
 
 - ``gateway``: ``cdpr-gateway run`` itself (default method, OPC-UA server,
   metrics), the reference: ``bench_runtime``'s CPU figure, on the same day.
-- ``async_link``: the gateway's own link, as ``RobotRuntime`` drives it: the
-  event loop's poll timer, the link's worker thread for every ADS call,
-  ``AdsSource.batches()`` and one ``AdsSink.write`` every second poll. No
-  detector, no OPC-UA.
+  Since 2026-12-13 it runs the whole per-poll path as one job in the ADS
+  link's worker, as ``thread_pipeline`` does.
+- ``async_link``: the link's asyncio API as the runtime drove it before (and
+  still drives it with the OPC-UA source's writes): the event loop's poll
+  timer, a hop to the link's worker thread per call, ``AdsSource.batches()``
+  and one ``AdsSink.write`` every second poll. No detector, no OPC-UA.
 - ``thread_link``: the same sum reads, sequence tracking and writes from one
   plain thread that sleeps until each poll is due.
 - ``thread_pipeline``: ``thread_link`` plus the detector pipeline
   (``RobotPipeline.handle``, default method) after every read, and every
   written status handed to the event loop for the OPC-UA flag server and the
-  metrics: the whole per-poll path of one robot in one thread.
+  metrics: the whole per-poll path of one robot in one thread, without the
+  runtime's fault handling (the prototype of the one-job design).
 
 CPU share: utime + stime of the process (and its fit worker) over a 25 s
 window after 15 s of warm-up, divided by the window. ``python -m benchmarks
@@ -257,16 +260,16 @@ Machine: {result['machine']}, {result['measured_on']}; load average at the end
 {rows}
 
 `gateway` is `cdpr-gateway run` itself with the default method (as in
-`bench_runtime`), measured in the same runs. `async_link` is the link as the
-gateway drives it (event-loop timer, worker
-thread per ADS call, a write every second poll), without the detector or
-OPC-UA. `thread_link` makes the same requests from one thread.
-`thread_pipeline` adds the detector pipeline (default method) and hands the
-written statuses to the event loop for OPC-UA and the metrics: the whole
-per-poll path in one thread. A poll's cost on this VM is mostly waking up
-cold code, so doing the whole path in one thread, right after the read, is
-what would bring one robot under 5 % (docs/RUNTIME.md, "Where one robot's CPU
-goes").
+`bench_runtime`), measured in the same runs. `async_link` is the link's
+asyncio API (event-loop timer, a hop to the worker thread per call, a write
+every second poll), without the detector or OPC-UA. `thread_link` makes the
+same requests from one thread. `thread_pipeline` adds the detector pipeline
+(default method) and hands the written statuses to the event loop for OPC-UA
+and the metrics: the whole per-poll path in one thread, without the fault
+handling. A poll's cost on this VM is mostly waking up cold code, so the
+gateway now runs its whole per-poll path as one job in the ADS link's worker
+(docs/RUNTIME.md, "Where one robot's CPU goes"); `gateway` and
+`thread_pipeline` should measure the same.
 
 Reproduce: `.venv/bin/python -m benchmarks poll_paths`.
 """

@@ -67,6 +67,10 @@ _SLOW_WRITE_PERIODS = 3
 #: delay when it is longer).
 _MIN_RETRY_WAIT_S = 0.01
 
+#: On shutdown, wait this long for the poll job's current step (an ADS request times
+#: out after 0.5 s; a connect makes several).
+_JOB_END_WAIT_S = 2.0
+
 #: Called after every successful write with (robot, record written, status published).
 WriteObserver = Callable[[str, GatewayStatusRecord, RobotStatus], None]
 
@@ -167,8 +171,11 @@ class RobotRuntime:
         try:
             await asyncio.shield(job)
         finally:
-            stop.set()  # cancelled: the job ends after its current step (at most a request)
-            await asyncio.wait([job])
+            stop.set()  # cancelled: the job ends after its current step
+            _, pending = await asyncio.wait([job], timeout=_JOB_END_WAIT_S)
+            if pending:  # a hung call; finish() still tries its final write behind it
+                _log.error("event=poll_job_stuck robot=%s waited_s=%g", self.name,
+                           _JOB_END_WAIT_S)
 
     def _poll_judge_write(self, stop: threading.Event) -> None:
         """Poll, judge and write on schedule until ``stop`` is set (the link's worker)."""

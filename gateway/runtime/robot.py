@@ -9,7 +9,7 @@ It writes every ``write_interval_s`` and at once on a verdict change; the
 periodic write follows right after a poll (when it is due within half a
 poll), so it carries the newest verdict and shares the poll's wake-up; only
 when no poll comes (link down) does its own timer write. Doing all of it in
-one pass while the code is warm costs about a fifth less CPU than handing each
+one pass while the code is warm costs about a third less CPU than handing each
 step between the event loop and a thread (docs/RUNTIME.md).
 
 With ``source = "opcua"`` (asyncua, event-loop only) three asyncio tasks do
@@ -113,6 +113,7 @@ class RobotRuntime:
         self._write_failing = False
         self._stale_logged: PipelineOutput | None = None  # stale "safe" already logged
         self._write_slow = False  # set by the watchdog, cleared by the next prompt write
+        self._slow_write_limit_s = _SLOW_WRITE_PERIODS * config.write_interval_s
         self._reconnects = 0
         # OPC-UA source only: the reader's queue and the judge's wake-up of the writer.
         self._queue: asyncio.Queue[SourceEvent] = asyncio.Queue()
@@ -317,6 +318,8 @@ class RobotRuntime:
         return self._write_due_s - time.monotonic() <= self.config.poll_interval_s / 2
 
     def _status_to_write(self, output: PipelineOutput) -> RobotStatus:
+        """What to write for ``output``: its status, but never an old "safe" (a late
+        write is logged here, as the write begins)."""
         status = output.status
         if status.safe_to_proceed and not self._evidence_fresh(output):
             # After a stall (the process was stopped, the thread held up) the newest
@@ -335,7 +338,7 @@ class RobotRuntime:
     def _written(self, output: PipelineOutput, status: RobotStatus,
                  record: GatewayStatusRecord, started_s: float) -> None:
         written_s = time.monotonic()
-        if self._write_slow:
+        if self._write_slow and written_s - started_s <= self._slow_write_limit_s:
             self._write_slow = False
             _log.warning("event=write_fast_again robot=%s write_ms=%.0f", self.name,
                          1000 * (written_s - started_s))
@@ -405,20 +408,24 @@ class RobotRuntime:
             await self._publish(status, record)
 
     async def _watch_writes(self) -> None:
-        """Publish "not safe" when no write has finished for ``_SLOW_WRITE_PERIODS``."""
-        limit_s = _SLOW_WRITE_PERIODS * self.config.write_interval_s
+        """Publish "not safe" once per stall in which no write finished for
+        ``_SLOW_WRITE_PERIODS`` write periods (logged once until writes are prompt again)."""
+        reported_s = None  # _write_ended_s of the stall already reported
         while True:
-            overdue_s = time.monotonic() - self._write_ended_s - limit_s
+            ended_s = self._write_ended_s
+            overdue_s = time.monotonic() - ended_s - self._slow_write_limit_s
             if overdue_s < 0:
                 await asyncio.sleep(-overdue_s)
                 continue
-            if not self._write_slow:
-                self._write_slow = True
-                _log.error("event=write_slow robot=%s limit_ms=%.0f (no write finished for "
-                           "the PLC's heartbeat timeout: its gate holds)", self.name,
-                           1000 * limit_s)
+            if ended_s != reported_s:
+                reported_s = ended_s
+                if not self._write_slow:
+                    self._write_slow = True
+                    _log.error("event=write_slow robot=%s limit_ms=%.0f (no write finished for "
+                               "the PLC's heartbeat timeout: its gate holds)", self.name,
+                               1000 * self._slow_write_limit_s)
                 self._emit_unwritten(self.output.status)
-            await asyncio.sleep(limit_s)
+            await asyncio.sleep(self.config.write_interval_s)
 
     async def _publish(self, status: RobotStatus, record: GatewayStatusRecord | None) -> None:
         m = self.metrics

@@ -3,7 +3,9 @@
 One :class:`AdsLink` per PLC owns the pyads ``Connection``, a single worker
 thread that runs every blocking pyads call (one AMS port has one pending
 request at a time, so calls are serialised there), the resolved symbols and
-the reconnect backoff. On top of it:
+the reconnect backoff. The blocking methods (``*_blocking``) are the core and
+run in that worker; the asyncio methods run them there, one hop per call, and
+``in_worker`` runs any function there (the runtime's per-poll job). On top of it:
 
 - :class:`AdsSource` polls every ``poll_interval_s`` with ONE ADS request
   while the PLC runs: a sum read, by handle, of ``nSampleCount``,

@@ -1,11 +1,13 @@
 """The one poll loop every source runs: fixed-rate polls, link events, backoff waits.
 
 A source supplies ``poll()`` (one read; raises a PlcLinkError when the PLC
-cannot be read, reconnecting inside when its backoff allows) and
-:func:`poll_events` turns it into the event stream of
-:class:`~gateway.plc.stream.SourceEvent`: a SampleBatch per successful poll
-(possibly empty, which itself says "the PLC answered"), LinkDown once per
-outage, LinkUp when it ends.
+cannot be read, reconnecting inside when its backoff allows).
+:class:`PollSchedule` says when to poll next and which link events a poll's
+outcome means: a SampleBatch per successful poll (possibly empty, which itself
+says "the PLC answered"), LinkDown once per outage, LinkUp when it ends.
+:func:`poll_events` runs it on the event loop as a stream of
+:class:`~gateway.plc.stream.SourceEvent`; the runtime's ADS job runs the same
+schedule in the link's worker thread (gateway.runtime.robot).
 """
 
 from __future__ import annotations
@@ -17,9 +19,44 @@ from collections.abc import AsyncIterator, Awaitable, Callable
 from gateway.plc.errors import PlcLinkError
 from gateway.plc.stream import LinkDown, LinkUp, SampleBatch, SourceEvent
 
-__all__ = ["poll_events"]
+__all__ = ["PollSchedule", "poll_events"]
 
 _MIN_RETRY_WAIT_S = 0.01
+
+
+class PollSchedule:
+    """When to poll next, and the events a poll's outcome means.
+
+    ``retry_in_s()`` says how long the source's backoff wants to wait before
+    the next attempt; ``reconnects()`` how many reconnects it has made.
+    """
+
+    def __init__(self, poll_interval_s: float, retry_in_s: Callable[[], float],
+                 reconnects: Callable[[], int]) -> None:
+        self.poll_interval_s = poll_interval_s
+        self._retry_in_s = retry_in_s
+        self._reconnects = reconnects
+        self.next_poll_s = time.monotonic()
+        self.down = False
+
+    def succeeded(self, batch: SampleBatch) -> list[SourceEvent]:
+        """The events of a successful poll: LinkUp first if the link was down."""
+        events: list[SourceEvent] = []
+        if self.down:
+            self.down = False
+            events.append(LinkUp(time.monotonic(), self._reconnects()))
+        events.append(batch)
+        # Fixed-rate schedule; after a stall, start afresh instead of bursting.
+        self.next_poll_s = max(self.next_poll_s + self.poll_interval_s, time.monotonic())
+        return events
+
+    def failed(self, error: PlcLinkError) -> list[SourceEvent]:
+        """The events of a failed poll: LinkDown once per outage; next try after the backoff."""
+        self.next_poll_s = time.monotonic() + max(self._retry_in_s(), _MIN_RETRY_WAIT_S)
+        if self.down:
+            return []
+        self.down = True
+        return [LinkDown(error, time.monotonic())]
 
 
 async def poll_events(
@@ -29,27 +66,13 @@ async def poll_events(
     retry_in_s: Callable[[], float],
     reconnects: Callable[[], int],
 ) -> AsyncIterator[SourceEvent]:
-    """Poll forever at ``poll_interval_s``; never raises a PlcLinkError.
-
-    ``retry_in_s()`` says how long the source's backoff wants to wait before
-    the next attempt; ``reconnects()`` how many reconnects it has made.
-    """
-    down = False
-    next_poll_s = time.monotonic()
+    """Poll forever on a :class:`PollSchedule`; never raises a PlcLinkError."""
+    schedule = PollSchedule(poll_interval_s, retry_in_s, reconnects)
     while True:
         try:
-            batch = await poll()
+            events = schedule.succeeded(await poll())
         except PlcLinkError as error:
-            if not down:
-                down = True
-                yield LinkDown(error, time.monotonic())
-            await asyncio.sleep(max(retry_in_s(), _MIN_RETRY_WAIT_S))
-            next_poll_s = time.monotonic()
-            continue
-        if down:
-            down = False
-            yield LinkUp(time.monotonic(), reconnects())
-        yield batch
-        # Fixed-rate schedule; after a stall, start afresh instead of bursting.
-        next_poll_s = max(next_poll_s + poll_interval_s, time.monotonic())
-        await asyncio.sleep(next_poll_s - time.monotonic())
+            events = schedule.failed(error)
+        for event in events:
+            yield event
+        await asyncio.sleep(max(0.0, schedule.next_poll_s - time.monotonic()))

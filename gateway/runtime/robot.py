@@ -48,6 +48,7 @@ from gateway.plc import (
     SourceEvent,
 )
 from gateway.plc.layout import GatewayStatusRecord
+from gateway.plc.polling import PollSchedule
 from gateway.runtime.metrics import GatewayMetrics
 from gateway.runtime.pipeline import PipelineOutput, RobotPipeline
 from gateway.status import DetectorState, RobotStatus
@@ -62,10 +63,6 @@ _MAX_EVIDENCE_SAMPLES = 50
 #: No write finished for this many write periods outlasts FB_AnomalyGate's heartbeat
 #: timeout (tHeartbeatTimeout 300 ms = 3 writes of 100 ms): the gate holds; say so.
 _SLOW_WRITE_PERIODS = 3
-
-#: After a failed poll, wait at least this long before the next one (the backoff's own
-#: delay when it is longer).
-_MIN_RETRY_WAIT_S = 0.01
 
 #: On shutdown, wait this long for the poll job's current step (an ADS request times
 #: out after 0.5 s; a connect makes several).
@@ -181,37 +178,25 @@ class RobotRuntime:
     def _poll_judge_write(self, stop: threading.Event) -> None:
         """Poll, judge and write on schedule until ``stop`` is set (the link's worker)."""
         source, ads = self.link.source, self.link.ads
-        poll_s = self.config.poll_interval_s
-        next_poll_s = time.monotonic()
-        down = False
+        schedule = PollSchedule(self.config.poll_interval_s, ads.seconds_until_retry,
+                                lambda: ads.reconnects)
         while True:
             # While polls come the periodic write waits half a poll longer than due,
             # so a poll that is a little late still goes first and the write follows it.
-            write_at_s = self._write_due_s + (0.0 if down else poll_s / 2)
-            if stop.wait(max(0.0, min(next_poll_s, write_at_s) - time.monotonic())):
+            write_at_s = self._write_due_s + (
+                0.0 if schedule.down else self.config.poll_interval_s / 2)
+            if stop.wait(max(0.0, min(schedule.next_poll_s, write_at_s) - time.monotonic())):
                 return
-            events: list[SourceEvent] = []
-            if time.monotonic() >= next_poll_s:
-                try:
-                    batch = source.poll_blocking()
-                except PlcLinkError as error:
-                    next_poll_s = time.monotonic() + max(ads.seconds_until_retry(),
-                                                         _MIN_RETRY_WAIT_S)
-                    if not down:
-                        down = True
-                        events.append(LinkDown(error, time.monotonic()))
-                else:
-                    if down:
-                        down = False
-                        events.append(LinkUp(time.monotonic(), ads.reconnects))
-                    events.append(batch)
-                    # Fixed-rate schedule; after a stall, start afresh instead of bursting.
-                    next_poll_s = max(next_poll_s + poll_s, time.monotonic())
             changed = False
-            if events:
+            if time.monotonic() >= schedule.next_poll_s:
+                try:
+                    events = schedule.succeeded(source.poll_blocking())
+                except PlcLinkError as error:
+                    events = schedule.failed(error)
                 for event in events:
                     self._note_link_event(event)
-                changed = self._take(self._handle(events))
+                if events:
+                    changed = self._take(self._handle(events))
             if changed or self._periodic_write_due():
                 self._write_blocking()
 

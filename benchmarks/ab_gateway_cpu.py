@@ -17,46 +17,27 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import subprocess
-import sys
 import tempfile
-import time
 from pathlib import Path
 
-from benchmarks import bench_runtime
-
-WARM_UP_S = 15.0
-WINDOW_S = 25.0
-
-
-def _start(tree: Path, config: Path, log_path: Path) -> subprocess.Popen:
-    code = (f"import sys; sys.path.insert(0, {str(tree)!r}); "
-            "sys.meta_path[:] = [f for f in sys.meta_path if '__editable__' not in repr(f)]; "
-            f"import gateway; assert gateway.__file__.startswith({str(tree)!r}), gateway.__file__; "
-            "from gateway.cli import main; main()")
-    with log_path.open("w") as log:
-        gateway = subprocess.Popen([sys.executable, "-c", code, "run", "--config", str(config)],
-                                   stdout=subprocess.DEVNULL, stderr=log)
-    deadline = time.monotonic() + 90
-    while "event=robot_start" not in log_path.read_text():
-        if gateway.poll() is not None or time.monotonic() > deadline:
-            gateway.kill()
-            raise RuntimeError(f"{tree}: gateway did not start:\n{log_path.read_text()[-2000:]}")
-        time.sleep(0.1)
-    return gateway
+from benchmarks import bench_poll_paths, bench_runtime
 
 
 def _one_run(tree: Path, config: Path, recording: Path, folder: Path) -> float:
     from plc_mock.process import start_mock
 
+    # This tree first on sys.path and the editable install's finder dropped, so the
+    # `gateway` imported (also in the fit worker, which inherits sys.path) is the tree's.
+    main_code = (f"import sys; sys.path.insert(0, {str(tree)!r}); "
+                 "sys.meta_path[:] = [f for f in sys.meta_path "
+                 "if '__editable__' not in repr(f)]; "
+                 f"import gateway; assert gateway.__file__.startswith({str(tree)!r}), "
+                 f"gateway.__file__; {bench_runtime.GATEWAY_MAIN}")
     log_path = folder / "gateway.log"
-    gateway = _start(tree, config, log_path)
+    gateway = bench_runtime.start_gateway(config, log_path, main_code=main_code)
     try:
         with start_mock(["--recording", str(recording), "--ip", bench_runtime.IP]):
-            time.sleep(WARM_UP_S)
-            cpu0, wall0 = bench_runtime._cpu_s(gateway.pid), time.monotonic()
-            time.sleep(WINDOW_S)
-            share = 100 * (bench_runtime._cpu_s(gateway.pid) - cpu0) / (time.monotonic() - wall0)
+            share = bench_poll_paths._window(gateway.pid)
     finally:
         gateway.terminate()
         gateway.wait(30)

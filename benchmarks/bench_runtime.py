@@ -119,13 +119,18 @@ def _cpu_s(pid: int) -> float:
     return total
 
 
-def start_gateway(config: Path, log_path: Path, timeout_s: float = 90.0) -> subprocess.Popen:
+GATEWAY_MAIN = "from gateway.cli import main; main()"
+
+
+def start_gateway(config: Path, log_path: Path, timeout_s: float = 90.0,
+                  main_code: str = GATEWAY_MAIN) -> subprocess.Popen:
     """``cdpr-gateway run --config config``, logging to ``log_path``; returns once it
-    logged ``event=robot_start`` (the caller stops it)."""
+    logged ``event=robot_start`` (the caller stops it). ``main_code`` is the Python
+    that runs the CLI (``benchmarks.ab_gateway_cpu`` pins a source tree there)."""
     with log_path.open("w") as log:
         gateway = subprocess.Popen(
-            [sys.executable, "-c", "from gateway.cli import main; main()", "run", "--config",
-             str(config)], stdout=subprocess.DEVNULL, stderr=log)
+            [sys.executable, "-c", main_code, "run", "--config", str(config)],
+            stdout=subprocess.DEVNULL, stderr=log)
     deadline = time.monotonic() + timeout_s
     while "event=robot_start" not in log_path.read_text():
         if gateway.poll() is not None or time.monotonic() > deadline:

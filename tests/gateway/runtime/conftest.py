@@ -75,8 +75,9 @@ GATEWAY_STATUS = struct.Struct("<IIBBhf")  # ST_GatewayStatus, INTERFACES.md sec
 
 
 def write_config(folder: Path, ip: str, *, models: Path | None = None, opcua_port: int,
-                 metrics_port: int, extra: str = "") -> Path:
-    """A gateway config for one robot on the mock PLC at ``ip`` (OPC-UA None, read-only)."""
+                 metrics_port: int, extra_robot: str = "", extra: str = "") -> Path:
+    """A gateway config for one robot on the mock PLC at ``ip`` (OPC-UA None, read-only);
+    ``extra_robot`` goes into its ``[[robots]]`` table, ``extra`` at the end."""
     path = folder / "gateway.toml"
     path.write_text(f"""
 [opcua]
@@ -90,6 +91,7 @@ calibration_s = 10.0
 [[robots]]
 name = "cdpr1"
 ip = "{ip}"
+{extra_robot}
 
 [metrics]
 host = "{ip}"
@@ -106,6 +108,25 @@ directory = "{models or folder / 'models'}"
 def gateway_config():
     """Factory: ``write_config(folder, ip, opcua_port=..., metrics_port=..., models=None)``."""
     return write_config
+
+
+def _describe_changes(views: list[dict], keys: tuple[str, ...]) -> str:
+    """One line per view (a dict with ``plc_s``) in which any of ``keys`` changed."""
+    lines, last = [], None
+    for view in views:
+        key = tuple(view[k] for k in keys)
+        if key != last:
+            fields = " ".join(f"{k}={view[k]}" for k in view if k != "plc_s")
+            lines.append(f"{view['plc_s']:7.2f} s {fields}")
+            last = key
+    return "\n".join(lines)
+
+
+@pytest.fixture(scope="session")
+def describe_changes():
+    """``describe_changes(views, keys)``: the PLC views (dicts) where any of ``keys``
+    changed, one line each (for failure messages)."""
+    return _describe_changes
 
 
 @pytest.fixture(scope="session")

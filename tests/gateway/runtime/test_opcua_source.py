@@ -27,7 +27,7 @@ CALIBRATING, MONITORING = 1, 2
 
 
 @pytest.fixture(scope="module")
-def opcua_run(tmp_path_factory, start_gateway, addresses):
+def opcua_run(tmp_path_factory, gateway_config, start_gateway, addresses):
     next_address, free_port = addresses
     folder = tmp_path_factory.mktemp("opcua-source")
     rec = simulate_schedule([GUST], DURATION_S, calibration_s=10.0, seed=5)
@@ -36,28 +36,8 @@ def opcua_run(tmp_path_factory, start_gateway, addresses):
                     duration_s=rec.duration_s)
     ip = next_address()
     plc_endpoint = f"opc.tcp://{ip}:{free_port(ip)}"
-    config = folder / "gateway.toml"
-    config.write_text(f"""
-[opcua]
-endpoint = "opc.tcp://{ip}:{free_port(ip)}/cdpr-gateway"
-allow_insecure_read = true
-security_policies = []
-
-[detector]
-calibration_s = 10.0
-
-[[robots]]
-name = "cdpr1"
-ip = "{ip}"
-source = "opcua"
-opcua_endpoint = "{plc_endpoint}"
-
-[metrics]
-enabled = false
-
-[models]
-directory = "{folder / 'models'}"
-""", encoding="utf-8")
+    config = gateway_config(folder, ip, opcua_port=free_port(ip), metrics_port=free_port(ip),
+                            extra_robot=f'source = "opcua"\nopcua_endpoint = "{plc_endpoint}"')
     gateway = start_gateway("--config", str(config), "--speed", str(SPEED))
     gateway.wait_for_line("event=robot_start", timeout_s=60)
     views = []
@@ -83,20 +63,10 @@ directory = "{folder / 'models'}"
     return views, gateway.log
 
 
-def describe(views) -> str:
-    lines, last = [], None
-    for v in views:
-        key = (v["state"], v["safe"], v["anomaly"], v["may"])
-        if key != last:
-            lines.append(f"{v['plc_s']:7.2f} s " + " ".join(f"{k}={v[k]}" for k in v
-                                                            if k != "plc_s"))
-            last = key
-    return "\n".join(lines)
-
-
-def test_the_verdicts_judged_on_opcua_samples_reach_the_plc_over_ads(opcua_run):
+def test_the_verdicts_judged_on_opcua_samples_reach_the_plc_over_ads(opcua_run,
+                                                                      describe_changes):
     views, log = opcua_run
-    seen = describe(views)
+    seen = describe_changes(views, ("state", "safe", "anomaly", "may"))
     assert "source=opcua" in log
     heartbeats = [v["heartbeat"] for v in views if v["heartbeat"]]
     assert len(set(heartbeats)) > 20, seen  # the writer kept writing

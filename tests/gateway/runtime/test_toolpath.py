@@ -93,20 +93,10 @@ def toolpath_run(tmp_path_factory, gateway_config, start_gateway, addresses):
     return views, gateway.log
 
 
-def describe(views) -> str:
-    lines, last = [], None
-    for v in views:
-        key = (v["at_stop"], v["stop"], v["reason"], v["state"], v["safe"], v["anomaly"])
-        if key != last:
-            fields = " ".join(f"{k}={v[k]}" for k in v if k != "plc_s")
-            lines.append(f"{v['plc_s']:7.2f} s {fields}")
-            last = key
-    return "\n".join(lines)
-
-
-def test_the_toolpath_waits_at_stop_1_through_the_gust_then_moves_on(toolpath_run):
+def test_the_toolpath_waits_at_stop_1_through_the_gust_then_moves_on(toolpath_run,
+                                                                     describe_changes):
     views, _ = toolpath_run
-    seen = describe(views)
+    seen = describe_changes(views, ("at_stop", "stop", "reason", "state", "safe", "anomaly"))
     monitoring = next((v for v in views if v["stop"] == 1 and v["state"] == 2), None)
     assert monitoring is not None and monitoring["plc_s"] < GUST.start_s, (
         "the gateway was not monitoring stop 1 before the gust (it connected late?):\n" + seen)

@@ -339,7 +339,7 @@ class Detector:
             )
         if p.onset_threshold > 0:
             self.onset_ = fit_onset(data, p.samples(p.onset_s), p.samples(p.onset_reference_s),
-                                    p.samples(p.calm_window_s), p.onset_threshold)
+                                    p.onset_threshold)
         if p.method == "paper":
             self._clean_windows = windows(data, p.M)[-self._clean_capacity() :].copy()
 

@@ -23,7 +23,7 @@ from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import linalg
+from scipy import linalg, stats
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.mixture import GaussianMixture
 
@@ -360,9 +360,108 @@ def _precision_cholesky(cov: np.ndarray) -> np.ndarray:
     return linalg.solve_triangular(cov_chol, np.eye(size), lower=True).T
 
 
+#: One-sided confidence of the noise-variance bounds of the onset and calm
+#: tests: a statistic's variance is estimated from the calibration only, so
+#: the tests use the upper 95 % bound of that estimate, not the estimate.
+VARIANCE_CONFIDENCE = 0.95
+
+
+def _autocovariance(x: np.ndarray, max_lag: int) -> np.ndarray:
+    """Sample autocovariance of the rows of ``x`` (n x p) about their mean,
+    lags 0..max_lag, divided by n (a positive semi-definite sequence):
+    ``gamma[h] = sum_t x_t' x_{t+h} / n``, shape (max_lag + 1, p, p)."""
+    x = x - x.mean(axis=0)
+    n = x.shape[0]
+    return np.stack([x[: n - h].T @ x[h:] / n for h in range(max_lag + 1)])
+
+
+#: Probability that calm noise like the calibration's gives a roughness
+#: above the calm test's limit: about once in 30 min of 2-s means. A
+#: roughness above the limit only delays a model update, it flags nothing.
+CALM_TAIL = 1e-3
+
+#: Sokal's automatic window: the autocovariance is summed up to the first
+#: lag L >= SOKAL_WINDOW x the integrated autocorrelation time up to L
+#: (the part of the correlation left out is then about e^-4, 2 %).
+SOKAL_WINDOW = 4.0
+
+
+def filtered_noise_covariance(x: np.ndarray, weights: np.ndarray,
+                              min_lag: int = 1) -> tuple[np.ndarray, float]:
+    """Covariance of ``sum_t weights[t] x_t`` (a linear filter of the noise
+    ``x``, n x p) estimated from ``x`` with its autocorrelation included,
+    and the effective number of independent observations behind the estimate.
+
+    The sample autocovariance of ``x`` (about its mean) is summed against
+    the filter's own autocorrelation up to a lag L chosen from the data
+    (Sokal's window, :data:`SOKAL_WINDOW`, at most n/2), tapered by a
+    Bartlett window so the estimate is a positive semi-definite covariance
+    whatever the data. For white noise L is a few lags and the result is
+    ``cov(x) * sum(weights**2)``; for autocorrelated noise (low-pass
+    filtered drive noise, a supply shared by the drives with unequal gains)
+    it is the larger variance such noise really gives a mean. Lags beyond L
+    are taken as zero; for positively correlated noise and a filter that
+    sums to zero this overstates the variance (the safe side).
+
+    The effective number of observations is that of a Bartlett lag-window
+    estimate, 1.5 n / L (Priestley): n for white noise, a handful for noise
+    correlated over seconds, which only a longer calibration can pin down.
+    """
+    x = _rows(x)
+    gamma = _autocovariance(x, min(x.shape[0] // 2, weights.shape[0] - 1))
+    lag = _sokal_lag(gamma, min_lag)
+    pairs = gamma[1:] + gamma[1:].transpose(0, 2, 1)
+    taper = 1.0 - np.arange(lag + 1) / (lag + 1)
+    # the filter's autocorrelation r(h) = sum_t w_t w_{t+h}
+    r = np.correlate(weights, weights, mode="full")[weights.shape[0] - 1 :][: lag + 1] * taper
+    cov = r[0] * gamma[0] + np.einsum("h,hij->ij", r[1:], pairs[:lag])
+    return 0.5 * (cov + cov.T), 1.5 * x.shape[0] / lag
+
+
+def effective_samples(x: np.ndarray) -> float:
+    """How many independent observations the rows of ``x`` (n x p) are worth
+    for estimating their covariance: 1.5 n / L with Sokal's window L, as in
+    :func:`filtered_noise_covariance`."""
+    x = _rows(x)
+    return 1.5 * x.shape[0] / _sokal_lag(_autocovariance(x, x.shape[0] // 2), 1)
+
+
+def _rows(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float64)
+    return x[:, None] if x.ndim == 1 else x
+
+
+def _sokal_lag(gamma: np.ndarray, min_lag: int) -> int:
+    """The first lag L >= min_lag with L >= SOKAL_WINDOW x the integrated
+    autocorrelation time up to L (the largest eigenvalue of the long-run
+    covariance over the per-sample one, i.e. of the whitened noise), or the
+    longest lag of ``gamma`` if none is."""
+    whiten = _precision_cholesky(gamma[0])
+    partial = gamma[0] + np.cumsum(gamma[1:] + gamma[1:].transpose(0, 2, 1), axis=0)
+    tau = np.array([np.linalg.eigvalsh(whiten.T @ (0.5 * (c + c.T)) @ whiten).max()
+                    for c in partial])
+    lags = np.arange(1, tau.shape[0] + 1)
+    reached = np.flatnonzero((lags >= SOKAL_WINDOW * tau) & (lags >= min_lag))
+    return int(reached[0]) + 1 if reached.size else max(int(tau.shape[0]), 1)
+
+
+def variance_upper_bound_factor(effective_samples: float) -> float:
+    """Factor from a variance estimated on ``effective_samples`` independent
+    observations to its upper :data:`VARIANCE_CONFIDENCE` bound (chi-square):
+    a test whitened by the bound keeps its false-alarm rate in 95 % of
+    calibrations, instead of in half of them."""
+    dof = max(float(effective_samples), 1.0)
+    return dof / float(stats.chi2.ppf(1.0 - VARIANCE_CONFIDENCE, dof))
+
+
 def fit_roughness(torque: np.ndarray, calm_window: int, calm_average: int, factor: float,
                   what: str = "calibration") -> RoughnessModel:
-    """Calibrate the calm test on calm torques (n x 4, N·m)."""
+    """Calibrate the calm test on calm torques (n x 4, N·m).
+
+    The limit is the roughness that calm noise like the calibration's
+    exceeds with probability :data:`CALM_TAIL` (one 2-s mean in a
+    thousand), times ``factor``.
+    """
     torque = np.asarray(torque, dtype=np.float64)
     center, scale = standardiser(torque, what)
     z = (torque - center) / scale
@@ -374,8 +473,20 @@ def fit_roughness(torque: np.ndarray, calm_window: int, calm_average: int, facto
         )
     deviation = high_pass(z, calm_window)
     precision_chol = _precision_cholesky(np.cov(deviation, rowvar=False))
-    rough = sliding_mean(quantise(roughness_power(deviation, precision_chol)), calm_average)
-    return RoughnessModel(center, scale, precision_chol, float(factor * rough.max()))
+    power = roughness_power(deviation, precision_chol)
+    # the roughness is a mean of ``calm_average`` powers: its variance with
+    # the powers' autocorrelation included, at its upper confidence bound,
+    # then a scaled chi-square with the same mean and variance (Satterthwaite)
+    variance, effective = filtered_noise_covariance(
+        power, np.full(calm_average, 1.0 / calm_average), min_lag=calm_average)
+    variance = float(variance[0, 0]) * variance_upper_bound_factor(effective)
+    mean = float(power.mean())
+    dof = 2.0 * mean * mean / max(variance, 1e-12 * mean * mean)
+    # the whitening itself is estimated from the calibration: on fresh calm
+    # data the mean power can be that much larger
+    mean *= variance_upper_bound_factor(effective_samples(deviation))
+    limit = mean * float(stats.chi2.isf(CALM_TAIL, dof)) / dof
+    return RoughnessModel(center, scale, precision_chol, float(factor * limit))
 
 
 def _differential_basis() -> np.ndarray:
@@ -391,14 +502,14 @@ def _differential_basis() -> np.ndarray:
 class OnsetModel:
     """The adaptive method's onset test: the step between the mean torque
     differences of the last ``short`` samples and of the ``reference``
-    samples just before them, whitened with the calibration's per-sample
-    noise of the differences (white, so its covariance scales by
-    1/short + 1/reference). It looks at the last ``short + reference``
-    samples only (10.75 s by default), so drift and a new equilibrium cannot
-    raise it for long; a gust's first second does."""
+    samples just before them, whitened with the covariance of that step as
+    the calibration's noise gives it, autocorrelation included (see
+    :func:`fit_onset`). It looks at the last ``short + reference`` samples
+    only (10.75 s by default), so drift and a new equilibrium cannot raise
+    it for long; a gust's first second does."""
 
     basis: np.ndarray  # (4, 3) torque differences, see _differential_basis
-    precision_cholesky: np.ndarray  # (3, 3): delta @ P is whitened
+    precision_cholesky: np.ndarray  # (3, 3): step @ basis @ P is whitened
     short: int  # samples of the recent mean
     reference: int  # samples of the reference mean
     threshold: float  # flag when the whitened step is larger
@@ -408,19 +519,33 @@ class OnsetModel:
         return self.short + self.reference
 
 
-def fit_onset(torque: np.ndarray, short: int, reference: int, high_pass_length: int,
-              threshold: float, what: str = "calibration") -> OnsetModel:
-    """Calibrate the onset test's whitening on calm torques (n x 4, N·m)."""
+def step_weights(short: int, reference: int) -> np.ndarray:
+    """The onset step as a linear filter over its span, oldest sample first:
+    minus the reference mean, plus the recent mean."""
+    return np.concatenate((np.full(reference, -1.0 / reference), np.full(short, 1.0 / short)))
+
+
+def fit_onset(torque: np.ndarray, short: int, reference: int, threshold: float,
+              what: str = "calibration") -> OnsetModel:
+    """Calibrate the onset test's whitening on calm torques (n x 4, N·m).
+
+    The step's covariance is :func:`filtered_noise_covariance` of the
+    calibration's torque differences (about their mean) under the step's
+    filter, scaled to its upper confidence bound
+    (:func:`variance_upper_bound_factor`), so ``threshold`` is in units of
+    the noise that is really there, white or not.
+    """
     torque = np.asarray(torque, dtype=np.float64)
     standardiser(torque, what)  # same degenerate-input checks as the GMM
     basis = _differential_basis()
-    # the per-sample noise: deviation from the trailing mean, so drift and
-    # the rest offset do not count as noise
-    deviation = high_pass(torque @ basis, high_pass_length)
-    if deviation.shape[0] < 5 * basis.shape[1]:
-        raise CalibrationError(f"the {what} is too short for the onset test")
-    precision_chol = _precision_cholesky(
-        np.cov(deviation, rowvar=False) * (1.0 / short + 1.0 / reference))
+    differences = torque @ basis
+    if differences.shape[0] < max(5 * basis.shape[1], 2 * short):
+        raise CalibrationError(
+            f"the {what} is too short for the onset test ({differences.shape[0]} samples, "
+            f"needs >= {max(5 * basis.shape[1], 2 * short)}): lengthen calibration_s or "
+            "shorten onset_s")
+    cov, effective = filtered_noise_covariance(differences, step_weights(short, reference))
+    precision_chol = _precision_cholesky(cov * variance_upper_bound_factor(effective))
     return OnsetModel(basis, precision_chol, int(short), int(reference), float(threshold))
 
 

@@ -50,7 +50,7 @@ class DetectorParams:
     threshold_scale: float = 1.0  # multiplies the threshold
     calm_window_s: float = 1.0  # high-pass: deviation from the trailing mean of this length
     calm_average_s: float = 2.0  # roughness = mean whitened deviation power over this length
-    calm_factor: float = 1.5  # calm while roughness <= calm_factor x calibration maximum
+    calm_factor: float = 1.0  # calm while roughness <= calm_factor x the calibrated limit
     rebaseline_calm_s: float = 20.0  # calm this long during an anomaly -> re-baseline
     guard_s: float = 30.0  # no drift update on data closer than this to an anomaly
     drift_confirm_s: float = 5.0  # in the update band this long before a drift update
@@ -138,7 +138,7 @@ PARAM_HELP: dict[str, str] = {
     "threshold_scale": "factor on the threshold (1.0)",
     "calm_window_s": "adaptive: high-pass length of the calm test in s (1.0)",
     "calm_average_s": "adaptive: averaging length of the roughness in s (2.0)",
-    "calm_factor": "adaptive: calm while roughness <= factor x calibration max (1.5)",
+    "calm_factor": "adaptive: calm while roughness <= factor x its calibrated limit (1.0)",
     "rebaseline_calm_s": "adaptive: calm this long while raised -> re-baseline, s (20)",
     "guard_s": "adaptive: no drift update within this long of an anomaly, s (30)",
     "drift_confirm_s": "adaptive: in the update band this long before a drift update, s (5)",

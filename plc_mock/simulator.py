@@ -40,13 +40,23 @@ Model, from the wind to the logged torque (all parameters in
 
 Every random source has its own generator spawned from the seed, so chunked
 and whole-recording generation give identical arrays whatever the chunk size.
+
+Robustness families (:data:`FAMILIES`, docs/SIMULATOR.md "Families"): effects
+that are off by default and switched on one at a time to test whether a
+detector generalises beyond this model: time-correlated (AR(1), 1/f) drive
+noise, a shared noise source and supply ripple entering the drives with
+unequal gains, coarser quantisation, faster drift, stick-slip steps of the
+internal force, larger post-gust redistribution, ambient sway and other fan
+spin-up times. Each new random source draws from its own generator, spawned
+after the default ones, so the default output is bit-identical to a model
+without them.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -56,11 +66,20 @@ if TYPE_CHECKING:
     from plc_mock.scenarios import Scenario
 
 __all__ = [
+    "FAMILIES",
+    "AmbientSway",
     "CdprParameters",
+    "ColouredDriveNoise",
     "FanInterval",
     "SimulatedChunk",
+    "SharedDriveNoise",
     "SimulatedRecording",
+    "StickSlip",
+    "SupplyRipple",
+    "UnknownFamilyError",
+    "family_parameters",
     "fan_on_intervals",
+    "half_force_time_s",
     "iter_chunks",
     "null_space_pattern",
     "simulate",
@@ -90,6 +109,138 @@ class FanInterval:
             raise ValueError(f"fan interval bounds must be finite, got {self}")
         if not self.end_s > self.start_s >= 0.0:
             raise ValueError(f"fan interval needs 0 <= start_s < end_s, got {self}")
+
+
+def _check_gains(owner: str, gains: tuple[float, ...]) -> None:
+    if len(gains) != 4 or not all(math.isfinite(g) for g in gains):
+        raise ValueError(f"{owner}.gains must be four finite numbers, got {gains!r}")
+
+
+@dataclass(frozen=True)
+class ColouredDriveNoise:
+    """Time-correlated drive noise (family; off by default).
+
+    Real current loops have noise with memory (integrators, thermal and
+    supply wander), which white noise with the same standard deviation does
+    not show: a detector calibrated on 10 s sees only a few correlation
+    times of it."""
+
+    per_drive_ar1: float = 0.0
+    """Lag-1 autocorrelation rho of each drive's own noise, 0 <= rho < 1. The
+    per-drive noise becomes AR(1), x_k = rho x_(k-1) + sqrt(1 - rho^2) e_k,
+    with the same standard deviation ``per_drive_noise_nm``; 0 is white."""
+    pink_nm: float = 0.0
+    """Standard deviation of an extra 1/f (pink) noise per drive, N·m."""
+    pink_band_hz: tuple[float, float] = (0.01, 10.0)
+    """Band in which the pink noise's spectrum falls as 1/f, Hz."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.per_drive_ar1 < 1.0:
+            raise ValueError(f"ColouredDriveNoise.per_drive_ar1 must be in [0, 1), got "
+                             f"{self.per_drive_ar1}")
+        if self.pink_nm < 0:
+            raise ValueError(f"ColouredDriveNoise.pink_nm must be >= 0, got {self.pink_nm}")
+        low, high = self.pink_band_hz
+        if not 0.0 < low < high:
+            raise ValueError(f"ColouredDriveNoise.pink_band_hz must be 0 < low < high, got "
+                             f"{self.pink_band_hz}")
+
+
+@dataclass(frozen=True)
+class SharedDriveNoise:
+    """One noise source entering every drive, with a gain per drive (family; off by default).
+
+    The default common noise enters all four drives equally, so it cancels
+    in every torque difference (it lies along (1, 1, 1, 1)). A source that
+    reaches the drives through different paths (each drive's own supply
+    rejection, cable shielding, current-sensor offset) has unequal gains and
+    does not cancel."""
+
+    std_nm: float = 0.0
+    """Standard deviation of the source at gain 1, N·m."""
+    gains: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    """Gain of the source in drives 1..4, 1."""
+    ar1: float = 0.0
+    """Lag-1 autocorrelation of the source, 0 <= rho < 1 (0: white)."""
+
+    def __post_init__(self) -> None:
+        _check_gains("SharedDriveNoise", self.gains)
+        if self.std_nm < 0:
+            raise ValueError(f"SharedDriveNoise.std_nm must be >= 0, got {self.std_nm}")
+        if not 0.0 <= self.ar1 < 1.0:
+            raise ValueError(f"SharedDriveNoise.ar1 must be in [0, 1), got {self.ar1}")
+
+
+@dataclass(frozen=True)
+class SupplyRipple:
+    """Extra periodic supply ripple lines (family; off by default).
+
+    Each line is ``amplitude x gain_i x cos(2 pi f t + phase)`` with a random
+    phase, sampled at the torque rate (a frequency above half the rate
+    aliases as it would in the PLC)."""
+
+    lines: tuple[tuple[float, float], ...] = ()
+    """(frequency Hz, amplitude N·m at gain 1) of each ripple line."""
+    gains: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    """Gain of the ripple in drives 1..4, 1."""
+
+    def __post_init__(self) -> None:
+        _check_gains("SupplyRipple", self.gains)
+        for line in self.lines:
+            if len(line) != 2 or not line[0] > 0 or not line[1] >= 0:
+                raise ValueError(f"SupplyRipple.lines must be (frequency_hz > 0, amplitude_nm "
+                                 f">= 0) pairs, got {line!r}")
+
+
+@dataclass(frozen=True)
+class StickSlip:
+    """Random slips of the internal force while the fan is off (family; off by default).
+
+    Pulley friction holds the statically indeterminate split of tension
+    (the null-space pattern of the structure matrix). Now and then, with no
+    wind, it slips: a Poisson process in calm time moves the split to a
+    fresh value, approached with a short time constant."""
+
+    rate_per_h: float = 0.0
+    """Mean number of slips per hour of fan-off time, 1/h."""
+    split_std_n: float = 0.0
+    """Standard deviation of the split after a slip (along the unit null-space
+    pattern), N. The split is held inside the friction band, so it does not
+    accumulate over slips."""
+    settle_s: float = 0.3
+    """Time constant of a slip, s."""
+
+    def __post_init__(self) -> None:
+        if self.rate_per_h < 0 or self.split_std_n < 0:
+            raise ValueError("StickSlip.rate_per_h and split_std_n must be >= 0")
+        if not self.settle_s > 0:
+            raise ValueError(f"StickSlip.settle_s must be > 0, got {self.settle_s}")
+
+    @property
+    def enabled(self) -> bool:
+        return self.rate_per_h > 0 and self.split_std_n > 0
+
+
+@dataclass(frozen=True)
+class AmbientSway:
+    """A small random horizontal force on the platform at all times (family; off by default).
+
+    Room air currents and floor vibration keep the platform swaying a little
+    even with the fan off. The force is band-limited Gaussian noise, one
+    independent component along and one across the wind axis, and drives
+    the same sway modes as the wind."""
+
+    force_n: float = 0.0
+    """Standard deviation of each horizontal component of the force, N."""
+    band_hz: tuple[float, float] = (0.05, 0.3)
+    """Pass band of the force (2nd-order Butterworth band-pass), Hz."""
+
+    def __post_init__(self) -> None:
+        if self.force_n < 0:
+            raise ValueError(f"AmbientSway.force_n must be >= 0, got {self.force_n}")
+        low, high = self.band_hz
+        if not 0.0 < low < high:
+            raise ValueError(f"AmbientSway.band_hz must be 0 < low < high, got {self.band_hz}")
 
 
 @dataclass(frozen=True)
@@ -189,6 +340,18 @@ class CdprParameters:
     record_decimals: int = 4
     """Decimals of the torque in the recording file (the paper's files), 1."""
 
+    # --- robustness families (off by default; see FAMILIES and docs/SIMULATOR.md) ---
+    coloured_noise: ColouredDriveNoise = ColouredDriveNoise()
+    """Time-correlated (AR(1), 1/f) drive noise."""
+    shared_noise: SharedDriveNoise = SharedDriveNoise()
+    """A noise source shared by the drives with unequal gains."""
+    supply_ripple: SupplyRipple = SupplyRipple()
+    """Extra supply ripple lines."""
+    stick_slip: StickSlip = StickSlip()
+    """Slips of the internal force in calm."""
+    ambient_sway: AmbientSway = AmbientSway()
+    """Ambient random force exciting the sway in calm."""
+
     # --- encoder columns (cosmetic, position-controlled axes) ---
     position_noise_mm: float = 0.001
     """Standard deviation of the logged cable length around its rest value, mm."""
@@ -215,8 +378,6 @@ class CdprParameters:
     def without_disturbances(self) -> CdprParameters:
         """The same robot with noise, drift and quantisation switched off
         (for checking the statics and dynamics alone)."""
-        from dataclasses import replace
-
         return replace(
             self,
             drift_common_rms=0.0,
@@ -228,6 +389,11 @@ class CdprParameters:
             drive_torque_step_nm=0.0,
             position_noise_mm=0.0,
             velocity_noise_mm_s=0.0,
+            coloured_noise=ColouredDriveNoise(),
+            shared_noise=SharedDriveNoise(),
+            supply_ripple=SupplyRipple(),
+            stick_slip=StickSlip(),
+            ambient_sway=AmbientSway(),
         )
 
     @property
@@ -442,6 +608,80 @@ def _sway_mode(frequency_hz: float, damping: float, sample_rate_hz: float) -> tu
     return np.real(b), np.real(a)
 
 
+class _SosFilter:
+    """A filter in second-order sections applied chunk after chunk with carried state
+    (well conditioned at corners far below the sample rate)."""
+
+    def __init__(self, sos: np.ndarray, channels: int) -> None:
+        self.sos = np.asarray(sos, float)
+        self.state = np.zeros((self.sos.shape[0], 2, channels))
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        y, self.state = signal.sosfilt(self.sos, x, axis=0, zi=self.state)
+        return y
+
+    def unit_variance_gain(self) -> float:
+        impulse = np.zeros(200_000)
+        impulse[0] = 1.0
+        h = signal.sosfilt(self.sos, impulse)
+        return 1.0 / math.sqrt(float(np.sum(h * h)))
+
+
+def _unit_ar1(rho: float, channels: int) -> _Filter:
+    """x_k = rho x_(k-1) + sqrt(1 - rho^2) e_k: unit variance for unit white input."""
+    return _Filter(np.array([math.sqrt(1.0 - rho * rho)]), np.array([1.0, -rho]), channels)
+
+
+class _PinkNoise:
+    """Unit-variance 1/f noise on four channels: equal-variance AR(1) processes with
+    corners one octave apart (a sum of Lorentzians with log-spaced corners is 1/f
+    between the outer corners). One (n, 4 x K) draw per chunk, so chunking cannot
+    change which random number feeds which component."""
+
+    def __init__(self, band_hz: tuple[float, float], sample_rate_hz: float) -> None:
+        low, high = band_hz
+        count = int(math.ceil(math.log2(high / low))) + 1
+        corners = np.geomspace(low, high, count)
+        self.components = [_unit_ar1(math.exp(-2.0 * math.pi * f / sample_rate_hz), 4)
+                           for f in corners]
+
+    def __call__(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        white = rng.standard_normal((n, 4 * len(self.components)))
+        total = np.zeros((n, 4))
+        for k, component in enumerate(self.components):
+            total += component(white[:, 4 * k : 4 * k + 4])
+        return total / math.sqrt(len(self.components))
+
+
+def _stick_slip_split(parameters: CdprParameters, schedule: Sequence[FanInterval],
+                      duration_s: float, rng: np.random.Generator) -> _PiecewiseExponential:
+    """Amplitude (N) of the null-space pattern set by slips in fan-off time."""
+    slip = parameters.stick_slip
+    on = fan_on_intervals(schedule)
+    times, splits = [0.0], [0.0]
+    t = 0.0
+    while True:
+        # Draw the gap and the split of every candidate, kept or not, so the
+        # stream does not depend on the schedule.
+        t += float(rng.exponential(3600.0 / slip.rate_per_h))
+        split = float(rng.standard_normal()) * slip.split_std_n
+        if t >= duration_s:
+            break
+        if not any(start <= t < end for start, end in on):
+            times.append(t)
+            splits.append(split)
+    return _lagged(np.asarray(times), np.asarray(splits), slip.settle_s, slip.settle_s)
+
+
+def half_force_time_s(spin_up_s: float) -> float:
+    """Time after switch-on at which a gust pushes with half its final force, s.
+
+    The fan's speed rises as 1 - exp(-t / tau) and the force goes with the
+    speed squared, so (1 - exp(-t / tau))^2 = 1/2 at t = -tau ln(1 - 1/sqrt 2)
+    = 1.23 tau (turbulence aside)."""
+    return -spin_up_s * math.log(1.0 - 1.0 / math.sqrt(2.0))
+
+
 # ---------------------------------------------------------------- generation
 
 
@@ -482,9 +722,13 @@ def iter_chunks(
     fs = p.sample_rate_hz
     total = int(round(duration_s * fs))
 
-    streams = np.random.SeedSequence(seed).spawn(10)
+    # Children 0..9 are the default model's (8 and 9 unused); the families' sources
+    # take children from 10 on, so switching one on leaves every other stream as it was.
+    streams = np.random.SeedSequence(seed).spawn(15)
     rng_drift, rng_friction, rng_turb, rng_common, rng_mains, rng_drive, rng_enc, rng_phase = (
         np.random.default_rng(s) for s in streams[:8])
+    rng_pink, rng_shared, rng_ripple, rng_slip, rng_ambient = (
+        np.random.default_rng(s) for s in streams[10:15])
 
     base_tension = np.asarray(p.static_tension_n, dtype=float)
     along, cross = _wind_directions(p)
@@ -512,6 +756,21 @@ def iter_chunks(
     ripple_100hz_phase = float(rng_phase.uniform(0.0, 2.0 * math.pi))
     rest_length_mm = 1000.0 * np.linalg.norm(np.asarray(p.cable_vectors_m), axis=1)
 
+    # Robustness families: each built only when switched on (default output untouched).
+    coloured, shared, ripple = p.coloured_noise, p.shared_noise, p.supply_ripple
+    own_ar1 = _unit_ar1(coloured.per_drive_ar1, 4) if coloured.per_drive_ar1 > 0 else None
+    pink = _PinkNoise(coloured.pink_band_hz, fs) if coloured.pink_nm > 0 else None
+    shared_source = _unit_ar1(shared.ar1, 1) if shared.std_nm > 0 else None
+    ripple_lines = [(f, a, float(rng_ripple.uniform(0.0, 2.0 * math.pi)))
+                    for f, a in ripple.lines if a > 0]
+    slips = (_stick_slip_split(p, schedule, total / fs, rng_slip) if p.stick_slip.enabled
+             else None)
+    ambient = None
+    if p.ambient_sway.force_n > 0:
+        ambient = _SosFilter(signal.butter(2, p.ambient_sway.band_hz, btype="bandpass", fs=fs,
+                                           output="sos"), channels=2)
+        ambient_gain = ambient.unit_variance_gain()
+
     for start in range(0, total, chunk_samples):
         n = min(chunk_samples, total - start)
         index = np.arange(start, start + n)
@@ -525,12 +784,21 @@ def iter_chunks(
         wind_cross = speed * (p.turbulence_intensity * p.crosswind_turbulence_ratio
                               * fluctuation[:, 1])
         magnitude = np.hypot(wind_along, wind_cross)
-        restoring_along = sway_along(q * magnitude * wind_along)
-        restoring_cross = sway_cross(q * magnitude * wind_cross)
+        force_along = q * magnitude * wind_along
+        force_cross = q * magnitude * wind_cross
+        if ambient is not None:
+            room = p.ambient_sway.force_n * ambient_gain * ambient(
+                rng_ambient.standard_normal((n, 2)))
+            force_along = force_along + room[:, 0]
+            force_cross = force_cross + room[:, 1]
+        restoring_along = sway_along(force_along)
+        restoring_cross = sway_cross(force_cross)
         tension = (base_tension
                    + restoring_along[:, None] * pattern_along
                    + restoring_cross[:, None] * pattern_cross
                    + friction(t)[:, None] * null_pattern)
+        if slips is not None:
+            tension = tension + slips(t)[:, None] * null_pattern
 
         # Motors: torque with thermal gain drift.
         # The drift (periods of hours) is evaluated once a second on a grid tied
@@ -557,7 +825,19 @@ def iter_chunks(
         common = (p.common_broadband_noise_nm * broadband
                   + p.ripple_50hz_nm * np.cos(phase)
                   + p.ripple_100hz_nm * np.cos(2.0 * phase + ripple_100hz_phase))
-        torque += common[:, None] + p.per_drive_noise_nm * rng_drive.standard_normal((n, 4))
+        own = rng_drive.standard_normal((n, 4))
+        if own_ar1 is not None:
+            own = own_ar1(own)
+        torque += common[:, None] + p.per_drive_noise_nm * own
+        if pink is not None:
+            torque += coloured.pink_nm * pink(rng_pink, n)
+        if shared_source is not None:
+            source = shared.std_nm * shared_source(rng_shared.standard_normal(n))
+            torque += source[:, None] * np.asarray(shared.gains)
+        if ripple_lines:
+            lines = sum(a * np.cos(2.0 * math.pi * np.mod(index * (f / fs), 1.0) + phi)
+                        for f, a, phi in ripple_lines)
+            torque += lines[:, None] * np.asarray(ripple.gains)
         if p.drive_torque_step_nm > 0:
             torque = np.round(torque / p.drive_torque_step_nm) * p.drive_torque_step_nm
         torque = np.round(torque, p.record_decimals)
@@ -616,3 +896,59 @@ def simulate(
     run = preset.build(seed=seed, hours=hours)
     return simulate_schedule(run.schedule, run.duration_s, run.calibration_s, seed=seed,
                              parameters=run.parameters, scenario=preset.name)
+
+
+# ---------------------------------------------------------------- robustness families
+
+
+class UnknownFamilyError(ValueError):
+    """A family name that is not in :data:`FAMILIES`."""
+
+
+def _ar1_cutoff_hz(rho: float, sample_rate_hz: float) -> float:
+    """Corner of the 1st-order low-pass whose pole is rho (it is an AR(1) with that rho)."""
+    return -math.log(rho) * sample_rate_hz / (2.0 * math.pi)
+
+
+_Family = Callable[[CdprParameters], CdprParameters]
+
+FAMILIES: dict[str, _Family] = {
+    "baseline": lambda p: p,
+    "ar1-0.9": lambda p: replace(p, coloured_noise=replace(p.coloured_noise, per_drive_ar1=0.9)),
+    "ar1-0.98": lambda p: replace(p, coloured_noise=replace(p.coloured_noise,
+                                                            per_drive_ar1=0.98)),
+    "ar1-0.98-common": lambda p: replace(
+        p, coloured_noise=replace(p.coloured_noise, per_drive_ar1=0.98),
+        common_broadband_cutoff_hz=_ar1_cutoff_hz(0.98, p.sample_rate_hz)),
+    "pink": lambda p: replace(p, coloured_noise=replace(p.coloured_noise, pink_nm=0.5e-3)),
+    "shared-unequal": lambda p: replace(
+        p, shared_noise=SharedDriveNoise(std_nm=1.0e-3, gains=(1.3, 0.7, 1.1, 0.9))),
+    "ripple-multi": lambda p: replace(
+        p, supply_ripple=SupplyRipple(lines=((0.35, 0.4e-3), (3.1, 0.3e-3), (16.7, 0.3e-3)),
+                                      gains=(1.2, 0.8, 1.1, 0.9))),
+    "coarse-quant": lambda p: replace(p, drive_torque_step_nm=1.0e-3, record_decimals=3),
+    "fast-drift": lambda p: replace(p, drift_common_rms=0.004, drift_per_motor_rms=0.0036,
+                                    drift_period_range_h=(2.0, 6.0)),
+    "stick-slip": lambda p: replace(p, stick_slip=StickSlip(rate_per_h=3.0, split_std_n=0.02)),
+    "redistribution": lambda p: replace(p, friction_shift_fraction=0.06,
+                                        friction_shift_zero_probability=0.0),
+    "ambient-sway": lambda p: replace(p, ambient_sway=AmbientSway(force_n=0.005,
+                                                                  band_hz=(0.05, 0.3))),
+    "spin-up-0.3": lambda p: replace(p, fan_spin_up_s=0.3),
+    "spin-up-3": lambda p: replace(p, fan_spin_up_s=3.0),
+}
+"""Robustness families by name: each maps parameters to the same parameters
+with one family of effects switched on (docs/SIMULATOR.md, "Families", gives
+the amplitudes and why). ``baseline`` is the default model."""
+
+
+def family_parameters(name: str, base: CdprParameters | None = None) -> CdprParameters:
+    """``base`` (default: the default parameters) with family ``name`` applied.
+
+    Raises UnknownFamilyError (a ValueError) listing the known names."""
+    try:
+        family = FAMILIES[name]
+    except KeyError:
+        raise UnknownFamilyError(f"unknown simulator family {name!r}; known families: "
+                                 f"{', '.join(FAMILIES)}") from None
+    return family(base or CdprParameters())

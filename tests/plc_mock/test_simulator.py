@@ -9,8 +9,17 @@ import pytest
 from scipy import signal
 
 from plc_mock.simulator import (
+    FAMILIES,
+    AmbientSway,
     CdprParameters,
+    ColouredDriveNoise,
     FanInterval,
+    SharedDriveNoise,
+    StickSlip,
+    SupplyRipple,
+    UnknownFamilyError,
+    family_parameters,
+    half_force_time_s,
     iter_chunks,
     null_space_pattern,
     simulate,
@@ -254,3 +263,264 @@ def test_public_surface_is_what_all_lists() -> None:
                    and value.__module__ == module.__name__}
         assert defined <= set(module.__all__), module.__name__
         assert set(module.__all__) <= set(vars(module)), module.__name__
+
+
+# ---------------------------------------------------------------- robustness families
+
+
+def _recording_digest(recording) -> str:
+    import hashlib
+
+    digest = hashlib.sha256()
+    for name in ("time_s", "torque_nm", "position_mm", "velocity_mm_s", "fan_level"):
+        digest.update(np.ascontiguousarray(getattr(recording, name)).tobytes())
+    return digest.hexdigest()[:16]
+
+
+def test_default_output_is_bit_identical_to_the_model_without_families() -> None:
+    # Digests of the recorded arrays made by the simulator before the families
+    # existed (same seeds): switching families off by default must not move a bit.
+    schedule = (FanInterval(20.0, 80.0, 3), FanInterval(100.0, 130.0, 1))
+    assert _recording_digest(simulate_schedule(schedule, 150.0, 10.0, seed=3)) == \
+        "3e329cc5a2ff902e"
+    assert _recording_digest(simulate("paper-09", seed=1, hours=0.25)) == "886bbdd1b5ff8fdd"
+    assert family_parameters("baseline") == CdprParameters()
+
+
+def test_every_family_changes_the_output_and_leaves_the_default_parameters_alone() -> None:
+    schedule = (FanInterval(20.0, 60.0, 1),)
+    baseline = simulate_schedule(schedule, 90.0, 10.0, seed=2).torque_nm
+    for name in FAMILIES:
+        parameters = family_parameters(name)
+        torque = simulate_schedule(schedule, 90.0, 10.0, seed=2, parameters=parameters).torque_nm
+        if name == "baseline":
+            np.testing.assert_array_equal(torque, baseline)
+        elif name != "stick-slip":  # a few slips per hour: usually none in 90 s
+            assert not np.array_equal(torque, baseline), name
+    assert CdprParameters() == CdprParameters()  # the registry replaced, never mutated
+
+
+def test_unknown_family_is_refused_with_the_known_names() -> None:
+    with pytest.raises(UnknownFamilyError, match="'windy'.*ar1-0.98"):
+        family_parameters("windy")
+
+
+@pytest.mark.parametrize("family", ["ar1-0.98-common", "pink", "shared-unequal",
+                                    "ripple-multi", "stick-slip", "ambient-sway"])
+def test_chunked_generation_equals_whole_generation_for_the_new_sources(family: str) -> None:
+    parameters = replace(family_parameters(family), drive_torque_step_nm=0.0,
+                         record_decimals=15)
+    if family == "stick-slip":  # enough slips to cross chunk borders
+        parameters = replace(parameters, stick_slip=StickSlip(rate_per_h=600.0,
+                                                              split_std_n=0.02))
+    schedule = (FanInterval(20.0, 50.0, 2),)
+    whole = simulate_schedule(schedule, 80.0, 10.0, seed=5, parameters=parameters).torque_nm
+    for chunk_samples in (1, 997):
+        duration_s = 3.0 if chunk_samples == 1 else 80.0
+        chunks = list(iter_chunks(schedule, duration_s, seed=5, parameters=parameters,
+                                  chunk_samples=chunk_samples))
+        torque = np.concatenate([c.torque_nm for c in chunks])
+        np.testing.assert_array_equal(torque, whole[: torque.shape[0]])
+
+
+def _noise_only(parameters: CdprParameters, duration_s: float, seed: int = 1) -> np.ndarray:
+    """Drive noise of a calm, drift-free, unquantised run (torque minus static torque)."""
+    parameters = replace(parameters, drift_common_rms=0.0, drift_per_motor_rms=0.0,
+                         drive_torque_step_nm=0.0, record_decimals=15)
+    recording = simulate_schedule((), duration_s, 10.0, seed=seed, parameters=parameters)
+    return recording.torque_nm - PAPER_TENSIONS_N * WINCH_RADIUS_M
+
+
+def _lag1(x: np.ndarray) -> float:
+    x = x - x.mean()
+    return float(np.sum(x[1:] * x[:-1]) / np.sum(x * x))
+
+
+@pytest.mark.parametrize("family, rho", [("ar1-0.9", 0.9), ("ar1-0.98", 0.98)])
+def test_ar1_family_gives_per_drive_noise_with_that_lag_1_autocorrelation(
+        family: str, rho: float) -> None:
+    # Only the per-drive part: common noise and ripple off.
+    parameters = replace(family_parameters(family), common_broadband_noise_nm=0.0,
+                         ripple_50hz_nm=0.0, ripple_100hz_nm=0.0)
+    noise = _noise_only(parameters, 1200.0)
+    for motor in range(4):
+        assert _lag1(noise[:, motor]) == pytest.approx(rho, abs=0.01)
+        # Same standard deviation as the white default (within the estimate's spread).
+        assert noise[:, motor].std() == pytest.approx(CdprParameters().per_drive_noise_nm,
+                                                      rel=0.15)
+    white = _noise_only(replace(parameters, coloured_noise=ColouredDriveNoise()), 120.0)
+    assert abs(_lag1(white[:, 0])) < 0.05
+
+
+def test_ar1_common_family_makes_the_common_part_autocorrelated_too() -> None:
+    parameters = replace(family_parameters("ar1-0.98-common"), ripple_50hz_nm=0.0,
+                         ripple_100hz_nm=0.0, per_drive_noise_nm=0.0)
+    common = _noise_only(parameters, 1200.0).mean(axis=1)
+    assert _lag1(common) == pytest.approx(0.98, abs=0.01)
+
+
+def test_pink_family_has_a_one_over_f_spectrum_in_its_band() -> None:
+    parameters = replace(family_parameters("pink"), common_broadband_noise_nm=0.0,
+                         ripple_50hz_nm=0.0, ripple_100hz_nm=0.0, per_drive_noise_nm=0.0)
+    noise = _noise_only(parameters, 3600.0)
+    frequencies, power = signal.welch(noise, fs=100.0, nperseg=2**16, axis=0)
+    band = (frequencies > 0.03) & (frequencies < 3.0)
+    slope = np.polyfit(np.log(frequencies[band]), np.log(power[band].mean(axis=1)), 1)[0]
+    assert slope == pytest.approx(-1.0, abs=0.15)
+    assert noise.std() == pytest.approx(parameters.coloured_noise.pink_nm, rel=0.3)
+
+
+def _differential(noise: np.ndarray) -> np.ndarray:
+    """Noise with its component along (1, 1, 1, 1) removed."""
+    return noise - noise.mean(axis=1, keepdims=True)
+
+
+def test_shared_unequal_noise_does_not_cancel_in_the_differences() -> None:
+    parameters = replace(family_parameters("shared-unequal"), common_broadband_noise_nm=0.0,
+                         ripple_50hz_nm=0.0, ripple_100hz_nm=0.0, per_drive_noise_nm=0.0)
+    shared = parameters.shared_noise
+    gains = np.asarray(shared.gains)
+    noise = _noise_only(parameters, 300.0)
+    differential = _differential(noise)
+    expected = shared.std_nm * (gains - gains.mean())
+    np.testing.assert_allclose(differential.std(axis=0), np.abs(expected), rtol=0.1)
+    # The differences follow the gains' pattern: one source, rank one.
+    singular = np.linalg.svd(differential, compute_uv=False)
+    assert singular[1] < 1e-6 * singular[0]
+    # The same source with equal gains cancels in every difference.
+    equal = replace(parameters, shared_noise=replace(shared, gains=(1.0, 1.0, 1.0, 1.0)))
+    assert np.abs(_differential(_noise_only(equal, 300.0))).max() < 1e-12
+
+
+def test_ripple_family_adds_each_line_at_its_amplitude_times_the_drive_gain() -> None:
+    parameters = replace(family_parameters("ripple-multi"), common_broadband_noise_nm=0.0,
+                         ripple_50hz_nm=0.0, ripple_100hz_nm=0.0, per_drive_noise_nm=0.0)
+    ripple = parameters.supply_ripple
+    noise = _noise_only(parameters, 200.0)
+    t = np.arange(noise.shape[0]) / 100.0
+    for frequency_hz, amplitude_nm in ripple.lines:
+        phasor = np.exp(-2j * np.pi * frequency_hz * t)
+        measured = 2.0 * np.abs(phasor @ noise) / noise.shape[0]
+        np.testing.assert_allclose(measured, amplitude_nm * np.asarray(ripple.gains), rtol=0.02)
+
+
+def test_coarse_quantisation_family_puts_torques_on_a_millinewton_metre_grid() -> None:
+    parameters = family_parameters("coarse-quant")
+    torque = simulate_schedule((FanInterval(20.0, 50.0, 2),), 60.0, 10.0, seed=3,
+                               parameters=parameters).torque_nm
+    units = torque * 1e3
+    np.testing.assert_allclose(units, np.round(units), atol=1e-9)
+    assert np.median(np.diff(np.unique(torque[:, 0]))) == pytest.approx(1e-3, abs=1e-9)
+
+
+def test_fast_drift_family_drifts_more_within_an_hour_than_the_default() -> None:
+    def per_motor_change_in_an_hour(parameters: CdprParameters, seed: int) -> float:
+        quiet = replace(parameters.without_disturbances(), record_decimals=12,
+                        drift_common_rms=0.0, drift_per_motor_rms=parameters.drift_per_motor_rms)
+        torque = simulate_schedule((), 3600.0, 10.0, seed=seed, parameters=quiet).torque_nm
+        gain = torque / (PAPER_TENSIONS_N * WINCH_RADIUS_M)
+        return float(np.abs(gain[-1] - gain[0]).max())
+
+    fast = [per_motor_change_in_an_hour(family_parameters("fast-drift"), s) for s in range(4)]
+    slow = [per_motor_change_in_an_hour(CdprParameters(), s) for s in range(4)]
+    assert np.median(fast) > 10 * np.median(slow)
+
+
+def test_stick_slip_steps_come_at_the_stated_rate_in_calm_along_the_null_space() -> None:
+    rate_per_h, hours = 12.0, 5.0
+    slip = StickSlip(rate_per_h=rate_per_h, split_std_n=0.02, settle_s=0.3)
+    parameters = replace(EXACT, turbulence_intensity=0.0, friction_shift_fraction=0.0,
+                         stick_slip=slip)
+    gust = FanInterval(3600.0, 7200.0, 1)  # one hour of wind: no slips in it
+    recording = simulate_schedule((gust,), hours * 3600.0, 10.0, seed=11, parameters=parameters)
+    change = recording.torque_nm / WINCH_RADIUS_M - PAPER_TENSIONS_N
+    t = recording.time_s
+    calm = (t < gust.start_s) | (t >= gust.end_s + 200.0)  # the sway has rung down
+    pattern = null_space_pattern(parameters)
+    amplitude = change @ pattern
+    # In calm every change of tension is along the null-space pattern.
+    np.testing.assert_allclose(change[calm], np.outer(amplitude[calm], pattern), atol=1e-9)
+    # Slips: starts of movement after at least 5 s of stillness.
+    moving = np.abs(np.diff(amplitude)) > 1e-9
+    still_before = np.convolve(moving, np.ones(500), mode="full")[: moving.size] == moving
+    starts = t[1:][moving & still_before & calm[1:]]
+    calm_hours = hours - 1.0
+    expected = rate_per_h * calm_hours
+    assert abs(len(starts) - expected) < 4 * np.sqrt(expected)  # Poisson count
+    assert not np.any((starts >= gust.start_s) & (starts < gust.end_s))
+    # The split after a slip has the stated spread and settles within a second or two.
+    plateaus = np.array([amplitude[np.searchsorted(t, s + 3.0)] for s in starts])
+    assert np.std(plateaus) == pytest.approx(slip.split_std_n, rel=0.4)
+
+
+def test_redistribution_family_leaves_larger_splits_after_gusts() -> None:
+    def rest_splits(parameters: CdprParameters) -> np.ndarray:
+        quiet = replace(parameters.without_disturbances(), record_decimals=12,
+                        turbulence_intensity=0.0)
+        pattern = null_space_pattern(quiet)
+        return np.array([
+            (simulate_schedule((FanInterval(5.0, 60.0, 3),), 160.0, 5.0, seed=s,
+                               parameters=quiet).torque_nm[-1] / WINCH_RADIUS_M
+             - PAPER_TENSIONS_N) @ pattern for s in range(12)])
+
+    default = rest_splits(CdprParameters())
+    larger = rest_splits(family_parameters("redistribution"))
+    assert np.all(np.abs(larger) > 0)  # never unchanged
+    assert np.sqrt(np.mean(larger**2)) > 3 * np.sqrt(np.mean(default**2))
+
+
+def test_ambient_sway_moves_the_platform_slowly_in_calm() -> None:
+    parameters = replace(family_parameters("ambient-sway").without_disturbances(),
+                         ambient_sway=family_parameters("ambient-sway").ambient_sway,
+                         record_decimals=12)
+    recording = simulate_schedule((), 1800.0, 10.0, seed=3, parameters=parameters)
+    change = recording.torque_nm / WINCH_RADIUS_M - PAPER_TENSIONS_N
+    along = _steady_force_n(parameters, 1) / np.linalg.norm(_steady_force_n(parameters, 1))
+    cross = np.array([-along[1], along[0], 0.0])
+    patterns = np.stack([tension_change_n(parameters, along), tension_change_n(parameters, cross)])
+    force, *_ = np.linalg.lstsq(patterns.T, change.T, rcond=None)  # (2, n) restoring forces
+    np.testing.assert_allclose(patterns.T @ force, change.T, atol=1e-9)  # nothing else moves
+    # In its band, below the sway modes (0.8, 1.23 Hz), the restoring force follows
+    # the applied force; the force's tail above the band rings the lightly damped
+    # modes too, which adds up to about half as much again.
+    force_n = parameters.ambient_sway.force_n
+    assert np.all((force.std(axis=1) > force_n) & (force.std(axis=1) < 2.0 * force_n))
+    frequencies, power = signal.welch(force, fs=100.0, nperseg=2**14, axis=1)
+    in_band = (frequencies >= 0.05) & (frequencies <= 0.3)
+    slow = frequencies <= 1.5
+    assert np.all(power[:, in_band].sum(axis=1) > 0.3 * power.sum(axis=1))
+    assert np.all(power[:, slow].sum(axis=1) > 0.98 * power.sum(axis=1))
+
+
+@pytest.mark.parametrize("family, tau_s", [("spin-up-0.3", 0.3), ("spin-up-3", 3.0)])
+def test_spin_up_families_set_the_gusts_time_constant(family: str, tau_s: float) -> None:
+    # Fast, well-damped sway so the restoring force follows the applied force.
+    parameters = replace(family_parameters(family), turbulence_intensity=0.0,
+                         friction_shift_fraction=0.0, sway_frequency_hz=(20.0, 25.0),
+                         sway_damping_ratio=0.7).without_disturbances()
+    parameters = replace(parameters, record_decimals=12)
+    on_s = 10.0
+    recording = simulate_schedule((FanInterval(on_s, 60.0, 2),), 60.0, 5.0,
+                                  parameters=parameters)
+    force = _sway_restoring_force_n(recording, parameters)
+    relative = force / force[(recording.time_s > 55.0)].mean()
+    t = recording.time_s - on_s
+    rising = (t > 0.2 * tau_s) & (t < 3.0 * tau_s)
+    # F / F_final = (1 - exp(-t / tau))^2  ->  tau = -t / ln(1 - sqrt(F / F_final))
+    estimates = -t[rising] / np.log(1.0 - np.sqrt(np.clip(relative[rising], 0.0, 0.999)))
+    assert np.median(estimates) == pytest.approx(tau_s, rel=0.05)
+    half = t[np.argmax((t > 0) & (relative >= 0.5))]
+    assert half == pytest.approx(half_force_time_s(tau_s), abs=0.03)
+
+
+def test_family_parameters_refuse_bad_values_with_the_field_name() -> None:
+    with pytest.raises(ValueError, match="per_drive_ar1"):
+        ColouredDriveNoise(per_drive_ar1=1.0)
+    with pytest.raises(ValueError, match="SharedDriveNoise.gains"):
+        SharedDriveNoise(std_nm=1e-3, gains=(1.0, 1.0))
+    with pytest.raises(ValueError, match="SupplyRipple.lines"):
+        SupplyRipple(lines=((-1.0, 1e-3),))
+    with pytest.raises(ValueError, match="StickSlip.settle_s"):
+        StickSlip(rate_per_h=1.0, split_std_n=0.01, settle_s=0.0)
+    with pytest.raises(ValueError, match="AmbientSway.band_hz"):
+        AmbientSway(force_n=0.01, band_hz=(0.3, 0.05))

@@ -29,16 +29,27 @@ def main() -> None:
 @click.option("--hours", type=float, default=None,
               help="Duration in hours (default: the preset's own; see docs/SIMULATOR.md).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
-def simulate(scenario_name: str, out_path: Path, hours: float | None, seed: int) -> None:
+@click.option("--family", default="baseline", show_default=True, metavar="NAME",
+              help="Robustness family of effects to switch on (ar1-0.98, pink, stick-slip, "
+                   "...; docs/SIMULATOR.md, \"Families\").")
+def simulate(scenario_name: str, out_path: Path, hours: float | None, seed: int,
+             family: str) -> None:
     """Simulate a recording of the CDPR at rest under a fan schedule."""
+    import dataclasses
     import time
 
     from plc_mock.scenarios import UnknownScenarioError, get_scenario
+    from plc_mock.simulator import UnknownFamilyError, family_parameters
 
     try:
         scenario = get_scenario(scenario_name)
     except UnknownScenarioError as error:
         raise click.BadParameter(str(error), param_hint="--scenario") from None
+    try:
+        scenario = dataclasses.replace(
+            scenario, parameters=family_parameters(family, scenario.parameters))
+    except UnknownFamilyError as error:
+        raise click.BadParameter(str(error), param_hint="--family") from None
     if hours is not None and not (hours > 0 and math.isfinite(hours)):
         raise click.BadParameter(f"must be a positive number of hours, got {hours}",
                                  param_hint="--hours")
@@ -67,7 +78,8 @@ def simulate(scenario_name: str, out_path: Path, hours: float | None, seed: int)
     except OSError as error:
         raise click.ClickException(f"cannot write {error.filename or out_path}: "
                                    f"{error.strerror or error}") from None
-    click.echo(f"{out_path}: {scenario.name} seed {seed}, {recording.duration_s / 3600:.3g} h, "
+    shown = scenario.name if family == "baseline" else f"{scenario.name} family {family}"
+    click.echo(f"{out_path}: {shown} seed {seed}, {recording.duration_s / 3600:.3g} h, "
                f"{len(recording.time_s)} samples, {len(recording.labels)} anomalies "
                f"-> {labels_path} ({time.perf_counter() - started:.1f} s)")
 

@@ -524,3 +524,31 @@ def test_family_parameters_refuse_bad_values_with_the_field_name() -> None:
         StickSlip(rate_per_h=1.0, split_std_n=0.01, settle_s=0.0)
     with pytest.raises(ValueError, match="AmbientSway.band_hz"):
         AmbientSway(force_n=0.01, band_hz=(0.3, 0.05))
+
+
+def test_simulate_command_applies_the_family_and_refuses_an_unknown_one(tmp_path) -> None:
+    import subprocess
+    import sys
+    from dataclasses import replace as replace_field
+
+    from gateway.recordings import read_recording
+    from plc_mock.scenarios import get_scenario
+
+    command = [sys.executable, "-m", "plc_mock", "simulate", "--scenario", "paper-09",
+               "--hours", "0.02", "--seed", "4", "--out", "x.csv"]
+    result = subprocess.run([*command, "--family", "ar1-0.98"], cwd=tmp_path,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert "family ar1-0.98" in result.stdout
+    preset = get_scenario("paper-09")
+    expected = simulate(replace_field(preset, parameters=family_parameters(
+        "ar1-0.98", preset.parameters)), seed=4, hours=0.02)
+    np.testing.assert_array_equal(read_recording(tmp_path / "x.csv").torque, expected.torque_nm)
+    assert not np.array_equal(expected.torque_nm, simulate("paper-09", seed=4, hours=0.02)
+                              .torque_nm)
+
+    refused = subprocess.run([*command[:-1], "y.csv", "--family", "windy"], cwd=tmp_path,
+                             capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2
+    assert "--family" in refused.stderr and "known families" in refused.stderr
+    assert not (tmp_path / "y.csv").exists()

@@ -384,6 +384,7 @@ def main(argv: list[str]) -> int:
           f"methods {', '.join(methods)}, {args.workers} workers. Seed sets: tune for choosing "
           "detector options, report for the published table, never the other way round.",
           flush=True)
+    versions = source_versions()  # before the run: the sources it ran, not later edits
     started = time.perf_counter()
     rows = run(cells, args.hours, methods, overrides, workers=args.workers, progress=True)
     wall_s = time.perf_counter() - started
@@ -394,7 +395,7 @@ def main(argv: list[str]) -> int:
         "overrides": overrides, "workers": args.workers, "wall_s": round(wall_s, 1),
         "cell_wall_median_s": float(np.median([r["cell_wall_s"] for r in rows])),
         "machine": machine(), "measured_on": time.strftime("%Y-%m-%d"),
-        "versions": source_versions(), "cells": [c.name for c in cells],
+        "versions": versions, "cells": [c.name for c in cells],
         "summary": [summarise(rows, m) for m in methods], "rows": rows,
     }
     print(markdown(result))

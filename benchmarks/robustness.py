@@ -211,13 +211,16 @@ def summarise(rows: Sequence[dict], method: str) -> dict:
 
 def source_versions() -> dict[str, str]:
     """The git commit and digests of the simulator and detector sources (they
-    may differ from the commit in a work tree)."""
+    may differ from the commit in a work tree). The docs quote the digests,
+    the JSON also the commit."""
     from benchmarks.results_table import simulator_version
 
     digest = hashlib.sha256()
     for path in sorted((ROOT / "gateway" / "detector").glob("*.py")) + [
             ROOT / "gateway" / "scoring.py", ROOT / "gateway" / "evaluate.py"]:
         digest.update(path.read_bytes())
+    simulator = simulator_version()
+    simulator_sha = re.search(r"sha256 (\w+)", simulator)
 
     def git(*args: str) -> str:
         try:
@@ -229,9 +232,9 @@ def source_versions() -> dict[str, str]:
     dirty = git("status", "--porcelain", "--", "plc_mock", "gateway")
     return {
         "commit": (git("rev-parse", "--short", "HEAD") or "?") + (" (modified)" if dirty else ""),
-        "simulator": simulator_version(),
-        "detector": f"gateway/detector, scoring.py, evaluate.py sha256 "
-                    f"{digest.hexdigest()[:12]}",
+        "simulator": simulator,
+        "simulator_sha256": simulator_sha.group(1) if simulator_sha else "?",
+        "detector_sha256": digest.hexdigest()[:12],
     }
 
 
@@ -268,8 +271,9 @@ def markdown(result: dict) -> str:
         f"({result['cell_wall_median_s']:.1f} s per cell, median). {len(result['cells'])} cells = "
         f"{len(result['families'])} families x {len(result['presets'])} presets x seeds "
         f"{', '.join(map(str, result['seeds']))} (the **{result['seed_set']}** set), "
-        f"{result['hours']:g} h each. Code: commit {result['versions']['commit']}; "
-        f"{result['versions']['simulator']}; {result['versions']['detector']}"
+        f"{result['hours']:g} h each. Sources: plc_mock/simulator.py + scenarios.py sha256 "
+        f"{result['versions']['simulator_sha256']}, gateway/detector/*.py + scoring.py + "
+        f"evaluate.py sha256 {result['versions']['detector_sha256']}"
         + (f"; overrides {result['overrides']}" if result["overrides"] else "") + ".",
         "",
         "| method | pooled TP % | mean TN % | worst TN % (cell) | events | fast-gust max "
@@ -298,8 +302,11 @@ def markdown(result: dict) -> str:
             cells.append(f"{_f(s['pooled_tp_pct'])} / {_f(s['mean_tn_pct'])} "
                          f"({_f(s['worst_tn_pct'])}) / {s['events_detected']}/{s['events']}")
         lines.append(f"| {family} | " + " | ".join(cells) + " |")
-    lines += ["", "<details><summary>Every cell</summary>", "", cell_table(rows), "",
-              "</details>"]
+    # Every cell of every method is in the JSON and on stdout; the docs keep the
+    # default method's, the one the targets are for.
+    default = "adaptive" if "adaptive" in methods else methods[0]
+    lines += ["", f"<details><summary>Every cell of {default}</summary>", "",
+              cell_table([r for r in rows if r["method"] == default]), "", "</details>"]
     return "\n".join(lines)
 
 
@@ -398,6 +405,7 @@ def main(argv: list[str]) -> int:
         "versions": versions, "cells": [c.name for c in cells],
         "summary": [summarise(rows, m) for m in methods], "rows": rows,
     }
+    print(cell_table(rows))
     print(markdown(result))
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1) + "\n")

@@ -76,8 +76,8 @@ def test_process_pool_gives_the_same_rows_as_one_process(tiny) -> None:
         [{k: v for k, v in r.items() if k not in timing} for r in rows]
 
 
-def test_main_writes_json_and_the_marked_docs_section_only(tmp_path: Path,
-                                                           monkeypatch) -> None:
+def test_main_writes_json_and_the_marked_docs_section_only(tmp_path: Path, monkeypatch,
+                                                           capsys) -> None:
     import json
 
     doc = tmp_path / "RESULTS.md"
@@ -94,7 +94,8 @@ def test_main_writes_json_and_the_marked_docs_section_only(tmp_path: Path,
     text = doc.read_text()
     assert text.startswith("# Results\n\nbefore\n") and text.endswith("\nafter\n")
     assert "old" not in text and "--seeds report" in text
-    assert text.count("| baseline | paper-09 |") == 4  # one row per cell and method
+    assert text.count("| baseline | paper-09 |") == 2  # the docs: one row per adaptive cell
+    assert capsys.readouterr().out.count("| baseline | paper-09 |") == 4 + 2  # stdout: all, too
 
 
 @pytest.mark.parametrize("args, message", [

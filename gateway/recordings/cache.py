@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._atomic import atomic_write
+from gateway._atomic import atomic_write
 
 __all__ = ["CachedValues", "cache_dir", "content_digest", "entry_path", "load", "store"]
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._atomic import atomic_write
+from gateway._atomic import atomic_write
 
 __all__ = ["write_recording", "write_labels"]
 

@@ -23,6 +23,8 @@ import blark
 import blark.parse
 from blark import transform as tf
 
+from gateway._atomic import atomic_write
+
 from . import stdlib, types
 from .codegen import emit_fb_class, emit_function, emit_gvl_factory
 from .compiler import (
@@ -461,9 +463,8 @@ def _parse_cached(path: Path, rel: str) -> list[tuple[str, list]]:
             found.append((identifier, list(result.transform().items)))
         try:
             disk.parent.mkdir(parents=True, exist_ok=True)
-            tmp = disk.with_suffix(f".{os.getpid()}.tmp")
-            tmp.write_bytes(pickle.dumps(found))
-            tmp.replace(disk)
+            with atomic_write(disk) as handle:
+                handle.write(pickle.dumps(found))
         except OSError:
             pass                     # a read-only home only costs parse time
     _PARSED[key] = found

@@ -57,6 +57,7 @@ __all__ = [
     "Verdict",
     "VERDICT_DTYPE",
     "RefitRequest",
+    "FittedState",
     "Detector",
 ]
 
@@ -132,6 +133,64 @@ class RefitRequest:
             )
 
 
+@dataclass(frozen=True, eq=False)
+class FittedState:
+    """Everything a detector has fitted, as one value: what survives a new
+    stream (a gap, a re-arrival at a known stop) and what a model file holds.
+
+    :meth:`Detector.fitted_state` takes it, :meth:`Detector.from_fitted`
+    builds a detector on it, :meth:`Detector.reset` installs the unfitted one
+    and the model file saves and loads its fields generically, so a part
+    added here is carried everywhere. The parts are shared, not copied: a
+    detector replaces them, it never changes them in place.
+    """
+
+    model: GmmModel | NormModel | None  # the distance model; None: not calibrated
+    roughness: RoughnessModel | None  # the adaptive method's calm test
+    onset: OnsetModel | None  # the onset test (onset_threshold > 0)
+    clean_windows: np.ndarray  # the paper's refit data: recent anomaly-free raw windows (n, 4M)
+    refits: int  # model updates so far
+
+    @classmethod
+    def unfitted(cls, params: DetectorParams) -> FittedState:
+        """The state of a detector that has not calibrated yet."""
+        return cls(model=None, roughness=None, onset=None,
+                   clean_windows=np.empty((0, N_MOTORS * params.M)), refits=0)
+
+    def problems(self, params: DetectorParams) -> list[str]:
+        """What keeps this state from serving ``params`` (empty when it can)."""
+        wanted = GmmModel if params.uses_gmm else NormModel
+        found = []
+        if not isinstance(self.model, wanted):
+            found.append(f"the {params.method} method needs a {wanted.__name__}, "
+                         f"the state has {type(self.model).__name__}")
+        elif self.model.window != (params.M if params.uses_gmm else 1):
+            found.append(f"the model is over windows of {self.model.window} samples, "
+                         f"M is {params.M}")
+        for part, value, needed, when in (
+            ("calm test (roughness)", self.roughness, params.method == "adaptive",
+             "the adaptive method"),
+            ("onset test", self.onset, params.onset_threshold > 0, "onset_threshold > 0"),
+        ):
+            if (value is not None) != needed:
+                found.append(f"a {part} belongs to {when} exactly; the state "
+                             f"{'has one' if value is not None else 'has none'}")
+        if self.clean_windows.ndim != 2 or self.clean_windows.shape[1] != N_MOTORS * params.M:
+            found.append(f"clean windows of shape {self.clean_windows.shape}, "
+                         f"want (n, {N_MOTORS * params.M})")
+        return found
+
+
+#: The Detector attribute that holds each FittedState field.
+FITTED_ATTRIBUTES: dict[str, str] = {
+    "model": "model_",
+    "roughness": "roughness_",
+    "onset": "onset_",
+    "clean_windows": "_clean_windows",
+    "refits": "refits_",
+}
+
+
 def _run_lengths(mask: np.ndarray, carry: int) -> np.ndarray:
     """Length of the run of True ending at each position (0 where False);
     ``carry`` is the run length before the first position."""
@@ -164,19 +223,48 @@ class Detector:
         self.motor_share = motor_share
         self.reset()
 
+    @classmethod
+    def from_fitted(cls, params: DetectorParams, state: FittedState, refit: str = "sync",
+                    motor_share: bool = True) -> Detector:
+        """A detector with the fitted parts of ``state`` and a fresh stream: it
+        refills its history from the next samples (CALIBRATING, not safe),
+        then monitors with those parts, no new calibration.
+
+        Raises DetectorError when ``state`` cannot serve ``params`` (uncalibrated,
+        another method's parts, a part missing).
+        """
+        problems = state.problems(params)
+        if problems:
+            raise DetectorError("fitted state does not fit the parameters: " + "; ".join(problems))
+        detector = cls(params, refit=refit, motor_share=motor_share)
+        detector._install_fitted(state)
+        return detector
+
     # ------------------------------------------------------------- public API
+    def fitted_state(self) -> FittedState:
+        """The fitted parts (see :class:`FittedState`); DetectorError before calibration."""
+        if self.model_ is None or self.fault_ is not None:
+            raise DetectorError("the detector is not calibrated; it has no fitted state")
+        return FittedState(**{name: getattr(self, attribute)
+                              for name, attribute in FITTED_ATTRIBUTES.items()})
+
+    def _install_fitted(self, state: FittedState) -> None:
+        for name, attribute in FITTED_ATTRIBUTES.items():
+            setattr(self, attribute, getattr(state, name))
+
     def reset(self) -> None:
         """Forget everything and calibrate again on the next samples."""
         p = self.params
+        self.model_: GmmModel | NormModel | None
+        self.roughness_: RoughnessModel | None
+        self.onset_: OnsetModel | None
+        self._install_fitted(FittedState.unfitted(p))
+        # the stream: everything else, rebuilt from the samples
         self.state_ = DetectorState.CALIBRATING
-        self.model_: GmmModel | NormModel | None = None
-        self.roughness_: RoughnessModel | None = None
-        self.onset_: OnsetModel | None = None
         self.fault_: DetectorError | None = None
         self.pending_refit: RefitRequest | None = None
         self.last_refit_error_: Exception | None = None
         self.n_seen_ = 0
-        self.refits_ = 0
         self.refit_log_: list[tuple[int, str]] = []  # (sample index, kind)
         self._calibration: list[np.ndarray] = []
         self._calibrated_samples = 0
@@ -195,7 +283,6 @@ class Detector:
         )
         self._ma_history = np.zeros(0, dtype=np.int64)
         self._rough_history = np.zeros(0, dtype=np.int64)
-        self._clean_windows = np.empty((0, N_MOTORS * p.M))
         self._calm_run = 0
         self._band_run = 0
         self._settled_run = 0

@@ -44,7 +44,6 @@ from __future__ import annotations
 import logging
 import math
 import multiprocessing
-import os
 import re
 import threading
 from concurrent.futures import BrokenExecutor, Executor, Future, ProcessPoolExecutor
@@ -242,8 +241,8 @@ class RobotPipeline:
             try:
                 detector = load_detector(path, self.params, resume=False, refit="async")
             except ModelFileError as error:
-                _log.warning("event=model_refused robot=%s stop=%d reason=%r",
-                             self.robot, stop_id, str(error))
+                _log.warning("event=model_refused robot=%s stop=%d file=%s reason=%r "
+                             "action=recalibrate", self.robot, stop_id, path, str(error))
                 continue
             self.stops[stop_id] = _Stop(stop_id, detector, on_probation=True,
                                         probation_left=self.probation_samples, saved=True)
@@ -354,12 +353,9 @@ class RobotPipeline:
         if old.model_ is None or old.fault_ is not None:
             old.reset()  # a calibration with a hole in it, or a latched fault: start over
             return
-        fresh = Detector(self.params, refit="async", motor_share=old.motor_share)
-        # The same hand-over as load_detector(resume=False): model, calm model, counters.
-        fresh.model_ = old.model_
-        fresh.roughness_ = old.roughness_
-        fresh.refits_ = old.refits_
-        stop.detector = fresh
+        # The same hand-over as load_detector(resume=False): every fitted part.
+        stop.detector = Detector.from_fitted(self.params, old.fitted_state(), refit="async",
+                                             motor_share=old.motor_share)
 
     def _recalibrate_now(self, stop_id: int | None) -> None:
         target = stop_id if stop_id is not None else self._last_stop_id
@@ -532,11 +528,10 @@ class RobotPipeline:
             stop.saved = True
             return
         path = model_path(self.models_dir, self.robot, stop.stop_id)
-        temporary = path.with_name(path.name + ".tmp")
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            save_detector(stop.detector, temporary)
-            os.replace(temporary, path)  # atomic: a reader sees the old or the new file
+            # atomic and durable; the robot's folder is the gateway's own, so a symbolic
+            # link there (or at the file) is refused rather than written through
+            save_detector(stop.detector, path, own_directory=True)
         except (OSError, ModelFileError) as error:
             _log.error("event=model_save_failed robot=%s stop=%d file=%s reason=%r",
                        self.robot, stop.stop_id, path, str(error))

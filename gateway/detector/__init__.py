@@ -51,12 +51,18 @@ samples and frozen feeds (identical samples for ``stuck_s``) give FAULT
 (anomaly raised, not safe) until they have left every window; unusable
 calibration data latches FAULT with the reason in ``Detector.fault_`` until
 ``reset()``.
+
+Lifecycle: everything a detector fitted is one :class:`FittedState`
+(``detector.fitted_state()``); ``Detector.from_fitted(params, state)`` starts
+a new stream on it (the runtime does after a gap or a re-arrival at a
+known stop), and the model file saves and loads exactly that state.
 """
 
 from gateway.detector.engine import (
     VERDICT_DTYPE,
     Detector,
     DetectorState,
+    FittedState,
     RefitRequest,
     Verdict,
 )
@@ -80,6 +86,7 @@ __all__ = [
     "DetectorParams",
     "DetectorState",
     "FORMAT_VERSION",
+    "FittedState",
     "GmmModel",
     "METHODS",
     "ModelFileError",

@@ -10,11 +10,12 @@ import logging
 import multiprocessing
 import time
 from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from gateway.detector import params_for
+from gateway.detector import FittedState, load_detector, params_for
 from gateway.plc.errors import PlcUnreachable
 from gateway.plc.stream import Gap, LinkDown, LinkUp, SampleBatch
 from gateway.runtime.pipeline import RobotPipeline, model_path
@@ -245,3 +246,97 @@ def test_calibration_in_a_worker_process_judges_the_samples_that_waited(tmp_path
     # every sample after the arrival batch was judged, none skipped while waiting
     assert pipeline.samples_processed == feeder.seq - BATCH
     assert model_path(tmp_path / "models", "cdpr1", 1).is_file()
+
+
+# ------------------------------------------------- fitted state across streams
+WIND = np.array([1.0, -0.6, -1.0, 0.6]) / np.linalg.norm([1.0, -0.6, -1.0, 0.6])
+STEP_AT_S = 16.0  # into the stream after the break: past the refill, the onset span, probation
+
+
+def onset_step(onset) -> np.ndarray:
+    """A torque step along the wind direction of twice the onset test's threshold:
+    the onset test flags it within its short mean, the moving average does not."""
+    per_nm = np.linalg.norm(WIND @ onset.basis @ onset.precision_cholesky) / onset.threshold
+    return 2.0 / per_nm * WIND
+
+
+def break_the_stream(path: str, params, pool, models: Path,
+                     calm) -> tuple[RobotPipeline, Feeder, FittedState]:
+    """Calibrate stop 1, then break its stream by ``path``: a re-arrival at the stop,
+    a gap (lost samples) or a restart of the gateway (its model saved and loaded).
+    Returns the pipeline and feeder to go on with, and the fitted state before the break."""
+    pipeline = RobotPipeline("cdpr1", params, pool, models)
+    feeder = Feeder(pipeline)
+    assert feeder.feed(seconds(calm, 0, 6.0))[-1].status.safe_to_proceed
+    fitted = pipeline.stops[1].detector.fitted_state()
+    if path == "re-arrival":
+        feeder.feed(seconds(calm, 6.0, 0.5), at_stop=False, stop_id=0)
+    elif path == "gap":
+        feeder.seq += 600  # the next batch reports them lost
+        feeder.feed(seconds(calm, 6.0, 0.05), lost=600, gaps=Gap.OVERRUN)
+    else:
+        pipeline = RobotPipeline("cdpr1", params, pool, models)
+        assert pipeline.load_models() == [1]
+        feeder = Feeder(pipeline)
+    return pipeline, feeder, fitted
+
+
+def first_anomaly_s(outputs) -> float | None:
+    flagged = [i for i, o in enumerate(outputs) if o.status.anomaly]
+    return flagged[0] * BATCH / 100 if flagged else None
+
+
+@pytest.mark.parametrize("path", ["re-arrival", "gap", "restart"])
+def test_every_sub_test_is_active_after_a_re_arrival_a_gap_and_a_restart(
+        path, pool, tmp_path, calm_torques):
+    calm = calm_torques.torque
+    pipeline, feeder, fitted = break_the_stream(path, PARAMS, pool, tmp_path / "models", calm)
+    stream = seconds(calm, 7.0, 20.0).copy()
+    feeder.feed(stream[:100])  # the arrival batch (skipped), then the fresh stream starts
+    detector = pipeline.stops[1].detector
+    assert detector.model_ is not None and detector.roughness_ is not None
+    assert detector.onset_ is not None
+    np.testing.assert_array_equal(detector.onset_.precision_cholesky,
+                                  fitted.onset.precision_cholesky)
+    np.testing.assert_array_equal(detector.roughness_.precision_cholesky,
+                                  fitted.roughness.precision_cholesky)
+    np.testing.assert_array_equal(detector.model_.means, fitted.model.means)
+    # behaviour: the onset test flags a step only it sees, within its short mean
+    stream[int(STEP_AT_S * 100):] += onset_step(fitted.onset)
+    outputs = feeder.feed(stream[100:])
+    flagged_s = first_anomaly_s(outputs)
+    assert flagged_s is not None, "the step was not flagged: a sub-test was left out"
+    assert STEP_AT_S - 1.0 <= flagged_s <= STEP_AT_S - 1.0 + PARAMS.onset_s
+    assert not any(o.status.safe_to_proceed for o in outputs if o.status.anomaly)
+    assert pipeline.model_fits == (1 if path != "restart" else 0)  # the model was kept
+
+
+def test_the_step_of_the_sub_test_check_is_seen_by_the_onset_test_only(pool, tmp_path,
+                                                                        calm_torques):
+    """Control of the test above: without the onset test the same step goes unflagged,
+    so that test fails if the onset test were lost on the way."""
+    calm = calm_torques.torque
+    _, _, fitted = break_the_stream("gap", PARAMS, pool, None, calm)
+    step = onset_step(fitted.onset)
+    without = params_for("adaptive", calibration_s=4.0, onset_threshold=0.0)
+    pipeline, feeder, _ = break_the_stream("gap", without, pool, None, calm)
+    stream = seconds(calm, 7.0, 20.0).copy()
+    stream[int(STEP_AT_S * 100):] += step
+    outputs = feeder.feed(stream)
+    flagged_s = first_anomaly_s(outputs)
+    assert flagged_s is None or flagged_s > STEP_AT_S + PARAMS.onset_s
+
+
+@pytest.mark.parametrize("path", ["re-arrival", "gap", "restart"])
+def test_the_paper_methods_refit_data_survives_a_re_arrival_a_gap_and_a_restart(
+        path, pool, tmp_path, calm_torques):
+    params = params_for("paper", calibration_s=4.0)
+    calm = calm_torques.torque
+    pipeline, feeder, fitted = break_the_stream(path, params, pool, tmp_path / "models", calm)
+    clean = fitted.clean_windows
+    if path == "restart":  # the file has them as they were when it was saved
+        clean = load_detector(model_path(tmp_path / "models", "cdpr1", 1)).fitted_state() \
+            .clean_windows
+    assert clean.shape[0] == params.calibration_samples - params.M + 1
+    feeder.feed(seconds(calm, 7.0, 0.1))
+    np.testing.assert_array_equal(pipeline.stops[1].detector._clean_windows, clean)

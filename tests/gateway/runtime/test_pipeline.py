@@ -340,3 +340,67 @@ def test_the_paper_methods_refit_data_survives_a_re_arrival_a_gap_and_a_restart(
     assert clean.shape[0] == params.calibration_samples - params.M + 1
     feeder.feed(seconds(calm, 7.0, 0.1))
     np.testing.assert_array_equal(pipeline.stops[1].detector._clean_windows, clean)
+
+
+# ------------------------------------------------------------ untrusted model files
+def damage_threshold(path: Path) -> None:
+    arrays = dict(np.load(path))
+    arrays["model.threshold"] = arrays["model.threshold"] * 1e6
+    np.savez(path, **arrays)
+
+
+def damage_precision(path: Path) -> None:
+    arrays = dict(np.load(path))
+    arrays["model.precision_cholesky"] = arrays["model.precision_cholesky"].copy()
+    arrays["model.precision_cholesky"][0, 0, 0] = np.nan
+    np.savez(path, **arrays)
+
+
+def damage_truncate(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[:1000])
+
+
+@pytest.mark.parametrize(("damage", "reason"), [
+    (damage_threshold, "member model.threshold: threshold"),
+    (damage_precision, "member model.precision_cholesky: NaN in it"),
+    (damage_truncate, "not a readable detector model file"),
+])
+def test_a_damaged_model_file_is_refused_and_the_stop_calibrates_afresh(
+        damage, reason, make_pipeline, calm_torques, tmp_path, caplog):
+    t = calm_torques.torque
+    Feeder(make_pipeline()).feed(seconds(t, 0, 6.0))
+    path = model_path(tmp_path / "models", "cdpr1", 1)
+    damage(path)
+    caplog.set_level(logging.INFO, logger="gateway.runtime")
+    restarted = make_pipeline()
+    assert restarted.load_models() == []
+    assert f"event=model_refused robot=cdpr1 stop=1 file={path}" in caplog.text
+    assert reason in caplog.text and "action=recalibrate" in caplog.text
+    outputs = Feeder(restarted).feed(seconds(t, 10.0, 6.0))
+    first_safe = next(i for i, o in enumerate(outputs) if o.status.safe_to_proceed)
+    assert first_safe * BATCH >= PARAMS.calibration_samples  # a whole new calibration
+    assert restarted.model_fits == 1
+    assert load_detector(path, PARAMS).model_ is not None  # the file is good again
+
+
+def test_links_planted_in_the_model_folder_are_not_written_through(
+        make_pipeline, calm_torques, tmp_path, caplog):
+    victim = tmp_path / "victim"
+    victim.write_bytes(b"precious")
+    folder = tmp_path / "models" / "cdpr1"
+    folder.mkdir(parents=True)
+    (folder / "stop-1.npz.tmp").symlink_to(victim)  # the temporary name of old versions
+    (folder / "stop-2.npz").symlink_to(victim)
+    caplog.set_level(logging.INFO, logger="gateway.runtime")
+    pipeline = make_pipeline()
+    assert pipeline.load_models() == []  # stop-2.npz is a link: refused, not read
+    assert "stop=2" in caplog.text and "is a symbolic link" in caplog.text
+    feeder = Feeder(pipeline)
+    t = calm_torques.torque
+    assert feeder.feed(seconds(t, 0, 6.0), stop_id=1)[-1].status.safe_to_proceed
+    assert load_detector(folder / "stop-1.npz", PARAMS).model_ is not None
+    feeder.feed(seconds(t, 6.0, 0.5), at_stop=False, stop_id=0)
+    assert feeder.feed(seconds(t, 6.5, 6.0), stop_id=2)[-1].status.safe_to_proceed
+    assert "event=model_save_failed robot=cdpr1 stop=2" in caplog.text
+    assert victim.read_bytes() == b"precious"
+    assert (folder / "stop-2.npz").is_symlink()

@@ -6,7 +6,9 @@ offsets, and coloured noise (AR(1), rho = 0.98, per drive, the hardest case
 for a held-out threshold) - and prints, over all of them, the largest
 
 * GMM threshold / sqrt(4M) (a whitened window's distance is chi-distributed
-  with 4M degrees of freedom, so sqrt(4M) is its typical size),
+  with 4M degrees of freedom, so sqrt(4M) is its typical size), and over
+  sqrt(4M) + sqrt(2 ln n), where the largest of n calm windows lies
+  (``threshold/calm``; modelfile.calm_gmm_threshold),
 * weight x trace of a component covariance / 4M (the EM identity bounds the
   weighted traces' sum by the data's, 4M in standardised coordinates),
 * calm-test threshold / calm_factor (the whitened deviation power has mean 4),
@@ -24,11 +26,13 @@ import numpy as np
 from scipy import linalg
 
 from gateway.detector import Detector, GmmModel, params_for
+from gateway.detector.modelfile import PLAUSIBLE, calm_gmm_threshold
 from plc_mock.simulator import simulate
 
 SCENARIOS = ("calm", "drift-only", "gust-cycles", "paper-01", "paper-07")
 SEEDS = (0, 1, 2)
 CALIBRATIONS_S = (10.0, 30.0)
+WINDOWS = (1, 5, 10)
 BASE_NM = np.array([0.715, 0.504, 0.684, 0.566])
 
 
@@ -60,6 +64,7 @@ def measure(torque: np.ndarray, method: str, **overrides: float) -> dict[str, fl
     traces = covariance_traces(model.precision_cholesky)
     row = {
         "threshold/sqrt(4M)": model.threshold / np.sqrt(dim) / p.threshold_scale,
+        "threshold/calm": model.threshold / calm_gmm_threshold(p) / p.threshold_scale,
         "max w*tr/4M": float((model.weights * traces).max() / dim),
         "sum w*tr/4M": float((model.weights * traces).sum() / dim),
     }
@@ -80,13 +85,16 @@ def main() -> None:
         sources.append((f"ar1-0.98/{seed}", coloured_noise(max(CALIBRATIONS_S), seed)))
     for method in ("adaptive", "paper"):
         rows = [(f"{name} M={m} C={c:g}s", measure(torque, method, M=m, calibration_s=c))
-                for name, torque in sources for m in (5, 10) for c in CALIBRATIONS_S
+                for name, torque in sources for m in WINDOWS for c in CALIBRATIONS_S
                 if torque.shape[0] >= c * 100]
-        print(f"{method}: {len(rows)} calibrations (M = 5, 10; calibration 10 s, 30 s)")
+        print(f"{method}: {len(rows)} calibrations (M = {WINDOWS}, calibration {CALIBRATIONS_S} s)")
         for key in rows[0][1]:
             values = np.array([r[key] for _, r in rows])
             worst = rows[int(values.argmax())][0]
             print(f"  {key:20s} median {np.median(values):8.3f}  max {values.max():8.3f} ({worst})")
+    print(f"bounds of gateway/detector/modelfile.py: threshold/calm <= {PLAUSIBLE:g}, "
+          f"w*tr/4M summed <= {PLAUSIBLE:g}, rough/calm_factor <= {4 * PLAUSIBLE:g}, "
+          f"rough tr <= {4 * PLAUSIBLE:g}")
 
 
 if __name__ == "__main__":

@@ -48,7 +48,8 @@ from gateway.detector.errors import DetectorError, ModelFileError
 from gateway.detector.model import N_MOTORS, GmmModel, NormModel, OnsetModel, RoughnessModel
 from gateway.detector.params import DetectorParams
 
-__all__ = ["save_detector", "load_detector", "FORMAT_VERSION", "PLAUSIBLE", "MAX_FILE_BYTES"]
+__all__ = ["save_detector", "load_detector", "calm_gmm_threshold", "FORMAT_VERSION",
+           "PLAUSIBLE", "MAX_FILE_BYTES"]
 
 FORMAT = "cdpr-gateway-detector"
 FORMAT_VERSION = 3
@@ -371,6 +372,15 @@ def _check_scales(prefix: str, model: GmmModel | RoughnessModel) -> None:
         raise _Refused(f"{prefix}.scale", "a motor's standard deviation is not positive")
 
 
+def calm_gmm_threshold(p: DetectorParams) -> float:
+    """Where the largest distance of n calm windows lies: a whitened window's distance
+    is chi-distributed with 4M degrees of freedom (mean <= sqrt(4M)) and 1-Lipschitz,
+    so P(distance > sqrt(4M) + t) <= exp(-t^2 / 2) and the largest of the
+    n = C - M + 1 calibration windows is near sqrt(4M) + sqrt(2 ln n)."""
+    windows = max(p.calibration_samples - p.M + 1, 2)
+    return math.sqrt(N_MOTORS * p.M) + math.sqrt(2.0 * math.log(windows))
+
+
 def _check_gmm(model: GmmModel, p: DetectorParams, prefix: str) -> None:
     dim = N_MOTORS * p.M
     _check_scales(prefix, model)
@@ -394,8 +404,8 @@ def _check_gmm(model: GmmModel, p: DetectorParams, prefix: str) -> None:
                        f"weighted covariance trace {spread:.6g} > {PLAUSIBLE:g} x 4M = "
                        f"{PLAUSIBLE * dim:g}: not a model of standardised torques")
     _threshold(f"{prefix}.threshold", model.threshold,
-               PLAUSIBLE * math.sqrt(dim) * p.threshold_scale,
-               f"sqrt(4M) = {math.sqrt(dim):.3g} x threshold_scale")
+               PLAUSIBLE * calm_gmm_threshold(p) * p.threshold_scale,
+               f"sqrt(4M) + sqrt(2 ln n) = {calm_gmm_threshold(p):.3g} x threshold_scale")
 
 
 def _check_norm(model: NormModel, p: DetectorParams, prefix: str) -> None:

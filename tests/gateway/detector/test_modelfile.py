@@ -22,7 +22,7 @@ from gateway.detector import (
     modelfile,
     params_for,
 )
-from gateway.detector.modelfile import PLAUSIBLE, save_detector
+from gateway.detector.modelfile import PLAUSIBLE, calm_gmm_threshold, save_detector
 
 from .conftest import make_signal
 
@@ -129,10 +129,10 @@ def test_a_damaged_member_is_refused_naming_file_member_and_reason(damage, good_
 
 def test_the_threshold_bound_sits_far_above_calm_data_and_far_below_1e6_times_it(
         good_members):
-    """benchmarks/model_bounds.py measured at most 2.3 x sqrt(4M) on calm data."""
+    """benchmarks/model_bounds.py measured at most 2.1 x calm_gmm_threshold on calm data."""
     a = arrays_of(good_members)
-    typical = float(a["model.threshold"]) / np.sqrt(4 * PARAMS.M)
-    assert 1.0 < typical < 3.0 < PLAUSIBLE < 1e6 * typical
+    ratio = float(a["model.threshold"]) / calm_gmm_threshold(PARAMS)
+    assert 0.5 < ratio < 2.5 < PLAUSIBLE / 5 < PLAUSIBLE < 1e6 * ratio
 
 
 def test_a_missing_and_an_unknown_member_are_refused(good_members, tmp_path):

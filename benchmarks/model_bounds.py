@@ -92,6 +92,11 @@ def main() -> None:
             values = np.array([r[key] for _, r in rows])
             worst = rows[int(values.argmax())][0]
             print(f"  {key:20s} median {np.median(values):8.3f}  max {values.max():8.3f} ({worst})")
+    # for contrast, not calm: a 30-s calibration of paper-01 takes in its first gust
+    rec = simulate("paper-01", seed=0, hours=0.02)
+    gust = measure(rec.torque_nm, "adaptive", calibration_s=30.0)
+    print(f"adaptive calibrated over a gust (paper-01/0, C=30s, first gust at "
+          f"{rec.labels[0][0]:g} s): threshold/calm {gust['threshold/calm']:.1f}")
     print(f"bounds of gateway/detector/modelfile.py: threshold/calm <= {PLAUSIBLE:g}, "
           f"w*tr/4M summed <= {PLAUSIBLE:g}, rough/calm_factor <= {4 * PLAUSIBLE:g}, "
           f"rough tr <= {4 * PLAUSIBLE:g}")

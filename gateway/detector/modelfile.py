@@ -302,6 +302,9 @@ def _fitted_state(members: _Members, parts: dict[str, dict[str, type]],
             values[name] = _typed(members, name, hints[name], limit, may_be_infinite=False)
             continue
         if f"{name}.kind" not in members.infos:
+            stray = sorted(m for m in members.infos if m.startswith(f"{name}."))
+            if stray:
+                raise _Refused(stray[0], f"present without {name}.kind")
             values[name] = None
             continue
         kind = str(members.read(f"{name}.kind", "U", _TEXT_BYTES))
@@ -313,7 +316,9 @@ def _fitted_state(members: _Members, parts: dict[str, dict[str, type]],
             sub.name: _typed(members, f"{name}.{sub.name}", sub_hints[sub.name], limit,
                              may_be_infinite=(cls, sub.name) in _MAY_BE_INFINITE)
             for sub in dataclasses.fields(cls)})
-        _CHECKS[cls](values[name], params, name)
+        check = _CHECKS.get(cls)  # a class without one gets the generic checks only
+        if check is not None:
+            check(values[name], params, name)
     state = FittedState(**values)
     _check_clean_windows(state.clean_windows, params)
     if state.refits < 0:

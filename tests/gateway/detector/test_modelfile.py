@@ -142,6 +142,9 @@ def test_a_missing_and_an_unknown_member_are_refused(good_members, tmp_path):
     arrays = arrays_of(good_members)
     arrays["model.reference"] = np.zeros(3)
     refused(write(tmp_path / "b.npz", arrays), "member model.reference: unknown member")
+    arrays = arrays_of(good_members)
+    del arrays["onset.kind"]
+    refused(write(tmp_path / "c.npz", arrays), "member onset.basis: present without onset.kind")
 
 
 def test_a_state_of_another_method_is_refused(good_members, tmp_path):

@@ -223,6 +223,7 @@ class Detector:
         self.motor_share = motor_share
         self.reset()
 
+    # ------------------------------------------------------------- public API
     @classmethod
     def from_fitted(cls, params: DetectorParams, state: FittedState, refit: str = "sync",
                     motor_share: bool = True) -> Detector:
@@ -240,7 +241,6 @@ class Detector:
         detector._install_fitted(state)
         return detector
 
-    # ------------------------------------------------------------- public API
     def fitted_state(self) -> FittedState:
         """The fitted parts (see :class:`FittedState`); DetectorError before calibration."""
         if self.model_ is None or self.fault_ is not None:

@@ -343,28 +343,41 @@ def test_the_paper_methods_refit_data_survives_a_re_arrival_a_gap_and_a_restart(
 
 
 # ------------------------------------------------------------ untrusted model files
-def damage_threshold(path: Path) -> None:
-    arrays = dict(np.load(path))
-    arrays["model.threshold"] = arrays["model.threshold"] * 1e6
-    np.savez(path, **arrays)
+def rewrite(change):
+    """A damage: the model file rewritten (a real .npz) with ``change`` applied to its arrays."""
+    def damage(path: Path) -> None:
+        arrays = dict(np.load(path))
+        change(arrays)
+        np.savez(path, **arrays)
+    return damage
 
 
-def damage_precision(path: Path) -> None:
-    arrays = dict(np.load(path))
-    arrays["model.precision_cholesky"] = arrays["model.precision_cholesky"].copy()
-    arrays["model.precision_cholesky"][0, 0, 0] = np.nan
-    np.savez(path, **arrays)
+def nan_first(x: np.ndarray) -> np.ndarray:
+    x = x.copy()
+    x.flat[0] = np.nan
+    return x
 
 
-def damage_truncate(path: Path) -> None:
+def truncate(path: Path) -> None:
     path.write_bytes(path.read_bytes()[:1000])
 
 
 @pytest.mark.parametrize(("damage", "reason"), [
-    (damage_threshold, "member model.threshold: threshold"),
-    (damage_precision, "member model.precision_cholesky: NaN in it"),
-    (damage_truncate, "not a readable detector model file"),
-])
+    (rewrite(lambda a: a.update({"model.threshold": a["model.threshold"] * 1e6})),
+     "member model.threshold: threshold"),
+    (rewrite(lambda a: a.update({"model.precision_cholesky":
+                                 nan_first(a["model.precision_cholesky"])})),
+     "member model.precision_cholesky: NaN in it"),
+    (rewrite(lambda a: a.update({"model.means": a["model.means"][:, :-1]})),
+     "member model.means: shape"),
+    (rewrite(lambda a: a.update({"model.means": a["model.means"].astype(np.float32)})),
+     "member model.means: dtype float32"),
+    (rewrite(lambda a: a.pop("onset.threshold")), "member onset.threshold: missing"),
+    (rewrite(lambda a: a.update({"stream.tail": np.zeros((10_000, 4))})),
+     "member stream.tail: 320128 bytes uncompressed, more than the"),
+    (truncate, "not a readable detector model file"),
+], ids=["threshold x 1e6", "NaN precision", "bad shape", "wrong dtype", "missing member",
+        "oversized member", "truncated"])
 def test_a_damaged_model_file_is_refused_and_the_stop_calibrates_afresh(
         damage, reason, make_pipeline, calm_torques, tmp_path, caplog):
     t = calm_torques.torque

@@ -23,7 +23,7 @@ from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import linalg, stats
+from scipy import linalg, special
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.mixture import GaussianMixture
 
@@ -451,7 +451,8 @@ def variance_upper_bound_factor(effective_samples: float) -> float:
     a test whitened by the bound keeps its false-alarm rate in 95 % of
     calibrations, instead of in half of them."""
     dof = max(float(effective_samples), 1.0)
-    return dof / float(stats.chi2.ppf(1.0 - VARIANCE_CONFIDENCE, dof))
+    # the lower (1 - confidence) quantile of chi-square(dof) over dof
+    return dof / float(special.chdtri(dof, VARIANCE_CONFIDENCE))
 
 
 def fit_roughness(torque: np.ndarray, calm_window: int, calm_average: int, factor: float,
@@ -485,7 +486,7 @@ def fit_roughness(torque: np.ndarray, calm_window: int, calm_average: int, facto
     # the whitening itself is estimated from the calibration: on fresh calm
     # data the mean power can be that much larger
     mean *= variance_upper_bound_factor(effective_samples(deviation))
-    limit = mean * float(stats.chi2.isf(CALM_TAIL, dof)) / dof
+    limit = mean * float(special.chdtri(dof, CALM_TAIL)) / dof  # the upper CALM_TAIL quantile
     return RoughnessModel(center, scale, precision_chol, float(factor * limit))
 
 

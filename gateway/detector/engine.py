@@ -203,6 +203,37 @@ class Detector:
         self._since_bad = 1 << 40
         self._last_anomaly = -(1 << 40)
         self._last_refit = 0
+        self._quiet_run = 0
+        self._unflagged_run = 0
+        self._wind_calm_run = 0
+
+    @property
+    def quiet_run_(self) -> int:
+        """How many samples in a row, up to the newest judged one, were calm by
+        every test of the current model (0 while calibrating, in a fault, or
+        right after a model was installed). A sample is calm by every test when:
+        no anomaly and no fault (the moving averages and the onset test <= 1, the
+        torques finite and live); the GMM moving average below the update band
+        (<= 1 - gamma, not raised); the calm test calm (adaptive method); and no
+        anomaly within ``guard_s`` before it. Read-only; saving and recalibrating
+        a model at run time use it (docs/RUNTIME.md)."""
+        return self._quiet_run
+
+    @property
+    def unflagged_run_(self) -> int:
+        """As :attr:`quiet_run_` without the update-band condition: no anomaly,
+        no fault, the calm test calm, no anomaly within ``guard_s`` before; the
+        GMM moving average may be raised (in the band, <= 1). Always >= quiet_run_."""
+        return self._unflagged_run
+
+    @property
+    def wind_calm_run_(self) -> int:
+        """Samples in a row calm by the tests of the wind alone, whatever the GMM
+        says: the calm test calm, the onset test quiet, no fault. Both come from
+        the first calibration (refits never change them), so they still judge
+        the wind when the GMM no longer fits the stop. A method with neither test
+        has only the GMM: then it equals :attr:`unflagged_run_`."""
+        return self._wind_calm_run
 
     @property
     def threshold_(self) -> float:
@@ -254,6 +285,7 @@ class Detector:
         self.pending_refit = None
         self.refits_ += 1
         self._last_refit = self.n_seen_ - 1
+        self._quiet_run = self._unflagged_run = 0  # counted afresh under the new model
         self._reset_moving_average()
         if self.state_ == DetectorState.UPDATING:
             self.state_ = DetectorState.MONITORING
@@ -279,6 +311,7 @@ class Detector:
         out["refits"] = self.refits_
         out["motor_share"] = np.nan
         self.n_seen_ += n
+        self._quiet_run = self._unflagged_run = self._wind_calm_run = 0
         return n
 
     def _calibrate(self, samples: np.ndarray, out: np.ndarray) -> int:
@@ -350,6 +383,7 @@ class Detector:
     def _start_monitoring(self) -> None:
         self.state_ = DetectorState.MONITORING
         self._last_refit = self.n_seen_ - 1
+        self._quiet_run = self._unflagged_run = self._wind_calm_run = 0
         self._calm_run = self._tail.shape[0]  # calibration is calm by definition
         self._reset_moving_average()
         if self.roughness_ is not None:
@@ -403,9 +437,11 @@ class Detector:
         fault = since_bad < fault_span
         anomaly = (moving > 1.0) | fault
         reported = moving
+        onset_flag = np.zeros(n, dtype=bool)
         if self.onset_ is not None:
             onset = self._onset(extended, n, since_bad)
-            anomaly |= onset > 1.0
+            onset_flag = onset > 1.0
+            anomaly |= onset_flag
             # the verdict's distance is the onset test's while it flags, so
             # anomaly <=> relative distance > 1 still holds; the update rules
             # below look at the moving average only
@@ -446,6 +482,18 @@ class Detector:
                 kinds = rebaseline
         hits = np.flatnonzero(trigger)
         used = int(hits[0]) + 1 if hits.size else n
+        # --- calm by every test (quiet_run_, unflagged_run_)
+        unflagged = index - last_anomaly > p.samples(p.guard_s)  # implies no anomaly now
+        if calm_run is not None:
+            unflagged &= calm_run > 0
+        quiet = unflagged & (moving <= 1.0 - p.gamma)
+        if calm_run is None and self.onset_ is None:
+            wind_calm = unflagged  # no test of the wind's own: the GMM's verdict
+        else:
+            wind_calm = ~fault & ~onset_flag & (calm_run > 0 if calm_run is not None else True)
+        unflagged_run = _run_lengths(unflagged[:used], self._unflagged_run)
+        quiet_run = _run_lengths(quiet[:used], self._quiet_run)
+        wind_calm_run = _run_lengths(wind_calm[:used], self._wind_calm_run)
         # --- write the verdicts of the judged samples
         out = out[:used]
         pending = self.pending_refit is not None
@@ -470,6 +518,9 @@ class Detector:
         self._same_run = int(same_run[used - 1])
         self._since_bad = int(since_bad[used - 1])
         self._last_anomaly = int(last_anomaly[used - 1])
+        self._quiet_run = int(quiet_run[-1])
+        self._unflagged_run = int(unflagged_run[-1])
+        self._wind_calm_run = int(wind_calm_run[-1])
         if band_run is not None:
             self._band_run = int(band_run[used - 1])
             self._settled_run = int(settled_run[used - 1])

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import math
 import warnings
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -49,6 +50,8 @@ __all__ = [
 ]
 
 N_MOTORS = 4
+#: The high quantile of the calibration's window distances kept in GmmModel.calm_high.
+CALM_HIGH_QUANTILE = 0.99
 
 
 def standardiser(torque: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]:
@@ -96,6 +99,11 @@ class GmmModel:
     precision_cholesky: np.ndarray  # (K, 4M, 4M): (x - mu) @ P is whitened
     threshold: float  # d_th, in distance units
     bic: np.ndarray  # (K_max,) BIC of each K tried (inf where not tried)
+    # The distribution of the window distances over the windows it was fitted
+    # on (distance units): fresh calm data at the same stop should sit near it,
+    # so a model that is too wide (or a threshold too high) shows. NaN: unknown.
+    calm_median: float = math.nan
+    calm_high: float = math.nan  # the CALM_HIGH_QUANTILE quantile
 
     @property
     def n_components(self) -> int:
@@ -301,8 +309,10 @@ def fit_gmm(
     threshold *= threshold_scale
     if not np.isfinite(threshold) or threshold <= 0:
         raise CalibrationError(f"the {what} gives a degenerate threshold {threshold!r}")
+    distance, _ = model.window_distances(x, with_share=False)
     return GmmModel(center, scale, model.weights, model.means, model.precision_cholesky,
-                    float(threshold), bic)
+                    float(threshold), bic, calm_median=float(np.median(distance)),
+                    calm_high=float(np.quantile(distance, CALM_HIGH_QUANTILE)))
 
 
 def fit_norm(torque: np.ndarray, what: str = "calibration") -> NormModel:

@@ -5,7 +5,7 @@ The file holds plain arrays only (loaded with ``allow_pickle=False``):
 * ``format`` = "cdpr-gateway-detector", ``format_version`` = 1;
 * ``params``: the DetectorParams as JSON text (the method is one of them);
 * ``gmm_*`` (center, scale, weights, means, precision_cholesky, threshold,
-  bic) or ``norm_threshold``; ``rough_*`` for the adaptive calm test;
+  bic, calm_median, calm_high) or ``norm_threshold``; ``rough_*`` for the adaptive calm test;
   ``onset_*`` for the onset test (version 2 added it);
 * ``stream_*``: the streaming state (recent samples, moving-average
   history, counters, the paper's refit buffer), so that a loaded detector
@@ -59,6 +59,8 @@ def save_detector(detector: Detector, path: str | Path) -> None:
         for name in ("center", "scale", "weights", "means", "precision_cholesky", "bic"):
             arrays[f"gmm_{name}"] = getattr(model, name)
         arrays["gmm_threshold"] = np.array(model.threshold)
+        arrays["gmm_calm_median"] = np.array(model.calm_median)
+        arrays["gmm_calm_high"] = np.array(model.calm_high)
     else:
         arrays["norm_threshold"] = np.array(model.threshold)
     if detector.roughness_ is not None:
@@ -132,6 +134,9 @@ def load_detector(
                 precision_cholesky=content["gmm_precision_cholesky"],
                 threshold=float(content["gmm_threshold"]),
                 bic=content["gmm_bic"],
+                # absent from older files: NaN, and such a model fails probation
+                calm_median=float(content.get("gmm_calm_median", np.nan)),
+                calm_high=float(content.get("gmm_calm_high", np.nan)),
             )
         else:
             detector.model_ = NormModel(threshold=float(content["norm_threshold"]))

@@ -71,11 +71,17 @@ from gateway.plc.stream import Gap, LinkDown, LinkUp, SampleBatch, SourceEvent
 from gateway.status import DetectorState, RobotStatus
 
 __all__ = [
+    "MEDIAN_RATIO_BAND",
     "PipelineOutput",
+    "RECALIBRATE_TIMEOUT_S",
+    "REFIT_THRESHOLD_BOUND",
+    "RecalibrationRefused",
     "RobotPipeline",
+    "THRESHOLD_OVER_HIGH_MAX",
     "calibrated_detector",
     "detector_params",
     "fit_worker_pool",
+    "model_check",
     "model_path",
     "warm_up",
 ]
@@ -83,6 +89,53 @@ __all__ = [
 _log = logging.getLogger("gateway.runtime")
 _MODEL_FILE = re.compile(r"^stop-(\d{1,5})\.npz$")
 _NAN4 = (math.nan, math.nan, math.nan, math.nan)
+
+# The numbers below are measured in docs/RUNTIME.md ("Which models are kept"):
+#: A refit whose threshold exceeds this many times the stop's reference threshold
+#: (its calibration's, or the trusted loaded model's) is discarded. Calm refits of
+#: the simulated robot gave 0.76-1.16 (sd 0.08): the bound sits 6 sd above.
+REFIT_THRESHOLD_BOUND = 1.5
+#: A model passes a check on fresh calm data only if the median window distance
+#: there, over the model's calibration median (GmmModel.calm_median), lies in this
+#: band: below = the model is too wide, above = it does not fit. Measured on 2 s
+#: of fresh calm data: 0.91-1.10 (sd 0.035), with AR(1)-coloured noise 0.94-1.10.
+MEDIAN_RATIO_BAND = (0.8, 1.25)
+#: A threshold may be at most this many times (x threshold_scale) the 99 %
+#: quantile of its own calibration's window distances (GmmModel.calm_high).
+#: Calm calibrations gave 1.09-1.38 (sd 0.07).
+THRESHOLD_OVER_HIGH_MAX = 1.75
+#: How long (signal time) a deferred Recalibrate waits for the stop to be calm.
+RECALIBRATE_TIMEOUT_S = 120.0
+
+
+class RecalibrationRefused(Exception):
+    """Recalibrate cannot be done at all (no stop visited yet); the message says why."""
+
+
+def model_check(model: GmmModel | object, torque: np.ndarray,
+                params: DetectorParams) -> tuple[str | None, float]:
+    """Does ``model`` fit ``torque`` (fresh samples at its stop, judged calm)?
+
+    Returns (None, ratio) if it does, else (the reason, ratio); ``ratio`` is
+    the median window distance over the model's calibration median (NaN when
+    not computed). The power method's model carries no distance distribution:
+    it passes (only the anomaly and fault checks apply to it).
+    """
+    if not isinstance(model, GmmModel):
+        return None, math.nan
+    if not (model.calm_median > 0 and math.isfinite(model.calm_high)):
+        return "the model carries no calibration distance distribution (an older file)", math.nan
+    limit = THRESHOLD_OVER_HIGH_MAX * params.threshold_scale
+    if not model.threshold <= limit * model.calm_high:
+        return (f"threshold {model.threshold:.4g} is above {limit:.3g} x its calibration's "
+                f"99 % window distance {model.calm_high:.4g}"), math.nan
+    distance, _ = model.distances(model.standardise(torque), with_share=False)
+    ratio = float(np.median(distance)) / model.calm_median if distance.size else math.nan
+    low, high = MEDIAN_RATIO_BAND
+    if not low <= ratio <= high:
+        return (f"median window distance on fresh data is {ratio:.3g} x the calibration's "
+                f"(allowed {low:g}-{high:g})"), ratio
+    return None, ratio
 
 
 def detector_params(config: DetectorConfig) -> DetectorParams:
@@ -155,15 +208,38 @@ class PipelineOutput:
 
 
 @dataclass
+class _Recalibration:
+    """A Recalibrate waiting for its stop to be calm, then for its fit."""
+
+    user: str  # who asked: the OPC-UA user, or "probation" for a refused model
+    left: int | None  # samples until it expires unless the stop has been calm (None: never)
+    wind_only: bool = False  # a refused model's wind tests decide what is calm (not its GMM)
+    future: Future | None = None
+    waiting: list[np.ndarray] = field(default_factory=list)  # judged while it fits
+
+
+@dataclass
 class _Stop:
     """The detector of one stop and what the pipeline knows about it."""
 
     stop_id: int
     detector: Detector
-    on_probation: bool = False  # loaded from disk, not yet checked against fresh data
+    on_probation: bool = False  # loaded (or recalibrated), not yet checked on fresh data
     probation_left: int = 0  # samples of monitoring still to pass
     probation_peak: float = 0.0
-    saved: bool = False  # the model on disk is the current one
+    saved: bool = False  # the model on disk is the current one (or it needs no saving)
+    reference_threshold: float | None = None  # what a refit's threshold is bounded by
+    # Recent judged torques of the current stream, kept only while a check needs them.
+    evidence: list[np.ndarray] = field(default_factory=list)
+    unconfirmed_logged: bool = False
+    # A Recalibrate: its request, then (once its new model is on probation) the
+    # trusted detector it replaces, kept with its file until the new one passes.
+    recalibration: _Recalibration | None = None
+    fallback: Detector | None = None
+    fallback_saved: bool = False
+    # A loaded model that failed its check: it judges on (never safe) only as the
+    # calm check for the stop's new calibration (see _probation_failed).
+    refused: bool = False
     refit_future: Future | None = None
     refit_request: RefitRequest | None = None
     fault_logged: bool = False
@@ -205,7 +281,10 @@ class RobotPipeline:
         self.samples_lost = 0
         self.model_fits = 0  # calibrations and installed refits since start
         self.saves = 0
-        self._recalibrate = threading.Event()
+        # samples of a stop's stream kept for the checks on fresh calm data
+        self._evidence_length = max(params.calibration_samples, self.probation_samples)
+        self._recalibrate_lock = threading.Lock()
+        self._recalibrate_user: str | None = None  # a Recalibrate not yet taken up
         self._stop_id: int | None = None  # stop of the previous read (None: moving/unknown)
         self._last_stop_id: int | None = None  # last stop visited, for Recalibrate while moving
         self._stream_broken = True  # the next judged batch must start a fresh stream
@@ -219,10 +298,39 @@ class RobotPipeline:
         """The latest output (OFFLINE, not safe, before the first batch)."""
         return self._output
 
-    def request_recalibration(self) -> None:
-        """Drop the current stop's model and calibrate afresh (thread-safe; applied
-        at the next batch)."""
-        self._recalibrate.set()
+    def request_recalibration(self, user: str = "anonymous") -> str:
+        """Recalibrate the current stop (while moving: the last stop visited) once it
+        is calm (thread-safe; taken up at the next batch; docs/RUNTIME.md, "Recalibrate").
+
+        The new model is fitted on the last ``calibration_s`` of a stretch the
+        current model finds calm by every test, then put on probation; the old
+        model and its file stay until the new one passes. Returns what will
+        happen ("accepted: ..." or "deferred: ..."), for the caller to show;
+        ``user`` is logged. Raises RecalibrationRefused when no stop has been
+        visited yet.
+        """
+        target = self._stop_id if self._stop_id is not None else self._last_stop_id
+        if target is None:
+            raise RecalibrationRefused("no stop visited yet: nothing to recalibrate")
+        with self._recalibrate_lock:
+            self._recalibrate_user = user
+        stop = self.stops.get(target)
+        p = self.params
+        if stop is None or stop.detector.model_ is None:
+            return f"accepted: stop {target} has no model yet and is calibrating"
+        detector = stop.detector
+        if detector.unflagged_run_ >= p.calibration_samples and detector.quiet_run_ >= p.S:
+            return (f"accepted: stop {target} is calm; recalibrating on its last "
+                    f"{p.calibration_s:g} s")
+        calm_s = detector.unflagged_run_ / p.sample_rate_hz
+        return (f"deferred: stop {target} is not calm (calm by every test for {calm_s:.1f} s of "
+                f"the {p.calibration_s:g} s needed); it recalibrates once it is, or gives up "
+                f"after {RECALIBRATE_TIMEOUT_S:g} s")
+
+    def _take_recalibration_request(self) -> str | None:
+        with self._recalibrate_lock:
+            user, self._recalibrate_user = self._recalibrate_user, None
+        return user
 
     def load_models(self) -> list[int]:
         """Load the saved models of this robot (put on probation); returns their stops.
@@ -268,6 +376,7 @@ class RobotPipeline:
         for stop in self.stops.values():
             self._cancel_refit(stop)
             self._cancel_calibration(stop)
+            self._cancel_recalibration_fit(stop)
         if self._own_pool is not None:
             self._own_pool.shutdown(wait=False, cancel_futures=True)
 
@@ -309,9 +418,9 @@ class RobotPipeline:
             self._evaluated_seq = int(batch.seq[-1])
         stop_id = batch.stop_id if batch.at_stop else None
         previous, self._stop_id = self._stop_id, stop_id
-        if self._recalibrate.is_set():
-            self._recalibrate.clear()
-            self._recalibrate_now(stop_id)
+        user = self._take_recalibration_request()
+        if user is not None:
+            self._recalibrate_now(stop_id, user)
         if stop_id is None:
             if previous is not None:
                 _log.info("event=left_stop robot=%s stop=%d", self.robot, previous)
@@ -333,6 +442,8 @@ class RobotPipeline:
         if self._stream_broken:
             self._fresh_stream(stop)
             self._stream_broken = False
+            stop.evidence = []  # the checks on fresh data need one unbroken stream
+            self._cancel_recalibration_fit(stop)
         if not len(batch):
             return  # nothing new: the previous verdict stands
         self._judge(stop, batch)
@@ -361,20 +472,136 @@ class RobotPipeline:
         fresh.refits_ = old.refits_
         stop.detector = fresh
 
-    def _recalibrate_now(self, stop_id: int | None) -> None:
+    def _recalibrate_now(self, stop_id: int | None, user: str) -> None:
         target = stop_id if stop_id is not None else self._last_stop_id
-        if target is None:
-            _log.warning("event=recalibration_ignored robot=%s reason=no_stop_visited_yet",
-                         self.robot)
+        stop = self.stops.get(target) if target is not None else None
+        if stop is None or stop.detector.model_ is None:
+            _log.warning("event=recalibration_ignored robot=%s stop=%s user=%s "
+                         "reason=no_model_yet (the stop is calibrating)", self.robot, target, user)
             return
-        stop = self.stops.get(target)
-        if stop is not None:
-            self._cancel_refit(stop)
-            self._cancel_calibration(stop)
-        self.stops[target] = _Stop(target, Detector(self.params, refit="async"))
-        self._remove_model_file(target)
-        self._stream_broken = True
-        _log.warning("event=recalibration robot=%s stop=%d reason=operator", self.robot, target)
+        if stop.recalibration is not None:
+            stop.recalibration.user = user
+            _log.warning("event=recalibration_requested robot=%s stop=%d user=%s "
+                         "reason=operator already_pending=1", self.robot, target, user)
+            return
+        timeout = self.params.samples(RECALIBRATE_TIMEOUT_S)
+        stop.recalibration = _Recalibration(user, timeout)
+        _log.warning("event=recalibration_requested robot=%s stop=%d user=%s reason=operator "
+                     "action=wait_until_calm timeout_s=%g", self.robot, target, user,
+                     RECALIBRATE_TIMEOUT_S)
+
+    def _advance_recalibration(self, stop: _Stop, judged: np.ndarray, n: int) -> None:
+        """A Recalibrate at this stop: fit once the current model has found the last C
+        samples calm by every test (they are the calibration data), else count down."""
+        job = stop.recalibration
+        if job.future is not None:
+            job.waiting.append(judged)  # judged by the old model; the new one catches up
+            return
+        detector, p = stop.detector, self.params
+        needed = p.calibration_samples
+        if job.wind_only:
+            calm = detector.wind_calm_run_ >= p.samples(p.guard_s) + needed
+        else:
+            calm = (not stop.on_probation and detector.unflagged_run_ >= needed
+                    and detector.quiet_run_ >= p.S)
+        if calm:
+            data = self._recent(stop, needed)
+            if len(data) == needed:
+                job.future = self._submit(calibrated_detector, p, data)
+                _log.info("event=recalibration_fit robot=%s stop=%d user=%s samples=%d",
+                          self.robot, stop.stop_id, job.user, needed)
+                return
+        if job.left is None:
+            return
+        job.left -= n
+        if job.left <= 0:
+            _log.warning("event=recalibration_expired robot=%s stop=%d user=%s timeout_s=%g "
+                         "reason=not_calm action=kept_old_model", self.robot, stop.stop_id,
+                         job.user, RECALIBRATE_TIMEOUT_S)
+            stop.recalibration = None
+
+    def _start_recalibrated_model(self, stop: _Stop) -> None:
+        """The Recalibrate's fit is back: put the new model on probation, keep the old."""
+        job, stop.recalibration = stop.recalibration, None
+        try:
+            new = job.future.result()
+        except Exception as error:  # a broken worker process: the old model stays
+            _log.error("event=recalibration_failed robot=%s stop=%d user=%s error=%r "
+                       "action=kept_old_model", self.robot, stop.stop_id, job.user, repr(error))
+            return
+        if new.model_ is None or new.fault_ is not None:
+            _log.error("event=recalibration_failed robot=%s stop=%d user=%s reason=%r "
+                       "action=kept_old_model", self.robot, stop.stop_id, job.user, str(new.fault_))
+            return
+        if job.waiting:
+            new.process(np.concatenate(job.waiting))  # catch up on what the old model judged
+        self._cancel_refit(stop)
+        self.model_fits += 1
+        if job.wind_only:  # the refused model goes; the new one is a first calibration
+            stop.detector, stop.refused = new, False
+            stop.saved, stop.unconfirmed_logged, stop.evidence = False, False, []
+            stop.reference_threshold = new.threshold_
+            _log.warning("event=calibrated robot=%s stop=%d threshold=%.4g reason=model_refused "
+                         "(on data its wind tests found calm; saved once confirmed)",
+                         self.robot, stop.stop_id, new.threshold_)
+            return
+        old = stop.detector
+        stop.fallback, stop.fallback_saved = old, stop.saved
+        stop.detector = new
+        stop.on_probation, stop.probation_left, stop.probation_peak = (
+            True, self.probation_samples, 0.0)
+        stop.saved, stop.unconfirmed_logged, stop.evidence = False, False, []
+        _log.warning("event=recalibration_check robot=%s stop=%d user=%s threshold=%.4g "
+                     "old_threshold=%.4g (the old model and its file stay until it passes)",
+                     self.robot, stop.stop_id, job.user, new.threshold_, old.threshold_)
+
+    def _cancel_recalibration_fit(self, stop: _Stop) -> None:
+        """A broken stream: a running Recalibrate fit cannot catch up; wait for calm again."""
+        job = stop.recalibration
+        if job is not None and job.future is not None:
+            job.future.cancel()
+            job.future, job.waiting = None, []
+
+    # ----------------------------------------------------------- fresh data
+    def _keeps_evidence(self, stop: _Stop) -> bool:
+        """Whether a check on fresh calm data is due at this stop (only then are
+        its judged samples kept)."""
+        return stop.on_probation or not stop.saved or stop.recalibration is not None
+
+    def _keep_evidence(self, stop: _Stop, torque: np.ndarray) -> None:
+        if not len(torque):
+            return
+        stop.evidence.append(torque)
+        if sum(len(t) for t in stop.evidence) > 2 * self._evidence_length:
+            stop.evidence = [np.concatenate(stop.evidence)[-self._evidence_length:]]
+
+    def _recent(self, stop: _Stop, n: int) -> np.ndarray:
+        """The last ``n`` judged samples of the stop's stream (fewer if not kept yet)."""
+        if not stop.evidence:
+            return np.empty((0, 4))
+        stop.evidence = [np.concatenate(stop.evidence)[-self._evidence_length:]]
+        return stop.evidence[0][-n:]
+
+    def _save_when_confirmed(self, stop: _Stop) -> None:
+        """Save a new model (calibration, refit, Recalibrate) only once a stretch of
+        ``probation_s`` is calm by every test under it and it fits that stretch."""
+        n = self.probation_samples
+        if stop.detector.quiet_run_ < n:
+            return
+        recent = self._recent(stop, n)
+        if len(recent) < n:
+            return
+        reason, ratio = model_check(stop.detector.model_, recent, self.params)
+        stop.evidence = []  # the next check (if this one fails) uses a new stretch
+        if reason is not None:
+            if not stop.unconfirmed_logged:
+                stop.unconfirmed_logged = True
+                _log.warning("event=model_not_saved robot=%s stop=%d reason=%r", self.robot,
+                             stop.stop_id, reason)
+            return
+        _log.info("event=model_confirmed robot=%s stop=%d median_ratio=%.3g", self.robot,
+                  stop.stop_id, ratio)
+        self._save(stop)
 
     # ----------------------------------------------------------------- judging
     def _judge(self, stop: _Stop, batch: SampleBatch) -> None:
@@ -385,19 +612,27 @@ class RobotPipeline:
                 self._emit_unjudged(DetectorState.CALIBRATING, batch)
                 return
             torque, seq = ready  # the samples that waited for the fit, this batch's last
+        job = stop.recalibration
+        if job is not None and job.future is not None and job.future.done():
+            self._start_recalibrated_model(stop)
         detector = stop.detector
         verdicts = detector.process(torque)
         n = len(verdicts)
         self.samples_processed += n
         state = DetectorState(int(verdicts["state"][-1]))
+        judged = torque[verdicts["state"] != DetectorState.CALIBRATING]
+        if self._keeps_evidence(stop):
+            self._keep_evidence(stop, judged)
         self._after_process(stop)
         safe_rows = verdicts["safe"].copy()
         reported_state = state
         hold = self._hold_left > 0
         self._hold_left = max(0, self._hold_left - n)
         if stop.on_probation and self._check_probation(stop, verdicts):
-            return  # model refused: the stop calibrates afresh from the next batch
-        if hold or stop.on_probation:
+            return  # model refused: the old one comes back, or the stop calibrates afresh
+        if stop.recalibration is not None:
+            self._advance_recalibration(stop, judged, n)
+        if hold or stop.on_probation or stop.refused:
             safe_rows[:] = False
             if state in (DetectorState.MONITORING, DetectorState.UPDATING):
                 reported_state = DetectorState.CALIBRATING
@@ -431,6 +666,11 @@ class RobotPipeline:
                        "action=fit_in_process", self.robot, stop.stop_id, repr(error))
             stop.detector = calibrated_detector(self.params, stop.calibration_data)
         self.samples_processed += needed
+        if stop.detector.model_ is not None and stop.detector.fault_ is None:
+            self.model_fits += 1
+            stop.reference_threshold = stop.detector.threshold_
+            _log.info("event=calibrated robot=%s stop=%d threshold=%.4g (saved once confirmed "
+                      "on calm data)", self.robot, stop.stop_id, stop.detector.threshold_)
         torque = np.concatenate(stop.waiting_torque)
         seq = np.concatenate(stop.waiting_seq)
         stop.calibration_future = stop.calibration_data = None
@@ -444,19 +684,20 @@ class RobotPipeline:
         stop.waiting_torque, stop.waiting_seq = [], []
 
     def _after_process(self, stop: _Stop) -> None:
-        """Start a requested refit; save a model that has just been calibrated."""
+        """Start a requested refit; save a new model once it is confirmed."""
         detector = stop.detector
         if detector.fault_ is not None and not stop.fault_logged:
             stop.fault_logged = True  # a latched calibration fault: logged once
             _log.error("event=fault robot=%s stop=%d reason=%r", self.robot, stop.stop_id,
                        str(detector.fault_))
-        if (not stop.saved and detector.model_ is not None
-                and detector.state_ != DetectorState.CALIBRATING and detector.fault_ is None):
-            self.model_fits += 1
-            _log.info("event=calibrated robot=%s stop=%d threshold=%.4g", self.robot,
-                      stop.stop_id, detector.threshold_)
-            self._save(stop)
+        if (not stop.saved and not stop.on_probation and not stop.refused
+                and detector.model_ is not None
+                and detector.state_ == DetectorState.MONITORING and detector.fault_ is None):
+            self._save_when_confirmed(stop)
         request = detector.pending_refit
+        if request is not None and stop.refused:
+            detector.discard_refit()  # a refused model is not updated
+            request = None
         if request is not None and stop.refit_future is None:
             stop.refit_request = request
             stop.refit_future = self._submit(request.fit)
@@ -464,7 +705,9 @@ class RobotPipeline:
                       request.kind)
 
     def _check_probation(self, stop: _Stop, verdicts: np.ndarray) -> bool:
-        """Advance a loaded model's check; True if it failed (and was dropped)."""
+        """Advance the check of a loaded (or recalibrated) model on fresh data; True if it
+        failed. It passes after ``probation_s`` of judged samples with no anomaly and no
+        fault on which :func:`model_check` finds that the model fits."""
         judged = verdicts["state"] != DetectorState.CALIBRATING
         if not judged.any():
             return False
@@ -472,22 +715,48 @@ class RobotPipeline:
         distance = rows["relative_distance"]
         peak = float(np.nanmax(distance)) if np.isfinite(distance).any() else math.inf
         stop.probation_peak = max(stop.probation_peak, peak)
-        failed = bool(rows["anomaly"].any() or (rows["state"] == DetectorState.FAULT).any()
-                      or stop.probation_peak > 1.0)
-        if failed:
-            _log.warning("event=model_check_failed robot=%s stop=%d peak_relative_distance=%.3g "
-                         "action=recalibrate", self.robot, stop.stop_id, stop.probation_peak)
-            self._cancel_refit(stop)
-            self.stops[stop.stop_id] = _Stop(stop.stop_id, Detector(self.params, refit="async"))
-            self._stream_broken = True
-            self._emit_unjudged(DetectorState.CALIBRATING)
-            return True
+        if rows["anomaly"].any() or (rows["state"] == DetectorState.FAULT).any():
+            return self._probation_failed(stop, f"anomaly or fault on fresh data (peak "
+                                                f"relative distance {stop.probation_peak:.3g})")
         stop.probation_left -= int(judged.sum())
-        if stop.probation_left <= 0:
-            stop.on_probation = False
-            _log.info("event=model_trusted robot=%s stop=%d peak_relative_distance=%.3g",
-                      self.robot, stop.stop_id, stop.probation_peak)
+        if stop.probation_left > 0:
+            return False
+        reason, ratio = model_check(stop.detector.model_,
+                                    self._recent(stop, self.probation_samples), self.params)
+        if reason is not None:
+            return self._probation_failed(stop, reason)
+        stop.on_probation = False
+        stop.reference_threshold = stop.detector.threshold_
+        if stop.fallback is not None:  # a Recalibrate's model: it replaces the old one
+            stop.fallback = None
+            _log.warning("event=recalibrated robot=%s stop=%d threshold=%.4g median_ratio=%.3g "
+                         "(saved once confirmed on calm data)", self.robot, stop.stop_id,
+                         stop.detector.threshold_, ratio)
+        else:
+            _log.info("event=model_trusted robot=%s stop=%d peak_relative_distance=%.3g "
+                      "median_ratio=%.3g", self.robot, stop.stop_id, stop.probation_peak, ratio)
         return False
+
+    def _probation_failed(self, stop: _Stop, reason: str) -> bool:
+        self._cancel_refit(stop)
+        if stop.fallback is not None:
+            # a Recalibrate's model failed: the old model (its file untouched) comes back
+            stop.detector, stop.fallback = stop.fallback, None
+            stop.saved, stop.on_probation, stop.evidence = stop.fallback_saved, False, []
+            action = "kept_old_model"
+            self._stream_broken = True  # the old detector's stream is stale: refill it
+        else:
+            # Not calibrated afresh at once: the check may have failed because the wind
+            # blows, and a calibration now would learn it. The refused model's wind tests
+            # (calm test, onset test) judge on; the stop calibrates on the first C
+            # samples they find calm after guard_s of calm. Not safe meanwhile.
+            stop.on_probation, stop.refused, stop.evidence = False, True, []
+            stop.recalibration = _Recalibration("probation", None, wind_only=True)
+            action = "recalibrate_when_calm"
+        _log.warning("event=model_check_failed robot=%s stop=%d reason=%r action=%s",
+                     self.robot, stop.stop_id, reason, action)
+        self._emit_unjudged(DetectorState.CALIBRATING)
+        return True
 
     # ------------------------------------------------------------------ refits
     def _poll_refits(self) -> None:
@@ -498,6 +767,16 @@ class RobotPipeline:
             request, stop.refit_future, stop.refit_request = stop.refit_request, None, None
             try:
                 model: GmmModel = future.result()
+                bound = (REFIT_THRESHOLD_BOUND * stop.reference_threshold
+                         if stop.reference_threshold is not None else -math.inf)
+                if not model.threshold <= bound:
+                    # Calm data refits to a threshold of the same order; one far above
+                    # learned wind or a transient and would make the stop blind.
+                    stop.detector.discard_refit()
+                    _log.warning("event=refit_discarded robot=%s stop=%d kind=%s threshold=%.4g "
+                                 "bound=%.4g action=kept_old_model", self.robot, stop.stop_id,
+                                 request.kind, model.threshold, bound)
+                    continue
                 stop.detector.install(model, request)
             except (CalibrationError, DetectorError, BrokenExecutor) as error:
                 # BrokenExecutor: the fit worker died; the next fit gets a new one (_submit).
@@ -506,10 +785,10 @@ class RobotPipeline:
                              stop.stop_id, str(error))
                 continue
             self.model_fits += 1
-            _log.info("event=refit_installed robot=%s stop=%d kind=%s refits=%d", self.robot,
-                      stop.stop_id, request.kind, stop.detector.refits_)
-            stop.saved = False
-            self._save(stop)
+            _log.info("event=refit_installed robot=%s stop=%d kind=%s refits=%d threshold=%.4g "
+                      "(saved once confirmed on calm data)", self.robot, stop.stop_id,
+                      request.kind, stop.detector.refits_, model.threshold)
+            stop.saved, stop.unconfirmed_logged, stop.evidence = False, False, []
 
     def _cancel_refit(self, stop: _Stop) -> None:
         if stop.refit_future is not None:

@@ -109,13 +109,15 @@ def test_moving_is_offline_and_each_stop_gets_its_own_model(make_pipeline, calm_
     assert states(moving) == {DetectorState.OFFLINE}
     assert not any(o.status.safe_to_proceed for o in moving)
     assert moving[-1].evaluated_seq == feeder.seq - 1  # the not-safe verdict covers them
-    at_two = feeder.feed(seconds(t, 7.0, 7.0), stop_id=2)
+    # (each stop stays long enough for a stretch of probation_s calm by every test: its
+    # model is saved only then)
+    at_two = feeder.feed(seconds(t, 7.0, 10.0), stop_id=2)
     assert at_two[-1].status.safe_to_proceed and at_two[-1].status.stop_id == 2
     assert pipeline.model_fits == 2
-    feeder.feed(seconds(t, 14.0, 1.0), at_stop=False, stop_id=0)
+    feeder.feed(seconds(t, 17.0, 1.0), at_stop=False, stop_id=0)
     # Back at stop 1: the model is kept (no new fit), but its history is refilled
     # before it judges again: never safe on the arrival batch or during the refill.
-    back = feeder.feed(seconds(t, 15.0, 7.0), stop_id=1)
+    back = feeder.feed(seconds(t, 18.0, 10.0), stop_id=1)
     refill = [o for o in back if o.status.state == DetectorState.CALIBRATING]
     assert len(refill) * BATCH >= PARAMS.S
     assert not any(o.status.safe_to_proceed for o in back[: len(refill)])
@@ -130,9 +132,9 @@ def test_saved_models_are_checked_on_fresh_data_before_they_are_trusted(
     first = make_pipeline()
     feeder = Feeder(first)
     t = calm_torques.torque
-    feeder.feed(seconds(t, 0, 5.0), stop_id=1)
-    feeder.feed(seconds(t, 5.0, 1.0), at_stop=False, stop_id=0)
-    feeder.feed(seconds(t, 6.0, 5.0), stop_id=2)
+    feeder.feed(seconds(t, 0, 9.0), stop_id=1)  # long enough to be saved (calm 2 s)
+    feeder.feed(seconds(t, 9.0, 1.0), at_stop=False, stop_id=0)
+    feeder.feed(seconds(t, 10.0, 9.0), stop_id=2)
 
     restarted = make_pipeline()
     assert restarted.load_models() == [1, 2]
@@ -147,7 +149,9 @@ def test_saved_models_are_checked_on_fresh_data_before_they_are_trusted(
     assert restarted.model_fits == 0  # trusted: no recalibration
 
     # Stop 2's model meets data it was not made for (tension moved between cables).
-    shifted = seconds(t, 30.0, 12.0) + np.array([0.08, -0.08, 0.08, -0.08])
+    # The refused model's wind tests (an offset does not raise them) find the stop calm:
+    # it calibrates afresh after guard_s + calibration_s of that.
+    shifted = seconds(t, 30.0, 45.0) + np.array([0.08, -0.08, 0.08, -0.08])
     feeder.feed(seconds(t, 30.0, 0.5), at_stop=False, stop_id=0)
     refused = feeder.feed(shifted, stop_id=2)
     assert "event=model_check_failed robot=cdpr1 stop=2" in caplog.text

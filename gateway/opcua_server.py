@@ -33,6 +33,7 @@ Exceptions::
 
 from __future__ import annotations
 
+import contextvars
 import datetime
 import ipaddress
 import logging
@@ -60,7 +61,8 @@ from cryptography.x509.oid import ExtendedKeyUsageOID
 from gateway.config import OpcUaConfig, hash_password, verify_password
 from gateway.status import RobotStatus
 
-__all__ = ["NAMESPACE_URI", "VARIABLES", "FlagServer", "FlagServerError", "node_id_string"]
+__all__ = ["NAMESPACE_URI", "VARIABLES", "FlagServer", "FlagServerError", "RecalibrateRefused",
+           "node_id_string"]
 
 _logger = logging.getLogger(__name__)
 
@@ -121,9 +123,18 @@ _WRITE_AND_CALL = _request_ids(
 )
 #: Session handling, read, browse and subscribe; asyncua's "user" set minus writes and calls.
 _VIEWER_REQUESTS = frozenset(ua.NodeId(i) for i in USER_TYPES) - _WRITE_AND_CALL
-_OPERATOR_REQUESTS = _VIEWER_REQUESTS | _request_ids(
-    ua.ObjectIds.CallRequest_Encoding_DefaultBinary
-)
+_CALL_REQUEST = _request_ids(ua.ObjectIds.CallRequest_Encoding_DefaultBinary)
+_OPERATOR_REQUESTS = _VIEWER_REQUESTS | _CALL_REQUEST
+
+
+#: The user of the session whose Call request is being served (set when its rights
+#: are checked, read by the Recalibrate handler: the same request's task and context).
+_CALLER: contextvars.ContextVar[str] = contextvars.ContextVar("opcua_caller", default="unknown")
+
+
+class RecalibrateRefused(Exception):
+    """Raised by ``on_recalibrate`` when the recalibration cannot be done at all; the
+    call then returns BadInvalidState with the message as its Result."""
 
 
 @dataclass
@@ -142,6 +153,8 @@ class _RoleRuleset(PermissionRuleset):
     def check_validity(self, user: User, action_type_id: ua.NodeId, body: Any) -> bool:
         role = getattr(user, "gateway_role", None)
         if role == "operator" and not self._read_only:
+            if action_type_id in _CALL_REQUEST:
+                _CALLER.set(getattr(user, "name", None) or "anonymous")
             return action_type_id in _OPERATOR_REQUESTS
         if role in ("viewer", "operator"):
             return action_type_id in _VIEWER_REQUESTS
@@ -304,6 +317,10 @@ async def _refuse_every_certificate(cert: x509.Certificate, app: ua.ApplicationD
 
 # --------------------------------------------------------------------------- server
 
+_RECALIBRATE_RESULT = ua.Argument(
+    Name="Result", DataType=ua.NodeId(ua.ObjectIds.String), ValueRank=-1,
+    Description=ua.LocalizedText("accepted: ..., deferred: ... (Good) or refused: ... (Bad)"))
+
 
 def _same(a: Any, b: Any) -> bool:
     """Equal as published; NaN equals NaN (an unevaluated distance stays unevaluated)."""
@@ -315,17 +332,19 @@ def _same(a: Any, b: Any) -> bool:
 class FlagServer:
     """The OPC-UA flag server for a set of robots.
 
-    ``on_recalibrate(robot_name)`` is called (in the event loop, so keep it
-    short: set a flag, queue a request) when an operator calls a robot's
-    Recalibrate method. Use as ``async with FlagServer(...) as server:``
-    or call :meth:`start` and :meth:`stop`.
+    ``on_recalibrate(robot_name, user)`` is called (in the event loop, so keep
+    it short: set a flag, queue a request) when an operator calls a robot's
+    Recalibrate method; ``user`` is the session's user name. It returns the
+    text of the call's Result ("accepted: ...", "deferred: ..."; None gives
+    "accepted") or raises :class:`RecalibrateRefused` (BadInvalidState).
+    Use as ``async with FlagServer(...) as server:`` or call :meth:`start` and :meth:`stop`.
     """
 
     def __init__(
         self,
         config: OpcUaConfig,
         robot_names: Sequence[str],
-        on_recalibrate: Callable[[str], None] | None = None,
+        on_recalibrate: Callable[[str, str], str | None] | None = None,
     ) -> None:
         if len(set(robot_names)) != len(robot_names) or not robot_names:
             raise FlagServerError(
@@ -479,16 +498,24 @@ class FlagServer:
                 ua.QualifiedName("Recalibrate", idx),
                 self._recalibrate_handler(robot),
                 [],
-                [],
+                [_RECALIBRATE_RESULT],
             )
 
     def _recalibrate_handler(self, robot: str) -> Callable[..., Any]:
-        async def recalibrate(parent: ua.NodeId) -> list[ua.Variant]:
+        async def recalibrate(parent: ua.NodeId) -> list[ua.Variant] | ua.CallMethodResult:
             # Reached only by operators on a secure channel (see _RoleRuleset).
-            _logger.info("OPC-UA: Recalibrate called for %s", robot)
-            if self._on_recalibrate is not None:
-                self._on_recalibrate(robot)
-            return []
+            user = _CALLER.get()
+            try:
+                text = (self._on_recalibrate(robot, user) if self._on_recalibrate else None) \
+                    or "accepted"
+            except RecalibrateRefused as error:
+                _logger.warning("OPC-UA: Recalibrate of %s by user %s refused: %s", robot, user,
+                                error)
+                return ua.CallMethodResult(
+                    StatusCode=ua.StatusCode(ua.StatusCodes.BadInvalidState),
+                    OutputArguments=[ua.Variant(f"refused: {error}", ua.VariantType.String)])
+            _logger.warning("OPC-UA: Recalibrate of %s by user %s: %s", robot, user, text)
+            return [ua.Variant(text, ua.VariantType.String)]
 
         return recalibrate
 

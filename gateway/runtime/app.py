@@ -28,10 +28,16 @@ from collections.abc import Callable
 
 from gateway.config import GatewayConfig, RobotConfig
 from gateway.detector._threads import limit_blas_threads_for_process
-from gateway.opcua_server import FlagServer, FlagServerError
+from gateway.opcua_server import FlagServer, FlagServerError, RecalibrateRefused
 from gateway.plc import robot_link
 from gateway.runtime.metrics import GatewayMetrics
-from gateway.runtime.pipeline import RobotPipeline, detector_params, fit_worker_pool, warm_up
+from gateway.runtime.pipeline import (
+    RecalibrationRefused,
+    RobotPipeline,
+    detector_params,
+    fit_worker_pool,
+    warm_up,
+)
 from gateway.runtime.robot import RobotRuntime, WriteObserver
 
 __all__ = ["GatewayFailed", "GatewayStartError", "configure_logging", "run_gateway", "scaled_robot"]
@@ -116,8 +122,16 @@ async def run_gateway(
     robots: list[RobotRuntime] = []
     by_name: dict[str, RobotRuntime] = {}
     failed: list[str] = []
-    flags = FlagServer(config.opcua, [r.name for r in config.robots],
-                       on_recalibrate=lambda name: by_name[name].request_recalibration())
+
+    def recalibrate(name: str, user: str) -> str:
+        try:
+            return by_name[name].request_recalibration(user)
+        except RecalibrationRefused as error:
+            _log.warning("event=recalibration_refused robot=%s user=%s reason=%r", name, user,
+                         str(error))
+            raise RecalibrateRefused(str(error)) from None
+
+    flags = FlagServer(config.opcua, [r.name for r in config.robots], on_recalibrate=recalibrate)
     try:
         try:
             await flags.start()

@@ -120,10 +120,13 @@ class RobotRuntime:
             counter.labels(self.name)  # scraped as 0 before the first event, not missing
 
     # ------------------------------------------------------------------ public
-    def request_recalibration(self) -> None:
-        """Drop the current stop's model and calibrate afresh (OPC-UA Recalibrate)."""
-        _log.warning("event=recalibration_requested robot=%s source=opcua", self.name)
-        self.pipeline.request_recalibration()
+    def request_recalibration(self, user: str) -> str:
+        """OPC-UA Recalibrate by ``user``: see RobotPipeline.request_recalibration (the
+        returned text is the call's Result; RecalibrationRefused when it cannot be done)."""
+        result = self.pipeline.request_recalibration(user)
+        _log.warning("event=recalibration_call robot=%s source=opcua user=%s result=%r",
+                     self.name, user, result)
+        return result
 
     async def run(self) -> None:
         """Run until cancelled; an unexpected error in one part ends the others."""

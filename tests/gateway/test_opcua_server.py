@@ -38,6 +38,7 @@ from gateway.opcua_server import (
     VARIABLES,
     FlagServer,
     FlagServerError,
+    RecalibrateRefused,
     node_id_string,
 )
 from gateway.status import DetectorState, RobotStatus
@@ -133,7 +134,27 @@ def secure_config(pki: Pki, **overrides) -> OpcUaConfig:
 class Running:
     server: FlagServer
     config: OpcUaConfig
-    recalibrations: list[str]
+    recalibrations: list[str]  # "<robot> by <user>", one per call that reached the runtime
+    refusing: list[str] = dataclasses.field(default_factory=list)  # a reason: refuse calls
+
+
+def recorder(calls: list[str], refusing: list[str]):
+    """An ``on_recalibrate`` that records each call and answers as the runtime does."""
+
+    def on_recalibrate(robot: str, user: str) -> str:
+        calls.append(f"{robot} by {user}")
+        if refusing:
+            raise RecalibrateRefused(refusing[0])
+        return f"deferred: stop 1 of {robot} is not calm"
+
+    return on_recalibrate
+
+
+async def serve(config: OpcUaConfig, robots: list[str]) -> AsyncIterator[Running]:
+    calls: list[str] = []
+    refusing: list[str] = []
+    async with FlagServer(config, robots, on_recalibrate=recorder(calls, refusing)) as server:
+        yield Running(server, config, calls, refusing)
 
 
 @pytest_asyncio.fixture(scope="module", loop_scope="module")
@@ -145,26 +166,21 @@ async def insecure() -> AsyncIterator[Running]:
         max_sessions=3,
         max_subscriptions=2,
     )
-    calls: list[str] = []
-    async with FlagServer(config, ["cdpr1", "cdpr2"], on_recalibrate=calls.append) as server:
-        yield Running(server, config, calls)
+    async for running in serve(config, ["cdpr1", "cdpr2"]):
+        yield running
 
 
 @pytest_asyncio.fixture(scope="module", loop_scope="module")
 async def secure(pki: Pki) -> AsyncIterator[Running]:
-    config = secure_config(pki)
-    calls: list[str] = []
-    async with FlagServer(config, ["cdpr1"], on_recalibrate=calls.append) as server:
-        yield Running(server, config, calls)
+    async for running in serve(secure_config(pki), ["cdpr1"]):
+        yield running
 
 
 @pytest_asyncio.fixture(scope="module", loop_scope="module")
 async def mixed(pki: Pki) -> AsyncIterator[Running]:
     """Secure endpoints plus the read-only None endpoint of allow_insecure_read."""
-    config = secure_config(pki, allow_insecure_read=True)
-    calls: list[str] = []
-    async with FlagServer(config, ["cdpr1"], on_recalibrate=calls.append) as server:
-        yield Running(server, config, calls)
+    async for running in serve(secure_config(pki, allow_insecure_read=True), ["cdpr1"]):
+        yield running
 
 
 @contextlib.asynccontextmanager
@@ -196,9 +212,11 @@ def detector_node(client: Client, idx: int, robot: str, name: str = ""):
     return client.get_node(ua.NodeId(node_id_string(robot, name), idx))
 
 
-async def call_recalibrate(client: Client, robot: str = "cdpr1") -> None:
+async def call_recalibrate(client: Client, robot: str = "cdpr1") -> str:
+    """Call Recalibrate; its Result (raises the call's Bad status)."""
     idx = await client.get_namespace_index(NAMESPACE_URI)
-    await detector_node(client, idx, robot).call_method(ua.QualifiedName("Recalibrate", idx))
+    return await detector_node(client, idx, robot).call_method(
+        ua.QualifiedName("Recalibrate", idx))
 
 
 # --------------------------------------------------------------------------- demo (None, anonymous)
@@ -375,12 +393,37 @@ async def test_trusted_operator_can_recalibrate(secure: Running, pki: Pki, polic
         user="op",
         password=OPERATOR_PASSWORD,
     ) as client:
-        await call_recalibrate(client)
+        # the runtime's answer comes back as the call's Result; the caller is named
+        assert await call_recalibrate(client) == "deferred: stop 1 of cdpr1 is not calm"
         idx = await client.get_namespace_index(NAMESPACE_URI)
         safe = detector_node(client, idx, "cdpr1", "SafeToProceed")
         with pytest.raises((ua.uaerrors.BadUserAccessDenied, ua.uaerrors.BadNotWritable)):
             await safe.write_value(ua.Variant(True, ua.VariantType.Boolean))
-    assert secure.recalibrations[before:] == ["cdpr1"]
+    assert secure.recalibrations[before:] == ["cdpr1 by op"]
+
+
+async def test_a_recalibrate_the_runtime_refuses_is_bad_invalid_state(secure: Running,
+                                                                      pki: Pki) -> None:
+    secure.refusing.append("no stop visited yet")
+    try:
+        async with connected(secure.config.endpoint, identity=pki.trusted, user="op",
+                             password=OPERATOR_PASSWORD) as client:
+            with pytest.raises(ua.uaerrors.BadInvalidState):
+                await call_recalibrate(client)
+    finally:
+        secure.refusing.clear()
+    assert secure.recalibrations[-1] == "cdpr1 by op"
+
+
+async def test_the_recalibrate_method_declares_its_result(secure: Running, pki: Pki) -> None:
+    async with connected(secure.config.endpoint, identity=pki.trusted, user="view",
+                         password=VIEWER_PASSWORD) as client:
+        idx = await client.get_namespace_index(NAMESPACE_URI)
+        method = detector_node(client, idx, "cdpr1", "Recalibrate")
+        outputs = await method.get_child(["0:OutputArguments"])
+        (argument,) = await outputs.read_value()
+        assert argument.Name == "Result"
+        assert argument.DataType == ua.NodeId(ua.ObjectIds.String)
 
 
 async def test_viewer_reads_but_cannot_recalibrate(secure: Running, pki: Pki) -> None:
@@ -549,7 +592,7 @@ async def test_none_channel_stays_read_only_even_with_a_borrowed_certificate(
         mixed.config.endpoint, identity=pki.trusted, user="op", password=OPERATOR_PASSWORD
     ) as client:
         await call_recalibrate(client)
-    assert mixed.recalibrations == ["cdpr1"]
+    assert mixed.recalibrations == ["cdpr1 by op"]
 
 
 # --------------------------------------------------------------------------- refusals at start

@@ -127,14 +127,14 @@ def model_check(model: GmmModel | object, torque: np.ndarray,
         return "the model carries no calibration distance distribution (an older file)", math.nan
     limit = THRESHOLD_OVER_HIGH_MAX * params.threshold_scale
     if not model.threshold <= limit * model.calm_high:
-        return (f"threshold {model.threshold:.4g} is above {limit:.3g} x its calibration's "
-                f"99 % window distance {model.calm_high:.4g}"), math.nan
+        return (f"threshold {model.threshold:.4g} is above {limit:.3g} x the 99 % window "
+                f"distance {model.calm_high:.4g} of its calibration"), math.nan
     distance, _ = model.distances(model.standardise(torque), with_share=False)
     ratio = float(np.median(distance)) / model.calm_median if distance.size else math.nan
     low, high = MEDIAN_RATIO_BAND
     if not low <= ratio <= high:
-        return (f"median window distance on fresh data is {ratio:.3g} x the calibration's "
-                f"(allowed {low:g}-{high:g})"), ratio
+        return (f"median window distance on fresh data is {ratio:.3g} x that of the "
+                f"calibration (allowed {low:g}-{high:g})"), ratio
     return None, ratio
 
 
@@ -258,7 +258,9 @@ class RobotPipeline:
     """Per-stop detectors of one robot and the rules for a safe verdict (module docstring).
 
     ``models_dir`` None keeps models in memory only. ``probation_s`` is how
-    long a model loaded from disk is checked at its stop before it is trusted.
+    long a model loaded from disk is checked at its stop before it is trusted
+    (and how long a calm stretch confirms a new model before it is saved);
+    ``recalibrate_timeout_s`` how long a Recalibrate waits for a calm stop.
     """
 
     def __init__(
@@ -269,6 +271,7 @@ class RobotPipeline:
         models_dir: Path | None = None,
         *,
         probation_s: float = 2.0,
+        recalibrate_timeout_s: float = RECALIBRATE_TIMEOUT_S,
     ) -> None:
         self.robot = robot
         self.params = params
@@ -276,6 +279,7 @@ class RobotPipeline:
         self._own_pool: ProcessPoolExecutor | None = None  # made if fit_pool's worker died
         self.models_dir = models_dir
         self.probation_samples = params.samples(probation_s)
+        self.recalibrate_timeout_s = recalibrate_timeout_s
         self.stops: dict[int, _Stop] = {}
         self.samples_processed = 0
         self.samples_lost = 0
@@ -325,7 +329,7 @@ class RobotPipeline:
         calm_s = detector.unflagged_run_ / p.sample_rate_hz
         return (f"deferred: stop {target} is not calm (calm by every test for {calm_s:.1f} s of "
                 f"the {p.calibration_s:g} s needed); it recalibrates once it is, or gives up "
-                f"after {RECALIBRATE_TIMEOUT_S:g} s")
+                f"after {self.recalibrate_timeout_s:g} s")
 
     def _take_recalibration_request(self) -> str | None:
         with self._recalibrate_lock:
@@ -484,11 +488,11 @@ class RobotPipeline:
             _log.warning("event=recalibration_requested robot=%s stop=%d user=%s "
                          "reason=operator already_pending=1", self.robot, target, user)
             return
-        timeout = self.params.samples(RECALIBRATE_TIMEOUT_S)
+        timeout = self.params.samples(self.recalibrate_timeout_s)
         stop.recalibration = _Recalibration(user, timeout)
         _log.warning("event=recalibration_requested robot=%s stop=%d user=%s reason=operator "
                      "action=wait_until_calm timeout_s=%g", self.robot, target, user,
-                     RECALIBRATE_TIMEOUT_S)
+                     self.recalibrate_timeout_s)
 
     def _advance_recalibration(self, stop: _Stop, judged: np.ndarray, n: int) -> None:
         """A Recalibrate at this stop: fit once the current model has found the last C
@@ -517,7 +521,7 @@ class RobotPipeline:
         if job.left <= 0:
             _log.warning("event=recalibration_expired robot=%s stop=%d user=%s timeout_s=%g "
                          "reason=not_calm action=kept_old_model", self.robot, stop.stop_id,
-                         job.user, RECALIBRATE_TIMEOUT_S)
+                         job.user, self.recalibrate_timeout_s)
             stop.recalibration = None
 
     def _start_recalibrated_model(self, stop: _Stop) -> None:

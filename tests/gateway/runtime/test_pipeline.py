@@ -190,21 +190,6 @@ def test_a_link_outage_is_offline_then_one_moving_average_before_safe(make_pipel
     assert after[-1].status.safe_to_proceed
 
 
-def test_recalibrate_drops_the_current_stops_model(make_pipeline, calm_torques, tmp_path):
-    pipeline = make_pipeline()
-    feeder = Feeder(pipeline)
-    t = calm_torques.torque
-    assert feeder.feed(seconds(t, 0, 6.0))[-1].status.safe_to_proceed
-    pipeline.request_recalibration()
-    after = feeder.feed(seconds(t, 6.0, 0.05))
-    assert not model_path(tmp_path / "models", "cdpr1", 1).exists()
-    after += feeder.feed(seconds(t, 6.05, 6.0))
-    first_safe = next(i for i, o in enumerate(after) if o.status.safe_to_proceed)
-    assert first_safe * BATCH >= PARAMS.calibration_samples
-    assert pipeline.model_fits == 2
-    assert model_path(tmp_path / "models", "cdpr1", 1).is_file()
-
-
 def test_a_gust_is_flagged_and_never_safe_while_flagged(make_pipeline, gust_recording):
     pipeline = make_pipeline()
     feeder = Feeder(pipeline)

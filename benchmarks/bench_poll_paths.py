@@ -164,7 +164,7 @@ def _thread_pipeline(config_path: Path) -> float:
         loop = asyncio.get_running_loop()
         pipeline = RobotPipeline("cdpr1", detector_params(config.detector), fit_worker_pool())
         metrics = GatewayMetrics()
-        flags = FlagServer(config.opcua, ["cdpr1"], on_recalibrate=lambda _name: None)
+        flags = FlagServer(config.opcua, ["cdpr1"], on_recalibrate=lambda _name, _user: None)
         await flags.start()
         session = _connect()
         tracker = SequenceTracker()

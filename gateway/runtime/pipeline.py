@@ -10,14 +10,21 @@ a verdict may say "safe" (docs/RUNTIME.md has the whole story):
   taken while moving and is skipped. Away from a stop the verdict is OFFLINE,
   not safe.
 - A stop never seen before gets a fresh detector that calibrates on its first
-  ``calibration_s`` seconds (CALIBRATING, not safe). The model is saved under
-  ``<models>/<robot>/stop-<id>.npz`` whenever it changes (calibration, refit),
-  atomically (write a temporary file, then rename).
+  ``calibration_s`` seconds (CALIBRATING, not safe). A new model (calibration,
+  refit, Recalibrate) is saved under ``<models>/<robot>/stop-<id>.npz`` only once
+  ``probation_s`` in a row have been calm by every test under it and
+  :func:`model_check` finds that it fits them, atomically (write a temporary
+  file, then rename). A refit whose threshold exceeds ``REFIT_THRESHOLD_BOUND``
+  times the stop's reference threshold is discarded.
 - Models found on disk at start are *on probation*: they are run on the first
   seconds at their stop (``probation_s`` of monitoring after the detector has
-  refilled its history); if the moving-average relative distance stays at or
-  below 1 with no fault the model is trusted, otherwise it is dropped and the
-  stop calibrates afresh. CALIBRATING meanwhile.
+  refilled its history) and trusted if no sample is anomalous or faulty and
+  :func:`model_check` passes. A refused model judges on (never safe) until its
+  wind tests (calm test, onset test) find the stop calm, then the stop
+  calibrates on that calm data. CALIBRATING meanwhile.
+- Recalibrate waits until the stop is calm by every test, fits on that calm
+  data, and puts the new model on probation; the old one and its file stay
+  until the new one passes.
 - After lost samples (a gap of any kind) or after an arrival at a stop seen
   before, the detector's streaming state is reset but its model kept: it
   refills its history (CALIBRATING) before it judges again, which is longer

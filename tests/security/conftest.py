@@ -49,7 +49,8 @@ async def production(pki_folder: Path) -> AsyncIterator[Production]:
     config = load_config(production_config_file(folder, ip, port))
     assert config.opcua.allow_insecure_read is False
     calls: list[str] = []
-    server = FlagServer(config.opcua, [r.name for r in config.robots], on_recalibrate=calls.append)
+    server = FlagServer(config.opcua, [r.name for r in config.robots],
+                        on_recalibrate=lambda robot, _user: calls.append(robot))
     async with server:
         yield Production(server, config, config.opcua.endpoint, ip, port, trusted, expired,
                          stranger, calls)

@@ -84,8 +84,9 @@ def toolpath_run(tmp_path_factory, gateway_config, start_gateway, addresses):
                         latched_since = None
                 else:
                     latched_since = None
-                if view["at_stop"] and view["stop"] == 2 and view["state"] == 2:
-                    break  # arrived at stop 2 and its own model is monitoring
+                if (view["at_stop"] and view["stop"] == 2 and view["state"] == 2
+                        and "event=model_saved robot=cdpr1 stop=2" in gateway.log):
+                    break  # at stop 2, its own model monitoring and saved (once confirmed)
                 time.sleep(0.02)
         finally:
             plc.close()

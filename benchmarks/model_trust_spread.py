@@ -1,0 +1,78 @@
+"""The spreads behind the runtime's model checks (docs/RUNTIME.md, "Which models are kept").
+
+On calm simulated data (the mock's physics, drift on; and the same with AR(1)-coloured
+noise added), for each seed: calibrate a detector on the first 10 s, then at offsets of
+15..105 s measure
+
+- a drift refit's threshold over the calibration's (fit_gmm on 10 s of calm windows, as
+  RefitRequest.fit does): what REFIT_THRESHOLD_BOUND must allow;
+- the median window distance on 2 s of fresh data over the calibration median
+  (GmmModel.calm_median): what MEDIAN_RATIO_BAND must allow;
+- per calibration, threshold / GmmModel.calm_high: what THRESHOLD_OVER_HIGH_MAX must allow.
+
+Run: ``python -m benchmarks.model_trust_spread [--seeds N]`` (10 seeds: ~2 min).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from gateway.detector import Detector, params_for
+from gateway.detector.model import fit_gmm, windows
+from plc_mock.simulator import simulate_schedule
+
+PARAMS = params_for("adaptive", calibration_s=10.0)
+
+
+def refit(torque: np.ndarray):
+    p = PARAMS
+    return fit_gmm(windows(torque, p.M), k_max=p.K_max, max_iter=p.refit_max_iter,
+                   reg_covar=p.reg_covar, random_state=p.random_state,
+                   threshold_mode=p.threshold_mode, threshold_scale=p.threshold_scale,
+                   greedy=True)
+
+
+def coloured(torque: np.ndarray, seed: int, phi: float = 0.9) -> np.ndarray:
+    """``torque`` plus AR(1) noise as large as the drives' own noise."""
+    rng = np.random.default_rng(seed)
+    scale = np.std(np.diff(torque, axis=0), axis=0) / np.sqrt(2.0)
+    shocks = rng.normal(size=torque.shape) * np.sqrt(1.0 - phi * phi)
+    noise = np.empty_like(shocks)
+    noise[0] = shocks[0]
+    for k in range(1, len(shocks)):
+        noise[k] = phi * noise[k - 1] + shocks[k]
+    return torque + noise * scale
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=10)
+    seeds = parser.parse_args().seeds
+    c, fresh = PARAMS.calibration_samples, PARAMS.samples(2.0)
+    rows: dict[str, list[float]] = {}
+    for seed in range(seeds):
+        base = simulate_schedule([], 130.0, 10.0, seed=100 + seed).torque_nm
+        for kind, torque in (("drive noise", base), ("AR(1) noise", coloured(base, seed))):
+            detector = Detector(PARAMS)
+            detector.process(torque[:c])
+            model = detector.model_
+            rows.setdefault(f"threshold / calm_high, {kind}", []).append(
+                model.threshold / model.calm_high)
+            for start in range(1500, 12000, 1500):
+                rows.setdefault(f"refit threshold / calibration's, {kind}", []).append(
+                    refit(torque[start:start + c]).threshold / model.threshold)
+                distance, _ = model.distances(model.standardise(torque[start:start + fresh]),
+                                              with_share=False)
+                rows.setdefault(f"fresh 2 s median distance / calm_median, {kind}", []).append(
+                    float(np.median(distance)) / model.calm_median)
+    print(f"{seeds} seeds, calibration 10 s, adaptive defaults")
+    for name, values in rows.items():
+        v = np.array(values)
+        print(f"{name:52s} n={v.size:3d} min {v.min():.3f} median {np.median(v):.3f} "
+              f"max {v.max():.3f} sd {v.std():.3f}")
+
+
+if __name__ == "__main__":
+    main()

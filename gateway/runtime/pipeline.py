@@ -221,6 +221,7 @@ class _Recalibration:
     user: str  # who asked: the OPC-UA user, or "probation" for a refused model
     left: int | None  # samples until it expires unless the stop has been calm (None: never)
     wind_only: bool = False  # a refused model's wind tests decide what is calm (not its GMM)
+    check_again: bool = False  # refused for an anomaly only: check it again once calm
     future: Future | None = None
     waiting: list[np.ndarray] = field(default_factory=list)  # judged while it fits
 
@@ -510,6 +511,15 @@ class RobotPipeline:
             return
         detector, p = stop.detector, self.params
         needed = p.calibration_samples
+        if job.check_again and detector.quiet_run_ > 0:
+            # The anomaly that refused it has gone (no anomaly for guard_s): the model
+            # may have met the wind, not a changed stop; check it again on calm data.
+            stop.refused, stop.recalibration, stop.evidence = False, None, []
+            stop.on_probation, stop.probation_left, stop.probation_peak = (
+                True, self.probation_samples, 0.0)
+            _log.info("event=model_check_again robot=%s stop=%d reason=calm_again", self.robot,
+                      stop.stop_id)
+            return
         if job.wind_only:
             calm = detector.wind_calm_run_ >= p.samples(p.guard_s) + needed
         else:
@@ -728,7 +738,8 @@ class RobotPipeline:
         stop.probation_peak = max(stop.probation_peak, peak)
         if rows["anomaly"].any() or (rows["state"] == DetectorState.FAULT).any():
             return self._probation_failed(stop, f"anomaly or fault on fresh data (peak "
-                                                f"relative distance {stop.probation_peak:.3g})")
+                                                f"relative distance {stop.probation_peak:.3g})",
+                                          anomaly=True)
         stop.probation_left -= int(judged.sum())
         if stop.probation_left > 0:
             return False
@@ -748,7 +759,7 @@ class RobotPipeline:
                       "median_ratio=%.3g", self.robot, stop.stop_id, stop.probation_peak, ratio)
         return False
 
-    def _probation_failed(self, stop: _Stop, reason: str) -> bool:
+    def _probation_failed(self, stop: _Stop, reason: str, *, anomaly: bool = False) -> bool:
         self._cancel_refit(stop)
         if stop.fallback is not None:
             # a Recalibrate's model failed: the old model (its file untouched) comes back
@@ -761,9 +772,13 @@ class RobotPipeline:
             # blows, and a calibration now would learn it. The refused model's wind tests
             # (calm test, onset test) judge on; the stop calibrates on the first C
             # samples they find calm after guard_s of calm. Not safe meanwhile.
+            # A model refused for an anomaly alone is checked again once the stop has
+            # been calm by every test under it for guard_s (it met the wind); one that
+            # failed model_check is only replaced.
             stop.on_probation, stop.refused, stop.evidence = False, True, []
-            stop.recalibration = _Recalibration("probation", None, wind_only=True)
-            action = "recalibrate_when_calm"
+            stop.recalibration = _Recalibration("probation", None, wind_only=True,
+                                                check_again=anomaly)
+            action = "recalibrate_when_calm" + ("_or_check_again" if anomaly else "")
         _log.warning("event=model_check_failed robot=%s stop=%d reason=%r action=%s",
                      self.robot, stop.stop_id, reason, action)
         self._emit_unjudged(DetectorState.CALIBRATING)

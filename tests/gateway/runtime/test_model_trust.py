@@ -317,3 +317,25 @@ def test_a_deferred_recalibrate_expires_if_the_stop_never_calms(make, tmp_path, 
     assert "event=recalibration_fit" not in caplog.text
     assert pipeline.stops[1].detector.model_ is old_model
     assert path.read_bytes() == old_file
+
+
+# A gateway restarted while the wind blows: the loaded model meets the gust.
+EARLY_GUST, LATE_GUST = FanInterval(0.5, 32.0, 2), FanInterval(92.0, 112.0, 2)
+
+
+def test_a_model_refused_in_a_gust_is_checked_again_once_calm_not_replaced_by_wind(
+        make, tmp_path, caplog):
+    saved_model_file(make, recording(CALM, 20.0, 71), tmp_path)
+    caplog.set_level(logging.INFO, logger="gateway.runtime")
+    restarted = make()
+    restarted.load_models()
+    run = Run(restarted, recording((EARLY_GUST, LATE_GUST), 115.0, 72))
+    run.until(115.0)
+    assert "action=recalibrate_when_calm_or_check_again" in caplog.text
+    assert "event=model_check_again robot=cdpr1 stop=1" in caplog.text
+    assert "event=model_trusted robot=cdpr1 stop=1" in caplog.text
+    assert restarted.model_fits == 0  # nothing was fitted on the gust
+    for gust in (EARLY_GUST, LATE_GUST):
+        assert not any(o.status.safe_to_proceed
+                       for o in run.outputs_between(gust.start_s + 2.0, gust.end_s))
+    assert any(o.status.anomaly for o in run.outputs_between(LATE_GUST.start_s, LATE_GUST.end_s))

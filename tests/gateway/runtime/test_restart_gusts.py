@@ -92,15 +92,18 @@ def check_gusts(views: list[PlcView], gusts: list[FanInterval], must_flag: list[
 # ------------------------------------------------------------------------------ restarts
 
 FIRST_RUN_GUST = FanInterval(22.0, 35.0, 2)
-EARLY_GUST, LATE_GUST = FanInterval(0.5, 15.0, 2), FanInterval(72.0, 90.0, 2)
+# The early gust outlasts the gateway's start, its history refill and the loaded model's
+# check (~20 s): the check fails in the wind. The late one comes after the 30-s guard.
+EARLY_GUST, LATE_GUST = FanInterval(0.5, 32.0, 2), FanInterval(92.0, 112.0, 2)
 
 
 def test_a_gateway_restarted_on_its_own_saved_models_flags_every_gust(
         tmp_path, gateway_config, start_gateway, addresses):
     next_address, free_port = addresses
     models = tmp_path / "models"
-    runs = [("first", [FIRST_RUN_GUST], 40.0, 71), ("second", [EARLY_GUST, LATE_GUST], 92.0, 72),
-            ("third", [EARLY_GUST, LATE_GUST], 92.0, 73)]
+    runs = [("first", [FIRST_RUN_GUST], 40.0, 71),
+            ("second", [EARLY_GUST, LATE_GUST], 115.0, 72),
+            ("third", [EARLY_GUST, LATE_GUST], 115.0, 73)]
     for name, gusts, duration_s, seed in runs:
         folder = tmp_path / name
         folder.mkdir()

@@ -113,6 +113,8 @@ MEDIAN_RATIO_BAND = (0.8, 1.25)
 THRESHOLD_OVER_HIGH_MAX = 1.75
 #: How long (signal time) a deferred Recalibrate waits for the stop to be calm.
 RECALIBRATE_TIMEOUT_S = 120.0
+#: New models a Recalibrate fits, at most, when one is flagging on its first seconds.
+RECALIBRATE_ATTEMPTS = 3
 
 
 class RecalibrationRefused(Exception):
@@ -222,6 +224,7 @@ class _Recalibration:
     left: int | None  # samples until it expires unless the stop has been calm (None: never)
     wind_only: bool = False  # a refused model's wind tests decide what is calm (not its GMM)
     check_again: bool = False  # refused for an anomaly only: check it again once calm
+    attempts: int = 1  # new models fitted for this request so far
     future: Future | None = None
     waiting: list[np.ndarray] = field(default_factory=list)  # judged while it fits
 
@@ -245,6 +248,7 @@ class _Stop:
     recalibration: _Recalibration | None = None
     fallback: Detector | None = None
     fallback_saved: bool = False
+    fallback_job: _Recalibration | None = None  # the request, to try again
     # A loaded model that failed its check: it judges on (never safe) only as the
     # calm check for the stop's new calibration (see _probation_failed).
     refused: bool = False
@@ -529,8 +533,8 @@ class RobotPipeline:
             data = self._recent(stop, needed)
             if len(data) == needed:
                 job.future = self._submit(calibrated_detector, p, data)
-                _log.info("event=recalibration_fit robot=%s stop=%d user=%s samples=%d",
-                          self.robot, stop.stop_id, job.user, needed)
+                _log.info("event=recalibration_fit robot=%s stop=%d user=%s samples=%d "
+                          "attempt=%d", self.robot, stop.stop_id, job.user, needed, job.attempts)
                 return
         if job.left is None:
             return
@@ -567,7 +571,7 @@ class RobotPipeline:
                          self.robot, stop.stop_id, new.threshold_)
             return
         old = stop.detector
-        stop.fallback, stop.fallback_saved = old, stop.saved
+        stop.fallback, stop.fallback_saved, stop.fallback_job = old, stop.saved, job
         stop.detector = new
         stop.on_probation, stop.probation_left, stop.probation_peak = (
             True, self.probation_samples, 0.0)
@@ -750,7 +754,7 @@ class RobotPipeline:
         stop.on_probation = False
         stop.reference_threshold = stop.detector.threshold_
         if stop.fallback is not None:  # a Recalibrate's model: it replaces the old one
-            stop.fallback = None
+            stop.fallback = stop.fallback_job = None
             _log.warning("event=recalibrated robot=%s stop=%d threshold=%.4g median_ratio=%.3g "
                          "(saved once confirmed on calm data)", self.robot, stop.stop_id,
                          stop.detector.threshold_, ratio)
@@ -765,7 +769,14 @@ class RobotPipeline:
             # a Recalibrate's model failed: the old model (its file untouched) comes back
             stop.detector, stop.fallback = stop.fallback, None
             stop.saved, stop.on_probation, stop.evidence = stop.fallback_saved, False, []
+            job, stop.fallback_job = stop.fallback_job, None
             action = "kept_old_model"
+            if anomaly and job is not None and job.attempts < RECALIBRATE_ATTEMPTS:
+                # flagging on its first seconds: a new fit on the next calm stretch
+                stop.recalibration = _Recalibration(
+                    job.user, self.params.samples(self.recalibrate_timeout_s),
+                    attempts=job.attempts + 1)
+                action += "_and_try_again"
             self._stream_broken = True  # the old detector's stream is stale: refill it
         else:
             # Not calibrated afresh at once: the check may have failed because the wind

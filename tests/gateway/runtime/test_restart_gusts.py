@@ -213,9 +213,9 @@ def test_a_recalibrate_sent_in_a_gust_never_leads_to_a_gust_read_as_safe(
         views = list(watcher.views)
     assert gateway.terminate() == 0
     log = "\n".join(line for line in gateway.lines if "event=verdict" not in line)
+    check_gusts(views, [CALL_GUST, NEXT_GUST], [NEXT_GUST], f"Recalibrate run\n{log[-3000:]}")
     assert result.startswith("deferred:"), result
     assert f"user={OPERATOR}" in log
-    check_gusts(views, [CALL_GUST, NEXT_GUST], [NEXT_GUST], f"Recalibrate run\n{log[-3000:]}")
     # it did recalibrate, on data after the gust, and the new model passed its check
     assert "event=recalibration_fit robot=cdpr1 stop=1 user=shift-lead" in log, log
     assert "event=recalibrated robot=cdpr1 stop=1" in log, log

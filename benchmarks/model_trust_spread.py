@@ -8,7 +8,10 @@ noise added), for each seed: calibrate a detector on the first 10 s, then at off
   RefitRequest.fit does): what REFIT_THRESHOLD_BOUND must allow;
 - the median window distance on 2 s of fresh data over the calibration median
   (GmmModel.calm_median): what MEDIAN_RATIO_BAND must allow;
-- per calibration, threshold / GmmModel.calm_high: what THRESHOLD_OVER_HIGH_MAX must allow.
+- per calibration, threshold / GmmModel.calm_high: what THRESHOLD_OVER_HIGH_MAX must allow;
+- and, for models fitted on 10 s inside a gust (levels 1-3, 60-s gusts, 4 seeds, 3
+  offsets), the same three figures on calm data after the gust: what the checks
+  cannot catch.
 
 Run: ``python -m benchmarks.model_trust_spread [--seeds N]`` (10 seeds: ~2 min).
 """
@@ -21,7 +24,7 @@ import numpy as np
 
 from gateway.detector import Detector, params_for
 from gateway.detector.model import fit_gmm, windows
-from plc_mock.simulator import simulate_schedule
+from plc_mock.simulator import FanInterval, simulate_schedule
 
 PARAMS = params_for("adaptive", calibration_s=10.0)
 
@@ -67,6 +70,24 @@ def main() -> None:
                                               with_share=False)
                 rows.setdefault(f"fresh 2 s median distance / calm_median, {kind}", []).append(
                     float(np.median(distance)) / model.calm_median)
+    for level in (1, 2, 3):
+        for seed in range(4):
+            torque = simulate_schedule([FanInterval(20.0, 80.0, level)], 130.0, 10.0,
+                                       seed=200 + seed).torque_nm
+            detector = Detector(PARAMS)
+            detector.process(torque[:c])
+            calm_after = torque[10000:10000 + fresh]
+            for start in (2500, 4000, 6000):
+                gust_model = refit(torque[start:start + c])
+                distance, _ = gust_model.distances(gust_model.standardise(calm_after),
+                                                   with_share=False)
+                for name, value in (
+                        ("threshold / calibration's", gust_model.threshold
+                         / detector.model_.threshold),
+                        ("calm median distance / calm_median",
+                         float(np.median(distance)) / gust_model.calm_median),
+                        ("threshold / calm_high", gust_model.threshold / gust_model.calm_high)):
+                    rows.setdefault(f"gust-fitted model: {name}", []).append(value)
     print(f"{seeds} seeds, calibration 10 s, adaptive defaults")
     for name, values in rows.items():
         v = np.array(values)

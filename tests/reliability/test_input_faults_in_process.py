@@ -109,6 +109,8 @@ def make_loop(torques, fit_pool):
         pipeline = RobotPipeline("cdpr1", params, fit_pool, models_dir)
         loop = Loop(pipeline, FakeRingPlc(torques))
         loop.until_safe(3000)
+        # a new model is saved once probation_s in a row were calm by every test
+        loop.run(3 * pipeline.probation_samples)
         return loop
 
     return make
@@ -263,6 +265,7 @@ def test_a_full_disk_keeps_the_model_accepted_before(make_loop, torques, fit_poo
     assert pipeline.load_models() == [1]
     loop = Loop(pipeline, FakeRingPlc(torques), stop_id=2)
     loop.until_safe(3000)  # stop 2 calibrates; its save fails on the full disk
+    loop.run(3 * pipeline.probation_samples)  # (tried once the model is confirmed)
     assert "No space left on device" in caplog.text
     assert not model_path(models, "cdpr1", 2).exists()
     assert target.read_bytes() == accepted

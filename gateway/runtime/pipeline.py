@@ -100,16 +100,16 @@ _NAN4 = (math.nan, math.nan, math.nan, math.nan)
 # The numbers below are measured in docs/RUNTIME.md ("Which models are kept"):
 #: A refit whose threshold exceeds this many times the stop's reference threshold
 #: (its calibration's, or the trusted loaded model's) is discarded. Calm refits of
-#: the simulated robot gave 0.76-1.16 (sd 0.08): the bound sits 6 sd above.
+#: the simulated robot gave 0.79-1.18 (sd 0.08): the bound sits 6 sd above the median.
 REFIT_THRESHOLD_BOUND = 1.5
 #: A model passes a check on fresh calm data only if the median window distance
 #: there, over the model's calibration median (GmmModel.calm_median), lies in this
 #: band: below = the model is too wide, above = it does not fit. Measured on 2 s
-#: of fresh calm data: 0.91-1.10 (sd 0.035), with AR(1)-coloured noise 0.94-1.10.
+#: of fresh calm data: 0.91-1.09 (sd 0.036), with AR(1)-coloured noise 0.94-1.14.
 MEDIAN_RATIO_BAND = (0.8, 1.25)
 #: A threshold may be at most this many times (x threshold_scale) the 99 %
 #: quantile of its own calibration's window distances (GmmModel.calm_high).
-#: Calm calibrations gave 1.09-1.38 (sd 0.07).
+#: Calm calibrations gave 1.11-1.31 (sd 0.065).
 THRESHOLD_OVER_HIGH_MAX = 1.75
 #: How long (signal time) a deferred Recalibrate waits for the stop to be calm.
 RECALIBRATE_TIMEOUT_S = 120.0

@@ -67,7 +67,7 @@ _HEADER_BYTES = 4096  # an .npy header (np.savez writes about 128 bytes)
 _STREAM = ("tail", "ma_history", "rough_history", "counters")
 _COUNTERS = (
     "n_seen_", "_calm_run", "_band_run", "_settled_run", "_same_run", "_since_bad",
-    "_last_anomaly", "_last_refit",
+    "_last_anomaly", "_last_refit", "_quiet_run", "_unflagged_run", "_wind_calm_run",
 )
 #: Sub-model fields that may hold +inf (BIC of a K that was not tried).
 _MAY_BE_INFINITE = {(GmmModel, "bic")}

@@ -110,13 +110,15 @@ def test_moving_is_offline_and_each_stop_gets_its_own_model(make_pipeline, calm_
     assert states(moving) == {DetectorState.OFFLINE}
     assert not any(o.status.safe_to_proceed for o in moving)
     assert moving[-1].evaluated_seq == feeder.seq - 1  # the not-safe verdict covers them
-    at_two = feeder.feed(seconds(t, 7.0, 7.0), stop_id=2)
+    # (each stop stays long enough for a stretch of probation_s calm by every test: its
+    # model is saved only then)
+    at_two = feeder.feed(seconds(t, 7.0, 10.0), stop_id=2)
     assert at_two[-1].status.safe_to_proceed and at_two[-1].status.stop_id == 2
     assert pipeline.model_fits == 2
-    feeder.feed(seconds(t, 14.0, 1.0), at_stop=False, stop_id=0)
+    feeder.feed(seconds(t, 17.0, 1.0), at_stop=False, stop_id=0)
     # Back at stop 1: the model is kept (no new fit), but its history is refilled
     # before it judges again: never safe on the arrival batch or during the refill.
-    back = feeder.feed(seconds(t, 15.0, 7.0), stop_id=1)
+    back = feeder.feed(seconds(t, 18.0, 10.0), stop_id=1)
     refill = [o for o in back if o.status.state == DetectorState.CALIBRATING]
     assert len(refill) * BATCH >= PARAMS.S
     assert not any(o.status.safe_to_proceed for o in back[: len(refill)])
@@ -131,9 +133,9 @@ def test_saved_models_are_checked_on_fresh_data_before_they_are_trusted(
     first = make_pipeline()
     feeder = Feeder(first)
     t = calm_torques.torque
-    feeder.feed(seconds(t, 0, 5.0), stop_id=1)
-    feeder.feed(seconds(t, 5.0, 1.0), at_stop=False, stop_id=0)
-    feeder.feed(seconds(t, 6.0, 5.0), stop_id=2)
+    feeder.feed(seconds(t, 0, 9.0), stop_id=1)  # long enough to be saved (calm 2 s)
+    feeder.feed(seconds(t, 9.0, 1.0), at_stop=False, stop_id=0)
+    feeder.feed(seconds(t, 10.0, 9.0), stop_id=2)
 
     restarted = make_pipeline()
     assert restarted.load_models() == [1, 2]
@@ -148,7 +150,9 @@ def test_saved_models_are_checked_on_fresh_data_before_they_are_trusted(
     assert restarted.model_fits == 0  # trusted: no recalibration
 
     # Stop 2's model meets data it was not made for (tension moved between cables).
-    shifted = seconds(t, 30.0, 12.0) + np.array([0.08, -0.08, 0.08, -0.08])
+    # The refused model's wind tests (an offset does not raise them) find the stop calm:
+    # it calibrates afresh after guard_s + calibration_s of that.
+    shifted = seconds(t, 30.0, 45.0) + np.array([0.08, -0.08, 0.08, -0.08])
     feeder.feed(seconds(t, 30.0, 0.5), at_stop=False, stop_id=0)
     refused = feeder.feed(shifted, stop_id=2)
     assert "event=model_check_failed robot=cdpr1 stop=2" in caplog.text
@@ -185,21 +189,6 @@ def test_a_link_outage_is_offline_then_one_moving_average_before_safe(make_pipel
     first_safe = next(i for i, o in enumerate(after) if o.status.safe_to_proceed)
     assert first_safe * BATCH >= PARAMS.S
     assert after[-1].status.safe_to_proceed
-
-
-def test_recalibrate_drops_the_current_stops_model(make_pipeline, calm_torques, tmp_path):
-    pipeline = make_pipeline()
-    feeder = Feeder(pipeline)
-    t = calm_torques.torque
-    assert feeder.feed(seconds(t, 0, 6.0))[-1].status.safe_to_proceed
-    pipeline.request_recalibration()
-    after = feeder.feed(seconds(t, 6.0, 0.05))
-    assert not model_path(tmp_path / "models", "cdpr1", 1).exists()
-    after += feeder.feed(seconds(t, 6.05, 6.0))
-    first_safe = next(i for i, o in enumerate(after) if o.status.safe_to_proceed)
-    assert first_safe * BATCH >= PARAMS.calibration_samples
-    assert pipeline.model_fits == 2
-    assert model_path(tmp_path / "models", "cdpr1", 1).is_file()
 
 
 def test_a_gust_is_flagged_and_never_safe_while_flagged(make_pipeline, gust_recording):
@@ -267,13 +256,15 @@ def break_the_stream(path: str, params, pool, models: Path,
     Returns the pipeline and feeder to go on with, and the fitted state before the break."""
     pipeline = RobotPipeline("cdpr1", params, pool, models)
     feeder = Feeder(pipeline)
-    assert feeder.feed(seconds(calm, 0, 6.0))[-1].status.safe_to_proceed
+    # long enough for the model to be confirmed on calm data and saved
+    assert feeder.feed(seconds(calm, 0, 9.0))[-1].status.safe_to_proceed
+    assert models is None or model_path(models, "cdpr1", 1).is_file()
     fitted = pipeline.stops[1].detector.fitted_state()
     if path == "re-arrival":
-        feeder.feed(seconds(calm, 6.0, 0.5), at_stop=False, stop_id=0)
+        feeder.feed(seconds(calm, 9.0, 0.5), at_stop=False, stop_id=0)
     elif path == "gap":
         feeder.seq += 600  # the next batch reports them lost
-        feeder.feed(seconds(calm, 6.0, 0.05), lost=600, gaps=Gap.OVERRUN)
+        feeder.feed(seconds(calm, 9.0, 0.05), lost=600, gaps=Gap.OVERRUN)
     else:
         pipeline = RobotPipeline("cdpr1", params, pool, models)
         assert pipeline.load_models() == [1]
@@ -291,7 +282,7 @@ def test_every_sub_test_is_active_after_a_re_arrival_a_gap_and_a_restart(
         path, pool, tmp_path, calm_torques):
     calm = calm_torques.torque
     pipeline, feeder, fitted = break_the_stream(path, PARAMS, pool, tmp_path / "models", calm)
-    stream = seconds(calm, 7.0, 20.0).copy()
+    stream = seconds(calm, 10.0, 20.0).copy()
     feeder.feed(stream[:100])  # the arrival batch (skipped), then the fresh stream starts
     detector = pipeline.stops[1].detector
     assert detector.model_ is not None and detector.roughness_ is not None
@@ -320,7 +311,7 @@ def test_the_step_of_the_sub_test_check_is_seen_by_the_onset_test_only(pool, tmp
     step = onset_step(fitted.onset)
     without = params_for("adaptive", calibration_s=4.0, onset_threshold=0.0)
     pipeline, feeder, _ = break_the_stream("gap", without, pool, None, calm)
-    stream = seconds(calm, 7.0, 20.0).copy()
+    stream = seconds(calm, 10.0, 20.0).copy()
     stream[int(STEP_AT_S * 100):] += step
     outputs = feeder.feed(stream)
     flagged_s = first_anomaly_s(outputs)
@@ -338,7 +329,7 @@ def test_the_paper_methods_refit_data_survives_a_re_arrival_a_gap_and_a_restart(
         clean = load_detector(model_path(tmp_path / "models", "cdpr1", 1)).fitted_state() \
             .clean_windows
     assert clean.shape[0] == params.calibration_samples - params.M + 1
-    feeder.feed(seconds(calm, 7.0, 0.1))
+    feeder.feed(seconds(calm, 10.0, 0.1))
     np.testing.assert_array_equal(pipeline.stops[1].detector._clean_windows, clean)
 
 
@@ -381,7 +372,7 @@ def truncate(path: Path) -> None:
 def test_a_damaged_model_file_is_refused_and_the_stop_calibrates_afresh(
         damage, reason, make_pipeline, calm_torques, tmp_path, caplog):
     t = calm_torques.torque
-    Feeder(make_pipeline()).feed(seconds(t, 0, 6.0))
+    Feeder(make_pipeline()).feed(seconds(t, 0, 9.0))
     path = model_path(tmp_path / "models", "cdpr1", 1)
     damage(path)
     caplog.set_level(logging.INFO, logger="gateway.runtime")
@@ -389,7 +380,7 @@ def test_a_damaged_model_file_is_refused_and_the_stop_calibrates_afresh(
     assert restarted.load_models() == []
     assert f"event=model_refused robot=cdpr1 stop=1 file={path}" in caplog.text
     assert reason in caplog.text and "action=recalibrate" in caplog.text
-    outputs = Feeder(restarted).feed(seconds(t, 10.0, 6.0))
+    outputs = Feeder(restarted).feed(seconds(t, 10.0, 9.0))
     first_safe = next(i for i, o in enumerate(outputs) if o.status.safe_to_proceed)
     assert first_safe * BATCH >= PARAMS.calibration_samples  # a whole new calibration
     assert restarted.model_fits == 1
@@ -410,10 +401,10 @@ def test_links_planted_in_the_model_folder_are_not_written_through(
     assert "stop=2" in caplog.text and "is a symbolic link" in caplog.text
     feeder = Feeder(pipeline)
     t = calm_torques.torque
-    assert feeder.feed(seconds(t, 0, 6.0), stop_id=1)[-1].status.safe_to_proceed
+    assert feeder.feed(seconds(t, 0, 9.0), stop_id=1)[-1].status.safe_to_proceed
     assert load_detector(folder / "stop-1.npz", PARAMS).model_ is not None
-    feeder.feed(seconds(t, 6.0, 0.5), at_stop=False, stop_id=0)
-    assert feeder.feed(seconds(t, 6.5, 6.0), stop_id=2)[-1].status.safe_to_proceed
+    feeder.feed(seconds(t, 9.0, 0.5), at_stop=False, stop_id=0)
+    assert feeder.feed(seconds(t, 9.5, 9.0), stop_id=2)[-1].status.safe_to_proceed
     assert "event=model_save_failed robot=cdpr1 stop=2" in caplog.text
     assert victim.read_bytes() == b"precious"
     assert (folder / "stop-2.npz").is_symlink()

@@ -857,15 +857,6 @@ class RobotPipeline:
         self.saves += 1
         _log.info("event=model_saved robot=%s stop=%d file=%s", self.robot, stop.stop_id, path)
 
-    def _remove_model_file(self, stop_id: int) -> None:
-        if self.models_dir is None:
-            return
-        try:
-            model_path(self.models_dir, self.robot, stop_id).unlink(missing_ok=True)
-        except OSError as error:
-            _log.error("event=model_remove_failed robot=%s stop=%d reason=%r", self.robot,
-                       stop_id, str(error))
-
     # ----------------------------------------------------------------- outputs
     def _counters(self) -> dict:
         return {

@@ -17,8 +17,10 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	@touch $(STAMP)
 
+# Two workers, whole files each (a file's servers and fixtures stay on one worker;
+# tests/tools/addresses.py gives each worker its own loopback addresses).
 test: install
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n 2 --dist loadfile
 
 fuzz: install
 	CDPR_FUZZ_RANDOM=1 $(BIN)/python -m pytest tests/fuzz tests/gateway/detector

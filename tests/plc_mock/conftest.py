@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime as dt
 import random
+import sys
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,6 +15,10 @@ import pytest
 
 from gateway.recordings import write_recording
 from plc_mock.process import MockProcess, MockStartError, start_mock
+
+# tests/tools on sys.path, as the other suites do (--import-mode=importlib)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+import addresses  # noqa: E402
 
 START = dt.datetime(2025, 3, 14, 8, 0, 0)
 
@@ -44,8 +49,8 @@ def mock_plc_recording(tmp_path: Path) -> Callable[..., MockRecording]:
 
 
 def _free_ips(count: int) -> list[str]:
-    # 127.0.0.20 and up, random so that engineers' test runs do not collide.
-    return [f"127.0.0.{x}" for x in random.sample(range(20, 251), count)]
+    # 127.0.0.200..250, random so that engineers' test runs do not collide
+    return random.sample(addresses.share(200, 250), count)
 
 
 @pytest.fixture

@@ -7,7 +7,6 @@ Helpers live in ``tests/tools`` (``rel_harness.py``, ``fault_proxy.py``), put on
 
 from __future__ import annotations
 
-import itertools
 import sys
 from pathlib import Path
 
@@ -15,9 +14,10 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 
+import addresses  # noqa: E402
 from rel_harness import calm_recording  # noqa: E402
 
-_ADDRESSES = itertools.cycle(f"127.0.0.{x}" for x in range(140, 166))
+_ADDRESSES = addresses.cycle(140, 165)
 
 
 @pytest.fixture(scope="session")

@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import contextlib
 import datetime
-import itertools
 import re
 import socket
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import addresses
 from asyncua import Client, ua
 from asyncua.crypto import cert_gen
 from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
@@ -34,7 +34,7 @@ PRODUCTION_CONFIG = REPO / "config" / "gateway.toml"
 OPERATOR_PASSWORD = "shift-lead-secret"
 VIEWER_PASSWORD = "hmi-secret"
 CLIENT_TIMEOUT_S = 5.0
-_ADDRESSES = itertools.cycle(f"127.0.0.{x}" for x in range(130, 135))
+_ADDRESSES = addresses.cycle(130, 134)
 
 
 def next_address() -> str:

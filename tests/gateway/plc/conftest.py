@@ -11,8 +11,9 @@ keep clear of the other test suites' mock PLCs.
 from __future__ import annotations
 
 import collections
-import itertools
 import struct
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -30,7 +31,11 @@ from gateway.plc.layout import (
     TORQUE_BUFFER,
 )
 
-_ADDRESSES = itertools.cycle(f"127.0.0.{x}" for x in range(60, 80))
+# tests/tools on sys.path, as the other suites do (--import-mode=importlib)
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tools"))
+import addresses  # noqa: E402
+
+_ADDRESSES = addresses.cycle(60, 75)  # 77, 78: test_against_mock
 DC_TICKS_PER_SAMPLE = 100_000  # 10 ms in 100 ns units
 
 

@@ -6,7 +6,6 @@ gateway); ports are asked from the OS.
 
 from __future__ import annotations
 
-import itertools
 import socket
 import struct
 import subprocess
@@ -22,13 +21,15 @@ from gateway.recordings import read_labels, read_recording
 # One ``cdpr-gateway run`` subprocess wrapper for every suite: tests/tools/rel_harness.py
 # (put on sys.path as tests/reliability/conftest.py does; --import-mode=importlib).
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tools"))
+import addresses  # noqa: E402
 from rel_harness import GatewayProcess  # noqa: E402
 
-_ADDRESSES = itertools.cycle(f"127.0.0.{x}" for x in range(100, 130))
+# 127.0.0.104 is test_run_command's own
+_ADDRESSES = addresses.cycle(105, 129)
 
 
 def next_address() -> str:
-    """A loopback address of this suite (127.0.0.100..129), round robin."""
+    """A loopback address of this suite (127.0.0.105..129), round robin."""
     return next(_ADDRESSES)
 
 

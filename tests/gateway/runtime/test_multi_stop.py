@@ -204,7 +204,7 @@ async def test_each_stop_gets_its_model_and_a_restart_reloads_and_trusts_them(
         for stop_id in (1, 2):
             assert model_path(models, "cdpr1", stop_id).is_file()
 
-        writes, robot, started = await _run_for(config, plc, 12.0, timeout_s=60)
+        writes, robot, started = await _run_for(config, plc, 20.0, timeout_s=60)
         assert sorted(robot.pipeline.stops) == [1, 2]
         assert not robot.pipeline.stops[1].on_probation  # checked at stop 1, trusted
         assert robot.pipeline.stops[2].on_probation  # not visited since: not trusted yet

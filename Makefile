@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test fuzz demo bench soak lint clean
+.PHONY: install node-clients test fuzz demo bench soak lint clean
 
 install: $(STAMP)
 
@@ -17,9 +17,23 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	@touch $(STAMP)
 
+# Independent ADS and OPC-UA clients (npm's ads-client v2 and v1, node-opcua-client)
+# that tests drive as black boxes, pinned by tests/node/package-lock.json. Without
+# node or npm (or the registry) those tests skip and say why.
+NODE_DIR := tests/node
+NODE_STAMP := $(NODE_DIR)/node_modules/.installed
+
+node-clients: $(NODE_STAMP)
+
+$(NODE_STAMP): $(NODE_DIR)/package.json $(NODE_DIR)/package-lock.json
+	@if command -v npm >/dev/null 2>&1; then \
+	  npm ci --prefix $(NODE_DIR) --no-audit --no-fund --loglevel=error && touch $@ \
+	  || echo "node-clients: npm ci failed; the interop tests will skip"; \
+	else echo "node-clients: npm not found; the interop tests will skip"; fi
+
 # Two workers, whole files each (a file's servers and fixtures stay on one worker;
 # tests/tools/addresses.py gives each worker its own loopback addresses).
-test: install
+test: install node-clients
 	$(BIN)/python -m pytest -n 2 --dist loadfile
 
 fuzz: install
@@ -39,4 +53,4 @@ lint: install
 	$(BIN)/ruff check gateway plc_mock tests benchmarks
 
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache
+	rm -rf $(VENV) build *.egg-info .pytest_cache $(NODE_DIR)/node_modules

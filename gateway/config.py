@@ -48,6 +48,8 @@ from pydantic import (
     model_validator,
 )
 
+from gateway.detector.params import DEFAULT_METHOD, DEFAULTS, METHODS, check_value
+
 __all__ = [
     "ConfigError",
     "DetectorConfig",
@@ -304,28 +306,37 @@ class OpcUaConfig(_Section):
 
 
 class DetectorConfig(_Section):
-    """``[detector]``: the method and its parameters (paper section 4; INTERFACES.md section 2)."""
+    """``[detector]``: the method and its parameters (paper section 4; docs/INTERFACES.md
+    section 5). Names, defaults and bounds are the detector's own
+    (:class:`gateway.detector.DetectorParams`); this only says where they go in the file."""
 
-    method: Literal["adaptive", "paper", "no-update", "power"] = "adaptive"
-    M: Annotated[int, Field(ge=1, le=100)] = 5
-    S: Annotated[int, Field(ge=1, le=100_000)] = 100
-    gamma: Annotated[FiniteFloat, Field(gt=0.0, lt=1.0)] = 0.25
-    K_max: Annotated[int, Field(ge=1, le=20)] = 5
+    method: Literal[METHODS] = DEFAULT_METHOD  # type: ignore[valid-type]
+    M: int = DEFAULTS["M"]
+    S: int = DEFAULTS["S"]
+    gamma: FiniteFloat = DEFAULTS["gamma"]
+    K_max: int = DEFAULTS["K_max"]
     #: C of the paper, in seconds of anomaly-free data at a stop never seen before.
-    calibration_s: Annotated[FiniteFloat, Field(gt=0.0, le=3600.0)] = 10.0
-    #: Extra parameters of the chosen method (``[detector.params]``). Checked here for
-    #: shape (identifier keys, finite scalar values); the method refuses names it lacks.
+    calibration_s: FiniteFloat = DEFAULTS["calibration_s"]
+    #: The other parameters of the chosen method (``[detector.params]``), each checked
+    #: here against the detector's table: name, type and bounds.
     params: dict[Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")], ParamValue] = {}
+
+    @field_validator("M", "S", "gamma", "K_max", "calibration_s")
+    @classmethod
+    def _in_bounds(cls, value: Any, info: ValidationInfo) -> Any:
+        check_value(info.field_name, value)
+        return value
 
     @field_validator("params")
     @classmethod
-    def _no_shadowing(cls, value: dict[str, Any]) -> dict[str, Any]:
-        named = {"method", "M", "S", "gamma", "K_max", "calibration_s"}
-        shadowed = sorted(named & value.keys())
+    def _known_and_in_bounds(cls, value: dict[str, Any]) -> dict[str, Any]:
+        shadowed = sorted(value.keys() & (cls.model_fields.keys() - {"params"}))
         if shadowed:
             raise ValueError(
                 f"{', '.join(shadowed)} belong(s) in [detector] itself, not in [detector.params]"
             )
+        for name, item in value.items():
+            check_value(name, item)
         return value
 
 

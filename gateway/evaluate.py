@@ -55,13 +55,17 @@ def evaluate_recording(
     defaults to the recording's. ``progress(n)`` is called with the number
     of samples done after each step (then the batch is fed in steps, which
     gives the same verdicts as one call). Raises ValueError for a bad
-    parameter.
+    parameter or a calibration longer than the records.
     """
     from gateway.detector import Detector, params_for
     from gateway.scoring import flag_intervals, score_flags
 
     overrides = dict(overrides or {})
     overrides.setdefault("calibration_s", calibration_s)
+    recorded_s = float(time_s[-1] - time_s[0]) if time_s.shape[0] else 0.0
+    if float(overrides["calibration_s"]) > recorded_s:
+        raise ValueError(f"calibration_s={overrides['calibration_s']} s is longer than the "
+                         f"recording's records ({recorded_s:.2f} s): nothing would be judged")
     results = []
     for method in methods:
         params = params_for(method, **overrides)
@@ -215,10 +219,10 @@ class _EvaluateCommand(click.Command):
     (the detector's imports are too heavy for every CLI start)."""
 
     def format_epilog(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
-        from gateway.detector import PARAM_HELP
+        from gateway.detector import PARAMETERS
 
         with formatter.section("Detector parameters (--set NAME=VALUE, see docs/DETECTOR.md)"):
-            formatter.write_dl(list(PARAM_HELP.items()))
+            formatter.write_dl(list(PARAMETERS.items()))
 
 
 @click.command("evaluate", cls=_EvaluateCommand)
@@ -265,14 +269,17 @@ def evaluate_command(recording: Path, labels: Path | None, methods: tuple[str, .
     to_stdout = json_out == "-"
     show_progress = sys.stdout.isatty() and not to_stdout and rec.torque.shape[0] > 2 * \
         _PROGRESS_STEP
-    if show_progress:
-        with click.progressbar(length=rec.torque.shape[0] * len(chosen),
-                               label=f"evaluating {recording.name}") as bar:
+    try:
+        if show_progress:
+            with click.progressbar(length=rec.torque.shape[0] * len(chosen),
+                                   label=f"evaluating {recording.name}") as bar:
+                results = evaluate_recording(rec.time_s, rec.torque, rec.calibration_s, truth,
+                                             chosen, overrides, progress=bar.update)
+        else:
             results = evaluate_recording(rec.time_s, rec.torque, rec.calibration_s, truth,
-                                         chosen, overrides, progress=bar.update)
-    else:
-        results = evaluate_recording(rec.time_s, rec.torque, rec.calibration_s, truth, chosen,
-                                     overrides)
+                                         chosen, overrides)
+    except ValueError as error:
+        raise click.ClickException(f"{recording}: {error}") from None
     for r in results:
         if r.fault is not None:
             raise click.ClickException(f"{recording}: method {r.method}: {r.fault}")

@@ -39,8 +39,13 @@ if TYPE_CHECKING:  # the reader pulls in numpy: imported where a task runs, not 
 
 _Labels = list[tuple[float, float]]
 
-__all__ = ["LOCAL_CLUSTER_CONFIG", "SweepResult", "evaluate_points", "local_client",
-           "parse_grid", "plan_tasks", "slowest_first", "sweep", "sweep_command", "sweep_json"]
+__all__ = ["LOCAL_CLUSTER_CONFIG", "MAX_GRID_POINTS", "SweepResult", "evaluate_points",
+           "local_client", "parse_grid", "plan_tasks", "slowest_first", "sweep", "sweep_command",
+           "sweep_json"]
+
+#: The most grid points one sweep takes: each is at least one evaluation of every
+#: recording, so more than this is a typo in an axis, not a study.
+MAX_GRID_POINTS = 100_000
 
 #: Dask settings of the local cluster (docs/SWEEP.md, "Cluster settings", has
 #: the measurements). Dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536 in its
@@ -93,7 +98,8 @@ def parse_grid(specs: Sequence[str], fixed: Mapping[str, object] | None = None
     checked like ``--set`` (:func:`gateway.detector.parse_assignment`).
     Raises ValueError naming the spec and the reason: no ``=``, an empty
     value, an unknown name (the message lists the known ones), a bad type,
-    a name given twice, or a name also fixed with ``--set``.
+    a name given twice, a name also fixed with ``--set``, or more than
+    :data:`MAX_GRID_POINTS` points (checked before the grid is built).
     """
     from gateway.detector import parse_assignment
 
@@ -115,6 +121,10 @@ def parse_grid(specs: Sequence[str], fixed: Mapping[str, object] | None = None
         if len(set(values)) != len(values):
             raise ValueError(f"--param {spec!r}: a value is listed twice")
         axes[name] = values
+    points = math.prod(len(values) for values in axes.values())
+    if points > MAX_GRID_POINTS:
+        raise ValueError(f"the grid has {points} points, more than {MAX_GRID_POINTS}: "
+                         "split it into several sweeps")
     names = list(axes)
     return [{**fixed, **dict(zip(names, combo, strict=True))}
             for combo in itertools.product(*axes.values())]
@@ -195,8 +205,11 @@ def evaluate_points(recording: str, method: str, points: Sequence[Mapping[str, o
     results = []
     for point in points:
         overrides = dict(point)
-        [result] = evaluate_recording(rec.time_s, rec.torque, rec.calibration_s, truth,
-                                      [method], overrides)
+        try:
+            [result] = evaluate_recording(rec.time_s, rec.torque, rec.calibration_s, truth,
+                                          [method], overrides)
+        except ValueError as error:
+            raise ValueError(f"{recording}: {error}") from None
         calibration_s = float(overrides.get("calibration_s", rec.calibration_s))
         document = evaluation_json(recording, int(rec.torque.shape[0]), float(rec.duration_s),
                                    calibration_s, [result])
@@ -312,10 +325,10 @@ class _SweepCommand(click.Command):
     """Lists the detector parameters in --help, imported only when shown."""
 
     def format_epilog(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
-        from gateway.detector import PARAM_HELP
+        from gateway.detector import PARAMETERS
 
         with formatter.section("Detector parameters (--param / --set, see docs/DETECTOR.md)"):
-            formatter.write_dl(list(PARAM_HELP.items()))
+            formatter.write_dl(list(PARAMETERS.items()))
 
 
 @click.command("sweep", cls=_SweepCommand)

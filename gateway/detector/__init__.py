@@ -72,7 +72,7 @@ from gateway.detector.modelfile import FORMAT_VERSION, load_detector, save_detec
 from gateway.detector.params import (
     DEFAULT_METHOD,
     METHODS,
-    PARAM_HELP,
+    PARAMETERS,
     DetectorParams,
     params_for,
     parse_assignment,
@@ -91,7 +91,7 @@ __all__ = [
     "METHODS",
     "ModelFileError",
     "NormModel",
-    "PARAM_HELP",
+    "PARAMETERS",
     "RefitRequest",
     "RoughnessModel",
     "OnsetModel",

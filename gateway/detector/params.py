@@ -10,13 +10,17 @@ in one place.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 __all__ = [
     "METHODS",
     "DEFAULT_METHOD",
+    "Bounds",
+    "DEFAULTS",
     "DetectorParams",
-    "PARAM_HELP",
+    "PARAMETERS",
+    "check_value",
     "params_for",
     "parse_assignment",
 ]
@@ -27,39 +31,116 @@ DEFAULT_METHOD = "adaptive"
 
 
 @dataclass(frozen=True)
+class Bounds:
+    """What values a parameter takes: a number within ``[low, high]`` (an end in
+    ``open_ends`` excluded), or one of ``choices``. Every bound is finite."""
+
+    low: float | None = None
+    high: float | None = None
+    open_ends: str = ""  # "low", "high" or "low high"
+    choices: tuple[str, ...] = ()
+
+    def problem(self, name: str, kind: type, value: object) -> str | None:
+        """Why ``value`` is not a valid ``name`` of type ``kind``; None when it is."""
+        if kind is str:
+            if value not in self.choices:
+                return f"{name} must be one of {', '.join(map(repr, self.choices))}, got {value!r}"
+            return None
+        if isinstance(value, bool) or not isinstance(value, int | float) or (
+                kind is int and not isinstance(value, int)):
+            return f"{name} must be {'an integer' if kind is int else 'a number'}, got {value!r}"
+        if not math.isfinite(value):
+            return f"{name} must be finite, got {value!r}"
+        low_open, high_open = "low" in self.open_ends, "high" in self.open_ends
+        if self.low is not None and (value <= self.low if low_open else value < self.low):
+            sign = ">" if low_open else ">="
+            return f"{name} must be {sign} {_number(self.low)}, got {value!r}"
+        if self.high is not None and (value >= self.high if high_open else value > self.high):
+            sign = "<" if high_open else "<="
+            return f"{name} must be {sign} {_number(self.high)}, got {value!r}"
+        return None
+
+    def describe(self) -> str:
+        if self.choices:
+            return " | ".join(self.choices)
+        left = "(" if "low" in self.open_ends else "["
+        right = ")" if "high" in self.open_ends else "]"
+        return f"{left}{_number(self.low)}, {_number(self.high)}{right}"
+
+
+def _number(value: float | None) -> str:
+    return str(int(value)) if value is not None and float(value).is_integer() else f"{value:g}"
+
+
+def _param(default: object, help: str, *, low: float | None = None, high: float | None = None,
+           open_ends: str = "", choices: tuple[str, ...] = (), tunable: bool = True):
+    """A DetectorParams field: its default, bounds and one line of help, declared once."""
+    bounds = Bounds(low, high, open_ends, choices)
+    return field(default=default, metadata={"bounds": bounds, "help": help, "tunable": tunable})
+
+
+@dataclass(frozen=True)
 class DetectorParams:
-    """Parameters of one detector. Times are in seconds of signal time."""
+    """Parameters of one detector. Times are in seconds of signal time.
+
+    Each field declares its default, its bounds (all finite) and its help
+    once; ``--set``, ``--help``, ``[detector]`` and ``[detector.params]``
+    all read them from here (:data:`PARAMETERS`).
+    """
 
     # --- the paper's parameters (section 4) ---
-    M: int = 5  # samples per window
-    S: int = 100  # moving-average length, samples
-    gamma: float = 0.25  # update band (1 - gamma, 1)
-    K_max: int = 5  # largest number of mixture components tried by BIC
+    M: int = _param(5, "samples per window", low=1, high=100)
+    S: int = _param(100, "moving-average length in samples", low=1, high=100_000)
+    gamma: float = _param(0.25, "update band (1-gamma, 1) of the moving average",
+                          low=0, high=1, open_ends="low high")
+    K_max: int = _param(5, "largest number of GMM components tried by BIC", low=1, high=20)
     # --- shared ---
-    calibration_s: float = 10.0  # length of the anomaly-free calibration at the start
-    sample_rate_hz: float = 100.0
-    random_state: int = 0  # seed of every GMM fit (reproducible verdicts)
-    max_iter: int = 100  # EM iterations of the calibration fit
-    bic_search: str = "greedy"  # "greedy": stop at the first K that does not lower BIC; "full"
-    refit_max_iter: int = 10  # EM iterations of a model update (K > 1 trials only need to lose)
-    reg_covar: float = 1e-6  # covariance regularisation, relative to the data variance
-    refit_holdoff_s: float = 60.0  # least time between two model updates
-    stuck_s: float = 1.0  # identical torque vectors for this long = frozen feed = FAULT
+    calibration_s: float = _param(
+        10.0, "calibration length in s (evaluate: the recording's Calibracion header)",
+        low=0, high=3600, open_ends="low")
+    sample_rate_hz: float = _param(100.0, "samples per second", low=0, high=100_000,
+                                   open_ends="low", tunable=False)
+    random_state: int = _param(0, "seed of the GMM fits (reproducible verdicts)",
+                               low=0, high=2**32 - 1)
+    max_iter: int = _param(100, "EM iterations of the calibration fit", low=1, high=10_000)
+    bic_search: str = _param("greedy", "calibration K search: 'greedy' (stop at the first K "
+                             "that does not lower BIC) or 'full'", choices=("greedy", "full"))
+    refit_max_iter: int = _param(10, "EM iterations of a model update (K > 1 trials only "
+                                 "need to lose)", low=1, high=10_000)
+    reg_covar: float = _param(1e-6, "covariance regularisation relative to the data variance",
+                              low=0, high=1, open_ends="low")
+    refit_holdoff_s: float = _param(60.0, "least time between model updates in s",
+                                    low=0, high=86_400)
+    stuck_s: float = _param(1.0, "identical samples for this long mean a frozen feed: FAULT",
+                            low=0, high=3600, open_ends="low")
     # --- the adaptive method (see docs/DETECTOR.md for the measurements) ---
-    threshold_mode: str = "in-sample"  # "in-sample" (paper) or "held-out"
-    threshold_scale: float = 1.0  # multiplies the threshold
-    calm_window_s: float = 1.0  # high-pass: deviation from the trailing mean of this length
-    calm_average_s: float = 2.0  # roughness = mean whitened deviation power over this length
-    calm_factor: float = 1.0  # calm while roughness <= calm_factor x the calibrated limit
-    rebaseline_calm_s: float = 20.0  # calm this long during an anomaly -> re-baseline
-    guard_s: float = 30.0  # no drift update on data closer than this to an anomaly
-    drift_confirm_s: float = 5.0  # in the update band this long before a drift update
-    fast_S: int = 0  # also flag when the average of the last fast_S samples > 1 (0: off)
-    onset_threshold: float = 0.0  # onset test: flag when its whitened step > this (0: off)
-    onset_s: float = 0.75  # onset test: length of the recent mean
-    onset_reference_s: float = 10.0  # onset test: length of the reference mean just before it
-    # which behaviours are on; set by the method, not meant for --set
-    method: str = field(default="adaptive")
+    threshold_mode: str = _param("in-sample", "'held-out' (adaptive) or 'in-sample' (the "
+                                 "paper) threshold", choices=("in-sample", "held-out"))
+    threshold_scale: float = _param(1.0, "factor on the threshold", low=0, high=1000,
+                                    open_ends="low")
+    calm_window_s: float = _param(1.0, "adaptive: high-pass length of the calm test in s",
+                                  low=0, high=600, open_ends="low")
+    calm_average_s: float = _param(2.0, "adaptive: averaging length of the roughness in s",
+                                   low=0, high=600, open_ends="low")
+    calm_factor: float = _param(1.0, "adaptive: calm while roughness <= factor x its "
+                                "calibrated limit", low=0, high=1000, open_ends="low")
+    rebaseline_calm_s: float = _param(20.0, "adaptive: calm this long while raised -> "
+                                      "re-baseline, s", low=0, high=3600)
+    guard_s: float = _param(30.0, "adaptive: no drift update within this long of an "
+                            "anomaly, s", low=0, high=3600)
+    drift_confirm_s: float = _param(5.0, "adaptive: in the update band this long before a "
+                                    "drift update, s", low=0, high=3600)
+    fast_S: int = _param(0, "also flag when the mean of the last fast_S samples > 1 (0 = off)",
+                         low=0, high=100_000)
+    onset_threshold: float = _param(0.0, "onset test: flag when the whitened step of the "
+                                    "torque differences exceeds this (0 = off)",
+                                    low=0, high=1000)
+    onset_s: float = _param(0.75, "onset test: length of the recent mean in s",
+                            low=0, high=600, open_ends="low")
+    onset_reference_s: float = _param(10.0, "onset test: length of the reference mean before "
+                                      "it in s", low=0, high=3600, open_ends="low")
+    # which behaviours are on; set by the method, not by --set
+    method: str = _param("adaptive", "detector method", choices=METHODS, tunable=False)
 
     # ------------------------------------------------------------------ derived
     @property
@@ -78,41 +159,9 @@ class DetectorParams:
         return self.method != "power"
 
     def __post_init__(self) -> None:
-        problems = []
-        if self.method not in METHODS:
-            problems.append(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
-        if self.fast_S < 0:
-            problems.append(f"fast_S must be >= 0, got {self.fast_S}")
-        if not self.onset_threshold >= 0:
-            problems.append(f"onset_threshold must be >= 0, got {self.onset_threshold}")
-        for name in ("M", "S", "K_max", "max_iter", "refit_max_iter"):
-            if getattr(self, name) < 1:
-                problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not 0.0 < self.gamma < 1.0:
-            problems.append(f"gamma must lie in (0, 1), got {self.gamma}")
-        if self.bic_search not in ("greedy", "full"):
-            problems.append(f"bic_search must be 'greedy' or 'full', got {self.bic_search!r}")
-        if self.threshold_mode not in ("in-sample", "held-out"):
-            problems.append(
-                f"threshold_mode must be 'in-sample' or 'held-out', got {self.threshold_mode!r}"
-            )
-        for name in (
-            "calibration_s",
-            "sample_rate_hz",
-            "reg_covar",
-            "threshold_scale",
-            "calm_window_s",
-            "calm_average_s",
-            "calm_factor",
-            "stuck_s",
-            "onset_s",
-            "onset_reference_s",
-        ):
-            if not getattr(self, name) > 0:
-                problems.append(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("refit_holdoff_s", "rebaseline_calm_s", "guard_s", "drift_confirm_s"):
-            if getattr(self, name) < 0:
-                problems.append(f"{name} must be >= 0, got {getattr(self, name)}")
+        problems = [problem for name, spec in _FIELDS.items()
+                    if (problem := spec.metadata["bounds"].problem(
+                        name, _KINDS[name], getattr(self, name))) is not None]
         if problems:
             raise ValueError("; ".join(problems))
 
@@ -120,34 +169,9 @@ class DetectorParams:
         return dataclasses.asdict(self)
 
 
-#: One line of help per tunable parameter (``--set`` names), shown by --help.
-PARAM_HELP: dict[str, str] = {
-    "M": "samples per window (5)",
-    "S": "moving-average length in samples (100)",
-    "gamma": "update band (1-gamma, 1) of the moving average (0.25)",
-    "K_max": "largest number of GMM components tried by BIC (5)",
-    "calibration_s": "calibration length in s (default: the recording's Calibracion header)",
-    "random_state": "seed of the GMM fits (0)",
-    "max_iter": "EM iterations of the calibration fit (100)",
-    "bic_search": "calibration K search: 'greedy' (stop when BIC stops falling) or 'full'",
-    "refit_max_iter": "EM iterations of a model update (10)",
-    "reg_covar": "covariance regularisation relative to the data variance (1e-6)",
-    "refit_holdoff_s": "least time between model updates in s (60)",
-    "stuck_s": "identical samples for this long mean a frozen feed: FAULT (1.0)",
-    "threshold_mode": "'held-out' (adaptive) or 'in-sample' (the paper) threshold",
-    "threshold_scale": "factor on the threshold (1.0)",
-    "calm_window_s": "adaptive: high-pass length of the calm test in s (1.0)",
-    "calm_average_s": "adaptive: averaging length of the roughness in s (2.0)",
-    "calm_factor": "adaptive: calm while roughness <= factor x its calibrated limit (1.0)",
-    "rebaseline_calm_s": "adaptive: calm this long while raised -> re-baseline, s (20)",
-    "guard_s": "adaptive: no drift update within this long of an anomaly, s (30)",
-    "drift_confirm_s": "adaptive: in the update band this long before a drift update, s (5)",
-    "fast_S": "also flag when the mean of the last fast_S samples > 1 (adaptive 25; 0 = off)",
-    "onset_threshold": "onset test: flag when the whitened step of the torque differences "
-                       "exceeds this (adaptive 5.0; 0 = off)",
-    "onset_s": "onset test: length of the recent mean in s (0.75)",
-    "onset_reference_s": "onset test: length of the reference mean before it in s (10)",
-}
+_FIELDS = {f.name: f for f in dataclasses.fields(DetectorParams)}
+_KINDS: dict[str, type] = {name: {"int": int, "float": float, "str": str}[f.type]
+                           for name, f in _FIELDS.items()}
 
 #: Per-method defaults that differ from the dataclass defaults. The adaptive
 #: values are justified in docs/DETECTOR.md.
@@ -159,6 +183,32 @@ _METHOD_DEFAULTS: dict[str, dict[str, object]] = {
 }
 
 
+def _help_line(name: str) -> str:
+    spec = _FIELDS[name]
+    own = "; ".join(f"{method} {values[name]}" for method, values in _METHOD_DEFAULTS.items()
+                    if name in values)
+    default = f"default {spec.default}" + (f"; {own}" if own else "")
+    return f"{spec.metadata['help']} ({default}; {spec.metadata['bounds'].describe()})"
+
+
+#: Every field's default (before a method's own defaults, :func:`params_for`).
+DEFAULTS: dict[str, object] = {name: spec.default for name, spec in _FIELDS.items()}
+
+#: The tunable parameters (``--set`` / ``--param`` / ``[detector.params]`` names), each
+#: with one line of help, its default(s) and bounds, in declaration order.
+PARAMETERS: dict[str, str] = {name: _help_line(name) for name, spec in _FIELDS.items()
+                              if spec.metadata["tunable"]}
+
+
+def check_value(name: str, value: object) -> None:
+    """Raise ValueError unless ``value`` is a valid value of the tunable ``name``."""
+    if name not in PARAMETERS:
+        raise ValueError(f"unknown detector parameter {name!r}; known: {', '.join(PARAMETERS)}")
+    problem = _FIELDS[name].metadata["bounds"].problem(name, _KINDS[name], value)
+    if problem is not None:
+        raise ValueError(problem)
+
+
 def params_for(method: str, **overrides: object) -> DetectorParams:
     """The parameters of ``method`` with ``overrides`` applied.
 
@@ -166,10 +216,10 @@ def params_for(method: str, **overrides: object) -> DetectorParams:
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-    unknown = sorted(set(overrides) - set(PARAM_HELP))
+    unknown = sorted(set(overrides) - set(PARAMETERS))
     if unknown:
         raise ValueError(
-            f"unknown detector parameter(s) {', '.join(unknown)}; known: {', '.join(PARAM_HELP)}"
+            f"unknown detector parameter(s) {', '.join(unknown)}; known: {', '.join(PARAMETERS)}"
         )
     values = {**_METHOD_DEFAULTS[method], **overrides, "method": method}
     return DetectorParams(**values)
@@ -184,9 +234,9 @@ def parse_assignment(text: str) -> tuple[str, object]:
     name, raw = name.strip(), raw.strip()
     if not sep or not name:
         raise ValueError(f"expected NAME=VALUE, got {text!r}")
-    if name not in PARAM_HELP:
-        raise ValueError(f"unknown detector parameter {name!r}; known: {', '.join(PARAM_HELP)}")
-    kind = {f.name: f.type for f in dataclasses.fields(DetectorParams)}[name]
+    if name not in PARAMETERS:
+        raise ValueError(f"unknown detector parameter {name!r}; known: {', '.join(PARAMETERS)}")
+    kind = _FIELDS[name].type
     try:
         if kind == "int":
             number = float(raw)

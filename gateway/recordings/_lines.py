@@ -11,10 +11,12 @@ import datetime as dt
 import math
 import re
 from pathlib import Path
+from typing import BinaryIO
 
 from .errors import RecordingError
 
-__all__ = ["decode", "is_record_line", "parse_header_line", "parse_record_line", "start_datetime"]
+__all__ = ["MAX_LINE_BYTES", "bounded_lines", "decode", "is_record_line", "parse_header_line",
+           "parse_record_line", "start_datetime"]
 
 NUMBER = r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?"
 _STARTTIME_KEY = re.compile(r"(?<!\w)starttime(?!\w)")
@@ -30,6 +32,29 @@ _HEADER_NUMBER = re.compile(rf"^({NUMBER})\s*s?$")
 # header key (case-folded, accents dropped) -> Recording field
 NUMERIC_HEADERS = {"tiempo": "duration_s", "calibracion": "calibration_s", "sync": "sync_s"}
 IGNORED_HEADERS = {"label", "undetected"}
+
+
+#: The longest header, label or record line read (a record is about 200 bytes).
+MAX_LINE_BYTES = 64 << 10
+
+
+def bounded_lines(path: Path, handle: BinaryIO, hasher=None):
+    """Yield ``(line_number, raw)`` for each line of ``handle`` (from its position on,
+    numbered from 1), reading at most :data:`MAX_LINE_BYTES` + 1 bytes per line, so a
+    file without line ends costs one bounded read, not the whole file in memory.
+
+    Raises RecordingError for a line longer than :data:`MAX_LINE_BYTES`.
+    """
+    number = 0
+    while raw := handle.readline(MAX_LINE_BYTES + 1):
+        number += 1
+        if hasher is not None:
+            hasher.update(raw)
+        if len(raw) > MAX_LINE_BYTES:
+            raise RecordingError(
+                path, number, f"line longer than {MAX_LINE_BYTES} bytes (not a text file?)"
+            )
+        yield number, raw
 
 
 def decode(raw: bytes) -> str:

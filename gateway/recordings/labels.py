@@ -6,7 +6,7 @@
     Anomalía 1. Time: 00:10:00-00:20:00 h
     Anomalía 2. Time: 00:30:00-00:40:00 h
 
-UTF-8 or Latin-1, "Anomalía" or "Anomalia", ``HH:MM:SS`` with optional
+Each line UTF-8 or Latin-1 (at most 64 KiB), "Anomalía" or "Anomalia", ``HH:MM:SS`` with optional
 fractional seconds and hours past 23. The seconds are computed from the
 decimal digits in one ``float()`` (``"HH:MM:SS.ff"`` -> ``float("<total>.ff")``),
 so they are exact and ``write_labels`` round-trips any float.
@@ -17,6 +17,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+from ._lines import bounded_lines, decode
 from .errors import RecordingError
 
 __all__ = ["read_labels"]
@@ -39,26 +40,25 @@ def read_labels(path: str | Path) -> list[tuple[float, float]]:
     OSError if the file cannot be read.
     """
     path = Path(path)
-    raw = Path(path).read_bytes()
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError:
-        text = raw.decode("latin-1")
-    intervals: list[tuple[float, float]] = []
-    for number, line in enumerate(text.lstrip("\ufeff").splitlines(), start=1):
-        if not line.strip() or _TITLE.match(line):
-            continue
-        match = _LABEL.match(line)
-        if match is None:
-            raise RecordingError(path, number, f"not a label line: {_EXPECTED}", line)
-        start_s = _seconds(path, number, line, *match.group(2, 3, 4, 5))
-        end_s = _seconds(path, number, line, *match.group(6, 7, 8, 9))
-        if not end_s > start_s:
-            raise RecordingError(
-                path, number, f"interval end {end_s!r} s is not after its start {start_s!r} s", line
-            )
-        intervals.append((start_s, end_s))
-    return intervals
+    with open(path, "rb") as handle:
+        return [interval for number, raw in bounded_lines(path, handle)
+                if (interval := _interval(path, number, decode(raw))) is not None]
+
+
+def _interval(path: Path, number: int, line: str) -> tuple[float, float] | None:
+    """The interval of one label line; None for a blank line or the title."""
+    if not line.strip() or _TITLE.match(line):
+        return None
+    match = _LABEL.match(line)
+    if match is None:
+        raise RecordingError(path, number, f"not a label line: {_EXPECTED}", line)
+    start_s = _seconds(path, number, line, *match.group(2, 3, 4, 5))
+    end_s = _seconds(path, number, line, *match.group(6, 7, 8, 9))
+    if not end_s > start_s:
+        raise RecordingError(
+            path, number, f"interval end {end_s!r} s is not after its start {start_s!r} s", line
+        )
+    return start_s, end_s
 
 
 def _seconds(

@@ -107,7 +107,7 @@ def _parse(path: Path, hasher) -> cache.CachedValues:
         file_bytes = os.fstat(handle.fileno()).st_size
         output = _Output()
         last_time = (-np.inf, 0)  # (time_s, line) of the previous block's last record
-        for block in _blocks(handle, first_record, line_number, hasher):
+        for block in _blocks(path, handle, first_record, line_number, hasher):
             time_s, torque, record_line = _parse_block(path, block)
             _check_increasing(path, block, time_s, record_line, last_time)
             if time_s.shape[0]:
@@ -165,9 +165,7 @@ def _read_header(path: Path, handle: BinaryIO, hasher) -> tuple[dict[str, float]
     seen_on: dict[str, int] = {}
     line_number = 0
     first_record = b""
-    for raw in handle:
-        hasher.update(raw)
-        line_number += 1
+    for line_number, raw in _lines.bounded_lines(path, handle, hasher):  # noqa: B007
         if _lines.is_record_line(raw):
             first_record = raw
             break
@@ -210,11 +208,12 @@ class _Block:
         return self.buffer[line_start:line_end].tobytes()
 
 
-def _blocks(handle: BinaryIO, first_record: bytes, line_number: int, hasher):
+def _blocks(path: Path, handle: BinaryIO, first_record: bytes, line_number: int, hasher):
     """Yield the records as ``_Block``s, from ``first_record`` (on line ``line_number``) on.
 
     One buffer is reused (read into, no copies of the text); a line longer
-    than it grows it. A final line without ``\\n`` gets one.
+    than it grows it up to ``MAX_LINE_BYTES``, and is refused beyond that
+    and the buffer's size. A final line without ``\\n`` gets one.
     """
     capacity = max(_BLOCK_BYTES, 2 * len(first_record))
     buffer = np.zeros(capacity + PAD + 1, dtype=np.uint8)
@@ -237,6 +236,9 @@ def _blocks(handle: BinaryIO, first_record: bytes, line_number: int, hasher):
             return
         cut = _after_last_newline(buffer, filled)
         if cut == 0:  # one line longer than the buffer
+            if capacity >= _lines.MAX_LINE_BYTES:  # no record is this long
+                raise RecordingError(path, line_number, f"line longer than {capacity} bytes "
+                                     "(not a text file?)")
             capacity *= 2
             buffer = np.concatenate((buffer, np.zeros(capacity - buffer.shape[0] + PAD + 1,
                                                       dtype=np.uint8)))

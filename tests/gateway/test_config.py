@@ -122,11 +122,12 @@ def test_detector_params_and_users_are_accepted(tmp_path: Path) -> None:
     config = load_config(
         write(
             tmp_path,
-            "[detector]\ncalibration_s = 12\n[detector.params]\nreg_scale = 1e-3\nseed = 7\n"
+            "[detector]\ncalibration_s = 12\n[detector.params]\nreg_covar = 1e-3\n"
+            'random_state = 7\nbic_search = "full"\n'
             f'[[opcua.users]]\nname = "op"\nrole = "operator"\npassword_hash = "{OPERATOR_HASH}"\n',
         )
     )
-    assert config.detector.params == {"reg_scale": 1e-3, "seed": 7}
+    assert config.detector.params == {"reg_covar": 1e-3, "random_state": 7, "bic_search": "full"}
     assert config.detector.calibration_s == 12.0
     assert config.opcua.users[0].role == "operator"
     assert OPERATOR_HASH not in repr(config.opcua.users[0])
@@ -171,7 +172,20 @@ BAD_INPUTS = [
     pytest.param(
         "[[robots]]\npoll_interval_s = 6.0\n", "robots[0].poll_interval_s", "2.5", id="slow-poll"
     ),
-    pytest.param("[detector]\ngamma = 1.5\n", "detector.gamma", "less than 1", id="gamma-range"),
+    pytest.param("[detector]\ngamma = 1.5\n", "detector.gamma", "gamma must be < 1",
+                 id="gamma-range"),
+    pytest.param("[detector]\nM = 101\n", "detector.M", "M must be <= 100", id="M-range"),
+    # What `run` would die on later is refused here: every bound is finite.
+    pytest.param("[detector.params]\nguard_s = 1e308\n", "detector.params",
+                 "guard_s must be <= 3600", id="huge-time"),
+    pytest.param("[detector.params]\nrandom_state = -1\n", "detector.params",
+                 "random_state must be >= 0", id="negative-seed"),
+    pytest.param("[detector.params]\nfast_S = 2.5\n", "detector.params",
+                 "fast_S must be an integer", id="float-for-int-param"),
+    pytest.param("[detector.params]\nbic_search = 'best'\n", "detector.params",
+                 "bic_search must be one of", id="bad-choice-param"),
+    pytest.param("[detector.params]\nreg_scale = 1e-3\n", "detector.params",
+                 "unknown detector parameter 'reg_scale'", id="unknown-param"),
     pytest.param("[detector]\nM = true\n", "detector.M", "valid integer", id="bool-for-int"),
     pytest.param(
         "[detector]\ncalibration_s = true\n",

@@ -76,7 +76,10 @@ def test_table_set_and_plot(recording, tmp_path):
     [
         ("Q=3", "unknown detector parameter 'Q'"),
         ("S=abc", "S needs a int value"),
-        ("gamma=1.5", "gamma must lie in (0, 1)"),
+        ("gamma=1.5", "gamma must be < 1"),
+        ("calibration_s=inf", "calibration_s must be finite"),
+        ("guard_s=1e308", "guard_s must be <= 3600"),
+        ("random_state=-1", "random_state must be >= 0"),
         ("M", "expected NAME=VALUE"),
     ],
 )
@@ -87,12 +90,12 @@ def test_bad_set_is_a_clear_usage_error(recording, assignment, message):
 
 
 def test_help_lists_every_parameter():
-    from gateway.detector import PARAM_HELP
+    from gateway.detector import PARAMETERS
 
     done = gateway("evaluate", "--help")
     assert done.returncode == 0
     flat = " ".join(done.stdout.split())
-    for name in PARAM_HELP:
+    for name in PARAMETERS:
         assert name in flat, name
     assert "REC.log beside REC.csv" in flat
 
@@ -103,3 +106,10 @@ def test_unreadable_recording_is_a_clear_error(tmp_path):
     done = gateway("evaluate", str(bad))
     assert done.returncode == 1
     assert "bad.csv" in done.stderr
+
+
+def test_a_calibration_longer_than_the_records_is_one_line_error(recording):
+    done = gateway("evaluate", str(recording), "--set", "calibration_s=3000")
+    assert done.returncode == 1 and "Traceback" not in done.stderr
+    assert str(recording) in done.stderr
+    assert "calibration_s=3000.0 s is longer than the recording's records" in done.stderr

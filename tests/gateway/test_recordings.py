@@ -311,6 +311,22 @@ def test_header_errors(tmp_path, header, reason, line):
     assert reason in str(error) and error.line == line
 
 
+def test_a_file_without_line_ends_is_one_bounded_error(tmp_path):
+    # 2 GB of NULs (a sparse file: no disk space) must not become a 2-GiB line in memory.
+    path = tmp_path / "nul.csv"
+    with open(path, "wb") as handle:
+        handle.truncate(2 << 30)
+    error = error_of(path)
+    assert error.line == 1 and "longer than 65536 bytes" in str(error)
+    assert "\n" not in str(error)
+
+
+def test_an_overlong_record_line_is_refused(tmp_path):
+    long_line = "#0, starttime: 0.00s, Data: (" + "1" * (8 << 20) + ", 1, 1, 1)\n"
+    error = error_of(write_text(tmp_path / "rec.csv", HEADER + records(3) + long_line))
+    assert "longer than" in str(error) and error.line == 7
+
+
 def test_no_records(tmp_path):
     error = error_of(write_text(tmp_path / "rec.csv", HEADER + "\n"))
     assert "no records" in str(error) and error.line is None

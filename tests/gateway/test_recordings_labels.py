@@ -83,3 +83,11 @@ def test_round_trip_is_exact(tmp_path_factory, pairs):
     path = tmp_path_factory.mktemp("labels") / "rec.log"
     write_labels(path, intervals)
     assert read_labels(path) == intervals
+
+
+def test_an_overlong_label_line_is_refused_after_a_bounded_read(tmp_path):
+    path = tmp_path / "rec.log"
+    path.write_bytes(b"REALES\n" + b"A" * (1 << 20))
+    with pytest.raises(RecordingError) as caught:
+        read_labels(path)
+    assert caught.value.line == 2 and "longer than 65536 bytes" in str(caught.value)

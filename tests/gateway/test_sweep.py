@@ -146,7 +146,10 @@ def test_unreachable_scheduler_is_a_clear_error(recordings):
         (["--param", "M=3,3"], "listed twice"),
         (["--param", "M=3", "--param", "M=5"], "already a grid axis"),
         (["--param", "M=3", "--set", "M=5"], "also fixed with --set"),
-        (["--param", "gamma=0.5,1.5"], "gamma must lie in (0, 1)"),
+        (["--param", "gamma=0.5,1.5"], "gamma must be < 1"),
+        # 1001 x 1001 points: refused from the axis lengths, before a list is built
+        (["--param", "S=" + ",".join(map(str, range(1, 1002))),
+          "--param", "fast_S=" + ",".join(map(str, range(1001)))], "more than 100000"),
         (["--param", "M=3", "--set", "nope=1"], "unknown detector parameter 'nope'"),
     ],
 )

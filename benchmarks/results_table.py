@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import re
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -87,21 +86,13 @@ def run(hours: float | None, seed: int, tests: list[int], methods: tuple[str, ..
 
 
 def simulator_version() -> str:
-    """Which simulator made the recordings: the commit, and a digest of the
-    simulator's sources (they may differ from the commit in a work tree)."""
+    """Which simulator made the recordings: a digest of its sources."""
     import hashlib
 
-    root = HERE.parent
     digest = hashlib.sha256()
     for name in ("simulator.py", "scenarios.py"):
-        digest.update((root / "plc_mock" / name).read_bytes())
-    try:
-        commit = subprocess.run(["git", "-C", str(root), "log", "-1", "--format=%h",
-                                 "--", "plc_mock/simulator.py", "plc_mock/scenarios.py"],
-                                capture_output=True, text=True, timeout=10).stdout.strip()
-    except OSError:
-        commit = "?"
-    return f"plc_mock simulator at commit {commit or '?'}, sources sha256 {digest.hexdigest()[:12]}"
+        digest.update((HERE.parent / "plc_mock" / name).read_bytes())
+    return f"plc_mock/simulator.py + scenarios.py sha256 {digest.hexdigest()[:12]}"
 
 
 def summary(result: dict, method: str) -> str:

@@ -794,6 +794,8 @@ class ExprCompiler:
                 if handler is not None:
                     if outputs:
                         raise self.error(f"{fname} has no outputs")
+                    if low == "memcpy" and not statement:
+                        raise self.error("MEMCPY is supported as a statement only")
                     return handler(self, fname, positional, named)
                 conv = _CONV.match(fname.upper())
                 if conv is not None:
@@ -954,6 +956,10 @@ class ExprCompiler:
     def coerce(self, value: X, target: StType, what: str) -> str:
         """Code storing ``value`` into a variable of type ``target`` (wrap, round, check)."""
         vt = value.type
+        if isinstance(vt, EnumType) and is_int(target):
+            # An enum value converts implicitly to an integer (never the other way round).
+            value = X(value.code, vt.base, value.const, value.load, value.lvalue)
+            vt = vt.base
         if isinstance(target, ElementaryType):
             if target.kind == "bool":
                 if is_bool(vt):
@@ -1164,6 +1170,42 @@ def _concat(ex: ExprCompiler, fname: str, positional: list[X], named: dict) -> X
     return X("(" + " + ".join(v.code for v in values) + ")", STRING)
 
 
+def _sizeof(ex: ExprCompiler, fname: str, positional: list[X], named: dict) -> X:
+    (a,) = _args(ex, fname, positional, named, 1)
+    if a.type.size is None:
+        raise ex.error(f"SIZEOF of {a.type.name}, which has no memory image")
+    return X(repr(a.type.size), ELEMENTARY["UDINT"], a.type.size)
+
+
+def _adr_of(ex: ExprCompiler, node: Any, what: str) -> X:
+    """The variable inside ``ADR(variable)``: the executor has no pointers, so ADR exists
+    only as a MEMCPY argument."""
+    if not (isinstance(node, tf.FunctionCall) and isinstance(node.name, tf.SimpleVariable)
+            and str(node.name.name).upper() == "ADR" and len(node.parameters) == 1
+            and node.parameters[0].name is None):
+        raise ex.error(f"MEMCPY {what} must be ADR(variable)")
+    x = ex.expr(node.parameters[0].value)
+    if not x.lvalue or x.type.size is None:
+        raise ex.error(f"MEMCPY {what}: ADR of something that is not a variable with a "
+                       "memory image")
+    return x
+
+
+def _memcpy(ex: ExprCompiler, fname: str, positional: list[X], named: dict) -> X:
+    if positional or set(named) != {"destaddr", "srcaddr", "n"}:
+        raise ex.error("MEMCPY needs destAddr := ADR(var), srcAddr := ADR(var), n := ...")
+    dst = _adr_of(ex, named["destaddr"][1], "destAddr")
+    src = _adr_of(ex, named["srcaddr"][1], "srcAddr")
+    n = ex.expr(named["n"][1])
+    if not isinstance(n.const, int) or not 0 < n.const <= min(dst.type.size, src.type.size):
+        raise ex.error(f"MEMCPY n must be a constant of 1..{min(dst.type.size, src.type.size)} "
+                       f"bytes (the smaller of destination and source)")
+    call = f"{ex.c.tref(dst.type)}.memcpy({dst.code}, {ex.c.tref(src.type)}, {src.code}, {n.const})"
+    if isinstance(dst.type, (StructType, ArrayType)):
+        return X(call, ELEMENTARY["UDINT"])
+    return X(f"{dst.code} = {call}", ELEMENTARY["UDINT"])
+
+
 def _system_time(ex: ExprCompiler, fname: str, positional: list[X], named: dict) -> X:
     _args(ex, fname, positional, named, 0)
     return X("_rt.system_time_100ns()", ELEMENTARY["ULINT"])
@@ -1186,5 +1228,7 @@ _BUILTIN_FUNCTIONS: dict[str, Callable] = {
     "expt": _expt,
     "concat": _concat,
     "f_getsystemtime": _system_time,
+    "sizeof": _sizeof,
+    "memcpy": _memcpy,
 }
 

@@ -1,13 +1,18 @@
-"""The TcUnit subset the suites in ``twincat_st/**/Tests`` use.
+"""The TcUnit subset the suites in ``twincat_st/**/Tests`` use, as strict as TcUnit itself.
 
-Supported: ``FB_X_Test EXTENDS FB_TestSuite``; inside its methods
-``TEST('name')``, ``TEST_FINISHED()``, ``AssertEquals(Expected, Actual, Message)``
-(any elementary or enum type, exact), ``AssertEquals_REAL``/``AssertEquals_LREAL``
-(with ``Delta``), ``AssertTrue``/``AssertFalse(Condition, Message)``; and
-``TcUnit.RUN()`` in the test program, which calls every suite instance once per
-cycle. As in TcUnit, a test may span cycles: it is finished when it calls
-``TEST_FINISHED()``, and assertions made after that are ignored. A test fails on
-its first failed assertion (all failures are kept with their ST file:line).
+Supported: ``FB_X_Test EXTENDS FB_TestSuite``; inside its methods ``TEST('name')``,
+``TEST_FINISHED()``, ``AssertTrue``/``AssertFalse(Condition, Message)``, the typed
+``AssertEquals_<T>(Expected, Actual, Message)`` of TcUnit's FB_TestSuite for every
+elementary type the executor has (``_REAL``/``_LREAL`` also take ``Delta``), and the
+untyped ``AssertEquals(Expected, Actual, Message)``. TcUnit declares the untyped one
+with inputs of type ANY, which take a variable's address: a literal, an enum constant
+or an expression there is refused at compile time (``file:line: reason``), and so are
+two variables of different types (TcUnit fails such an assertion on every run). Typed
+inputs convert as an assignment to that type does. ``TcUnit.RUN()`` in the test
+program calls every suite instance once per cycle. As in TcUnit, a test may span
+cycles: it is finished when it calls ``TEST_FINISHED()``, and assertions made after
+that are ignored. A test fails on its first failed assertion (all failures are kept
+with their ST file:line).
 """
 
 from __future__ import annotations
@@ -178,20 +183,24 @@ def _message(ex: Any, x: Any) -> str:
     return x.code
 
 
-def _assert_equals(ex: Any, fname: str, positional: list, named: dict) -> Any:
-    from .compiler import BOOL, ExprCompiler, X
+def _assert_any(ex: Any, fname: str, positional: list, named: dict) -> Any:
+    """Untyped AssertEquals: TcUnit's inputs are ANY, so both must be variables of one type."""
+    from .compiler import BOOL, ExprCompiler, X, is_string
     from .types import ElementaryType, EnumType
 
     args = _named_args(ex, fname, positional, named, ["expected", "actual", "message"])
     e, a = args["expected"], args["actual"]
-    same_kind = (
-        (isinstance(e.type, EnumType) and e.type is a.type)
-        or (isinstance(e.type, ElementaryType) and isinstance(a.type, ElementaryType)
-            and (e.type.kind == a.type.kind
-                 or (ExprCompiler._numeric(e.type) and ExprCompiler._numeric(a.type))))
-    )
-    if not same_kind:
-        raise ex.error(f"AssertEquals of {e.type.name} and {a.type.name}")
+    for key, x in (("Expected", e), ("Actual", a)):
+        if not x.lvalue or x.const is not None:
+            raise ex.error(f"{fname}: {key} is a literal, constant or expression, but TcUnit "
+                           f"declares it ANY (a variable); use a typed AssertEquals_<TYPE>")
+        if not isinstance(x.type, (ElementaryType, EnumType)):
+            raise ex.error(f"{fname}: {key} of type {x.type.name} is not an elementary type")
+    same = ExprCompiler._same_type(e.type, a.type) or e.type.name == a.type.name or (
+        is_string(e.type) and is_string(a.type))
+    if not same:
+        raise ex.error(f"{fname}: Expected is {e.type.name} and Actual is {a.type.name}; "
+                       "TcUnit fails AssertEquals on different types")
     names = ""
     if isinstance(a.type, EnumType):
         names = ", " + repr({v: k for k, v in a.type.members.items()})
@@ -199,16 +208,26 @@ def _assert_equals(ex: Any, fname: str, positional: list, named: dict) -> Any:
              f"{_message(ex, args['message'])}, {str(ex.where)!r}{names})", BOOL)
 
 
-def _assert_near(ex: Any, fname: str, positional: list, named: dict) -> Any:
-    from .compiler import BOOL, ExprCompiler, X
+def _typed_assert(type_name: str) -> Callable:
+    """AssertEquals_<type_name>: inputs converted to the declared type (REAL/LREAL: Delta)."""
+    def handler(ex: Any, fname: str, positional: list, named: dict) -> Any:
+        from .compiler import BOOL, X
+        from .types import ELEMENTARY, string_type
 
-    args = _named_args(ex, fname, positional, named, ["expected", "actual", "delta", "message"])
-    for key in ("expected", "actual", "delta"):
-        if not ExprCompiler._numeric(args[key].type):
-            raise ex.error(f"{fname} {key} of type {args[key].type.name}")
-    return X(f"_tc.assert_near({_suite_self(ex, fname)}, {args['expected'].code}, "
-             f"{args['actual'].code}, {args['delta'].code}, {_message(ex, args['message'])}, "
-             f"{str(ex.where)!r})", BOOL)
+        stype = string_type(255) if type_name == "STRING" else ELEMENTARY[type_name]
+        near = stype.kind == "real"
+        order = ["expected", "actual"] + (["delta"] if near else []) + ["message"]
+        args = _named_args(ex, fname, positional, named, order)
+        code = {key: ex.coerce(args[key], stype, f"input {key.title()} of {fname}")
+                for key in order if key != "message"}
+        suite = _suite_self(ex, fname)
+        message = _message(ex, args["message"])
+        if near:
+            return X(f"_tc.assert_near({suite}, {code['expected']}, {code['actual']}, "
+                     f"{code['delta']}, {message}, {str(ex.where)!r})", BOOL)
+        return X(f"_tc.assert_equals({suite}, {code['expected']}, {code['actual']}, "
+                 f"{message}, {str(ex.where)!r})", BOOL)
+    return handler
 
 
 def _assert_bool(expected: bool) -> Callable:
@@ -223,18 +242,16 @@ def _assert_bool(expected: bool) -> Callable:
     return handler
 
 
+# TcUnit's FB_TestSuite.AssertEquals_<T> for the types the executor has (it has no DATE,
+# DATE_AND_TIME, TIME_OF_DAY or WSTRING: those asserts are unknown names here).
+TYPED_ASSERTS = ("BOOL", "BYTE", "WORD", "DWORD", "LWORD", "SINT", "USINT", "INT", "UINT",
+                 "DINT", "UDINT", "LINT", "ULINT", "REAL", "LREAL", "TIME", "LTIME", "STRING")
+
 TCUNIT_FUNCTIONS: dict[str, Callable] = {
     "test": _test,
     "test_finished": _test_finished,
-    "assertequals": _assert_equals,
-    "assertequals_bool": _assert_equals,
-    "assertequals_int": _assert_equals,
-    "assertequals_uint": _assert_equals,
-    "assertequals_dint": _assert_equals,
-    "assertequals_udint": _assert_equals,
-    "assertequals_time": _assert_equals,
-    "assertequals_real": _assert_near,
-    "assertequals_lreal": _assert_near,
+    "assertequals": _assert_any,
+    **{f"assertequals_{t.lower()}": _typed_assert(t) for t in TYPED_ASSERTS},
     "asserttrue": _assert_bool(True),
     "assertfalse": _assert_bool(False),
 }

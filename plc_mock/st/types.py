@@ -2,7 +2,7 @@
 
 Every value the executor holds is a plain Python object:
 
-    BOOL -> bool; integers, enums -> int; REAL/LREAL -> float (REAL rounded to
+    BOOL -> bool (or the raw byte as an int when ADS wrote one other than 0/1); integers, enums -> int; REAL/LREAL -> float (REAL rounded to
     float32 on every store); TIME -> int milliseconds, LTIME -> int nanoseconds;
     STRING -> str; ARRAY -> list (index 0 holds the lower bound); STRUCT -> an
     instance of a generated slotted class; FB instance -> generated class.
@@ -86,6 +86,32 @@ class StType:
     def to_plain(self, value: Any) -> Any:
         return value
 
+    # Byte image (MEMCPY): the value in its TwinCAT layout, and back.
+    def _codec(self) -> struct.Struct:
+        codec = self.__dict__.get("_image_codec")
+        if codec is None:
+            codec = self.__dict__["_image_codec"] = struct.Struct("<" + self.flat_fmt)
+        return codec
+
+    def image(self, value: Any) -> bytes:
+        flat: list = []
+        self.flatten(value, flat)
+        return self._codec().pack(*flat)
+
+    def from_image(self, value: Any, data: bytes) -> Any:
+        """``value`` overwritten by ``data`` (composites in place); returns the new value."""
+        values = self._codec().unpack(data)
+        if isinstance(self, (ElementaryType, EnumType)):
+            return self.from_flat(values[0])
+        self.load_into(value, values, 0)
+        return value
+
+    def memcpy(self, dst: Any, src_type: StType, src: Any, n: int) -> Any:
+        """MEMCPY(ADR(dst), ADR(src), n): the first ``n`` bytes of ``src``'s image over
+        ``dst``'s; returns ``dst``'s new value."""
+        data = src_type.image(src)[:n] + self.image(dst)[n:]
+        return self.from_image(dst, data)
+
     def __repr__(self) -> str:
         return f"<{type(self).__name__} {self.name}>"
 
@@ -131,6 +157,10 @@ class ElementaryType(StType):
     def from_flat(self, item: Any) -> Any:
         if self.kind == "string":
             return item.split(b"\0", 1)[0].decode("latin-1")
+        if self.kind == "bool":
+            # TwinCAT defines only 0 and 1 for a BOOL; any other byte written over ADS is kept
+            # as it is (an int), so ST that copies the byte out (MEMCPY) sees what was sent.
+            return item == 1 if item <= 1 else item
         return item
 
     def coerce(self, value: Any, where: str) -> Any:
@@ -160,7 +190,7 @@ def _int(name: str, fmt: str, size: int, signed: bool, ads: int) -> ElementaryTy
 ELEMENTARY: dict[str, ElementaryType] = {
     t.name: t
     for t in (
-        ElementaryType("BOOL", "?", 1, "bool", ADST_BIT),
+        ElementaryType("BOOL", "B", 1, "bool", ADST_BIT),   # the byte, not coerced to 0/1
         _int("BYTE", "B", 1, False, ADST_UINT8),
         _int("WORD", "H", 2, False, ADST_UINT16),
         _int("DWORD", "I", 4, False, ADST_UINT32),
@@ -262,11 +292,11 @@ class ArrayType(StType):
                 flatten(item, out)
 
     def load_into(self, target: list, values: tuple, pos: int) -> int:
-        if self._scalar_elem:
+        elem = self.elem
+        if self._scalar_elem and not (isinstance(elem, ElementaryType) and elem.kind == "bool"):
             target[:] = values[pos:pos + self.length]
             return pos + self.length
-        elem = self.elem
-        if isinstance(elem, ElementaryType):  # strings
+        if isinstance(elem, ElementaryType):  # strings and BOOL bytes
             for i in range(self.length):
                 target[i] = elem.from_flat(values[pos])
                 pos += 1

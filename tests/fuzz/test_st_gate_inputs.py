@@ -6,8 +6,11 @@ so that a "proceed" is reachable at all. An oracle that knows only the rules
 of docs/PLC.md watches every 10 ms cycle: ``bMayProceed`` may be TRUE only
 while the status last written is healthy (heartbeat seen and rising within
 300 ms, state MONITORING or UPDATING, safe and not anomalous, lag at most 50
-samples) and has been so for the whole of ``tMinSafeTime`` (2 s), and never
-again after the heartbeat was lost (a latched fault; nobody presses reset).
+samples, flag bytes exactly 0 or 1) and has been so for the whole of
+``tMinSafeTime`` (2 s), and never again after a latched fault (nobody presses reset):
+the heartbeat lost, or, once a heartbeat was seen, a flag byte other than 0/1 or an
+unknown detector state. The flag bytes 2 and 255 reach the ST as they are, since the
+executor stores the bytes ADS writes.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ def project():
 healthy_write = st.fixed_dictionaries({
     "kind": st.just("healthy"),
     "lag": st.sampled_from([1, 1, 1, 2, 10, 50, 51, 80, 0, 2**32 - 3]),
-    "anomaly": st.sampled_from([0, 0, 0, 1]),
+    "anomaly": st.sampled_from([0, 0, 0, 1, 2, 255]),
     "safe": st.sampled_from([1, 1, 1, 0, 2, 255]),
     "state": st.sampled_from([2, 2, 3, 0, 1, 4, 5, -1, 7]),
     "heartbeat_step": st.sampled_from([1, 1, 1, 0, 2, 2**32 - 1]),
@@ -55,8 +58,14 @@ scripts = st.lists(st.one_of(steady, healthy_write, raw_write, silence), min_siz
 def _healthy(status: tuple, sample_count: int) -> bool:
     heartbeat, seq, anomaly, safe, state, _ = status
     lag = (sample_count - seq) % 2**32
-    return heartbeat != 0 and anomaly == 0 and safe != 0 and state in (2, 3) and \
+    return heartbeat != 0 and anomaly == 0 and safe == 1 and state in (2, 3) and \
         lag <= MAX_SEQ_LAG
+
+
+def _malformed(status: tuple) -> bool:
+    """Flag bytes other than 0/1, or a detector state outside E_DetectorState: a fault."""
+    _, _, anomaly, safe, state, _ = status
+    return anomaly > 1 or safe > 1 or state not in (0, 1, 2, 3)
 
 
 @settings(max_examples=25, deadline=None, phases=[Phase.explicit, Phase.generate, Phase.shrink],
@@ -71,6 +80,14 @@ def _healthy(status: tuple, sample_count: int) -> bool:
      "heartbeat_step": 2**32 - 1, "cycles": 27},
     {"kind": "steady", "cycles": 174},
 ])
+# released, then flag bytes of 2 and 255 from a gateway that is otherwise healthy
+@example(script=[
+    {"kind": "steady", "cycles": 250},
+    {"kind": "healthy", "lag": 1, "anomaly": 0, "safe": 2, "state": 2, "heartbeat_step": 1,
+     "cycles": 40},
+    {"kind": "healthy", "lag": 1, "anomaly": 255, "safe": 1, "state": 2, "heartbeat_step": 1,
+     "cycles": 40},
+])
 def test_may_proceed_only_on_fresh_healthy_evidence(project, script) -> None:
     plc = project.instantiate(programs=["MAIN"])
     place_platform_at_stop_1(plc)
@@ -81,6 +98,7 @@ def test_may_proceed_only_on_fresh_healthy_evidence(project, script) -> None:
     last_rise_ms: int | None = None  # when the heartbeat last stepped forward
     unhealthy_ms = 0  # last cycle the written status (or its freshness) was not healthy
     latched = False
+    heartbeat_seen = False
     proceeded = 0
 
     def write(data: bytes) -> None:
@@ -108,6 +126,9 @@ def test_may_proceed_only_on_fresh_healthy_evidence(project, script) -> None:
                 write(step["data"])
                 heartbeat = written[0]
             plc.cycle()
+            heartbeat_seen = heartbeat_seen or written[0] != 0
+            if heartbeat_seen and _malformed(written):
+                latched = True
             now = plc.now_ms
             count = plc.get("GVL_CDPR.nSampleCount")
             # The gate sees a write one cycle after it lands: one cycle of tolerance.
@@ -121,7 +142,7 @@ def test_may_proceed_only_on_fresh_healthy_evidence(project, script) -> None:
             if plc.get("GVL_CDPR.bMayProceed"):
                 proceeded += 1
                 context = f"at {now} ms: written={written} count={count} script={script}"
-                assert not latched, "proceeds after the heartbeat was lost " + context
+                assert not latched, "proceeds after a latched fault " + context
                 assert _healthy(written, count), "proceeds on an unhealthy status " + context
                 assert rising, "proceeds without a rising heartbeat " + context
                 assert now - unhealthy_ms >= MIN_SAFE_MS - CYCLE_MS, \

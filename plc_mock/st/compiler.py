@@ -46,6 +46,8 @@ TIME = ELEMENTARY["TIME"]
 LREAL = ELEMENTARY["LREAL"]
 REAL = ELEMENTARY["REAL"]
 DINT = ELEMENTARY["DINT"]
+LINT = ELEMENTARY["LINT"]
+ULINT = ELEMENTARY["ULINT"]
 STRING = ELEMENTARY["STRING"]
 AXIS_REF = OpaqueType("AXIS_REF", lambda: None)
 
@@ -149,6 +151,7 @@ class X:
     const: Any = None
     load: bool = False          # a plain read of a variable of exactly ``type``
     lvalue: bool = False
+    wide: bool = False          # an integer intermediate that may lie outside ``type``'s range
 
 
 _NUMERIC_KINDS = ("int", "real")
@@ -488,7 +491,7 @@ class ExprCompiler:
 
     def _x_ParenthesizedExpression(self, node: Any) -> X:
         inner = self.expr(node.expr)
-        return X(f"({inner.code})", inner.type, inner.const)
+        return X(f"({inner.code})", inner.type, inner.const, wide=inner.wide)
 
     # --- variables ----------------------------------------------------------------------
     def _x_SimpleVariable(self, node: Any) -> X:
@@ -632,6 +635,9 @@ class ExprCompiler:
                 return X(wrap_code(f"~{x.code}", x.type), x.type, const)
             raise self.error(f"NOT on {x.type.name}")
         if op == "-":
+            if is_int(x.type) and x.type is not LIT_INT:
+                # a 64-bit intermediate like every integer operation: -INT#-32768 is 32768
+                return self._int_arith("-", X("0", LIT_INT, 0), x)
             if is_int(x.type) or is_real(x.type):
                 const = None if x.const is None else -x.const
                 return X(f"(-{x.code})", x.type, const)
@@ -723,46 +729,71 @@ class ExprCompiler:
             fn = lambda x, y: float(x) ** float(y)  # noqa: E731
             return self._fold(f"_expt({a.code}, {b.code})", LREAL, a, b, fn)
         if is_real(ta) or is_real(tb):
-            if op == "MOD":
-                raise self.error("MOD on REAL")
-            t = LREAL if LREAL in (ta, tb) or (ta is LIT_REAL and tb is LIT_REAL) else REAL
-            if LIT_REAL in (ta, tb) and (ta is LREAL or tb is LREAL):
-                t = LREAL
-            elif ta is LIT_REAL and tb is LIT_REAL:
-                t = LIT_REAL
-            elif {ta, tb} <= {LIT_REAL, LIT_INT}:
-                t = LIT_REAL
-            elif REAL in (ta, tb) and LREAL not in (ta, tb):
-                t = REAL
+            return self._real_arith(op, a, b)
+        return self._int_arith(op, a, b)
+
+    def _real_arith(self, op: str, a: X, b: X) -> X:
+        """REAL arithmetic is single precision: operands and result rounded to float32
+        (as the FPU's REAL operation does); LREAL stays double."""
+        ta, tb = a.type, b.type
+        if op == "MOD":
+            raise self.error("MOD on REAL")
+        if LREAL in (ta, tb):
+            t = LREAL
+        elif {ta, tb} <= {LIT_REAL, LIT_INT}:
+            t = LIT_REAL
+        else:
+            t = REAL
+        fn = {"+": lambda x, y: x + y, "-": lambda x, y: x - y, "*": lambda x, y: x * y,
+              "/": lambda x, y: x / y}[op]
+        if t is REAL:
+            a, b = _as_real32(a), _as_real32(b)
+            folded = self._fold(f"_f32({a.code} {op} {b.code})", t, a, b, fn)
+            if folded.const is not None:
+                return X(repr(_f32(folded.const)), t, _f32(folded.const))
+            return folded
+        return self._fold(f"({a.code} {op} {b.code})", t, a, b, fn)
+
+    def _int_arith(self, op: str, a: X, b: X) -> X:
+        """Integer arithmetic as TwinCAT on x64 does it: the result has the larger operand
+        type, but its value is a 64-bit intermediate (two's complement, modulo 2^64 when
+        both operands are unsigned) that is never cut to that type; a store, a call input
+        or an X_TO_Y conversion truncates it (``coerce``, ``convert``)."""
+        ta, tb = a.type, b.type
+        if ta is LIT_INT and tb is LIT_INT:
             fn = {"+": lambda x, y: x + y, "-": lambda x, y: x - y, "*": lambda x, y: x * y,
-                  "/": lambda x, y: x / y}[op]
-            if op == "/":
-                code = f"({a.code} / {b.code})"
-            else:
-                code = f"({a.code} {op} {b.code})"
-            return self._fold(code, t, a, b, fn)
-        t = self._int_result(ta, tb)
-        signed = t.signed
+                  "/": _idiv_py, "MOD": _imod_py}[op]
+            if op in ("/", "MOD") and b.const == 0:
+                raise self.error("division by constant zero")
+            return self._fold(f"({a.code} {op} {b.code})", LIT_INT, a, b, fn)
+        t = _arith_type(ta, tb)
+        unsigned = _unsigned(a, tb) and _unsigned(b, ta)
+        register = ULINT if unsigned else LINT
+        narrow = _width(a) <= 32 and _width(b) <= 32 and not a.wide and not b.wide
+        negative = any(x.const is not None and x.const < 0 for x in (a, b))
         if op in ("+", "-", "*"):
             code = f"({a.code} {op} {b.code})"
-            # A sum of two <= 16-bit values cannot leave DINT: the store's wrap is enough.
-            if t is not LIT_INT:
-                if op != "*" and _small(a) and _small(b):
-                    t = DINT          # unwrapped: typed DINT so that a narrower store wraps
-                else:
-                    code = wrap_code(code, t)
+            # Two values of at most 32 bits cannot leave 64 bits; an unsigned difference
+            # (or a negative literal) wraps modulo 2^64 as the register does.
+            if not narrow or (unsigned and (op == "-" or negative)):
+                code = wrap_code(code, register)
             fn = {"+": lambda x, y: x + y, "-": lambda x, y: x - y,
                   "*": lambda x, y: x * y}[op]
-            return self._fold(code, t, a, b, fn)
-        if op == "/":
+        else:
             if b.const == 0:
-                raise self.error("division by constant zero")
-            code = f"_idiv({a.code}, {b.code})" if signed else f"({a.code} // {b.code})"
-            return self._fold(code, t, a, b, _idiv_py)
-        if b.const == 0:
-            raise self.error("MOD by constant zero")
-        code = f"_imod({a.code}, {b.code})" if signed else f"({a.code} % {b.code})"
-        return self._fold(code, t, a, b, _imod_py)
+                raise self.error(f"{'division' if op == '/' else 'MOD'} by constant zero")
+            if op == "/":
+                code = f"({a.code} // {b.code})" if unsigned else f"_idiv({a.code}, {b.code})"
+                fn = _idiv_py
+            else:
+                code = f"({a.code} % {b.code})" if unsigned else f"_imod({a.code}, {b.code})"
+                fn = _imod_py
+            if not narrow:
+                code = wrap_code(code, register)
+        if a.const is not None and b.const is not None:
+            value = register.wrap(fn(a.const, b.const))
+            return X(repr(value), t, value, wide=not t.min <= value <= t.max)
+        return X(code, t, wide=True)
 
     def _time_arith(self, op: str, a: X, b: X) -> X:
         ta, tb = a.type, b.type
@@ -958,7 +989,7 @@ class ExprCompiler:
         vt = value.type
         if isinstance(vt, EnumType) and is_int(target):
             # An enum value converts implicitly to an integer (never the other way round).
-            value = X(value.code, vt.base, value.const, value.load, value.lvalue)
+            value = X(value.code, vt.base, value.const, value.load, value.lvalue, value.wide)
             vt = vt.base
         if isinstance(target, ElementaryType):
             if target.kind == "bool":
@@ -966,10 +997,14 @@ class ExprCompiler:
                     return value.code
             elif target.kind == "int":
                 if is_int(vt):
-                    if value.const is not None:
+                    if value.const is not None and not value.wide:
                         if not target.min <= value.const <= target.max:
                             raise self.error(f"{value.const} does not fit {target.name} ({what})")
                         return repr(value.const)
+                    if value.const is not None:
+                        return repr(target.wrap(value.const))
+                    if value.wide:
+                        return wrap_code(value.code, target)    # truncated on the store
                     if vt is target:
                         return value.code
                     if vt is not LIT_INT and target.min <= vt.min and vt.max <= target.max:
@@ -1024,10 +1059,39 @@ def _all_vars(fb: FbType) -> list[VarDecl]:
     return found
 
 
-def _small(x: X) -> bool:
+def _width(x: X) -> int:
+    """Bits an integer operand may need: its type's, or a literal's own."""
+    if x.type is LIT_INT:
+        return 32 if x.const is not None and -(1 << 31) <= x.const < 1 << 32 else 64
+    return x.type.bits
+
+
+def _arith_type(ta: ElementaryType, tb: ElementaryType) -> ElementaryType:
+    """The declared type of an integer operation: the larger operand type (a literal takes
+    the other's; of two as wide, the signed one)."""
+    if ta is LIT_INT or ta is tb:
+        return tb
+    if tb is LIT_INT:
+        return ta
+    if ta.bits != tb.bits:
+        return ta if ta.bits > tb.bits else tb
+    return ta if ta.signed else tb
+
+
+def _unsigned(x: X, other: StType) -> bool:
+    """An operand counts as unsigned if its type is (a literal: if the other operand's is)."""
+    if x.type is LIT_INT:
+        return other is not LIT_INT and not other.signed and (x.const is None or x.const >= 0)
+    return not x.type.signed
+
+
+def _as_real32(x: X) -> X:
+    """An operand of a REAL operation as the float32 it is converted to."""
     if x.const is not None:
-        return isinstance(x.const, int) and abs(x.const) < 1 << 16
-    return x.type is not LIT_INT and x.type.bits <= 16
+        return X(repr(_f32(float(x.const))), REAL, _f32(float(x.const)))
+    if x.type is REAL:
+        return x
+    return X(f"_f32({x.code})", REAL)
 
 
 def _f32(value: float) -> float:
@@ -1046,8 +1110,12 @@ def _imod_py(a: int, b: int) -> int:
 
 
 def convert(value: X, src: ElementaryType, dst: ElementaryType) -> X:
-    """X_TO_Y: integers wrap, REAL -> integer rounds half away from zero (TwinCAT)."""
+    """X_TO_Y: integers wrap, REAL -> integer rounds half away from zero (TwinCAT). A 64-bit
+    intermediate is first cut to the source type X (the way to force a truncation)."""
     code, const = value.code, value.const
+    if value.wide and src.kind == "int":
+        code = wrap_code(code, src)
+        const = None if const is None else src.wrap(const)
     if dst.kind == "bool":
         return X(f"({code} != 0)", BOOL, None if const is None else const != 0)
     if dst.kind == "string":
@@ -1093,6 +1161,8 @@ def _math1(fn_name: str, py: str) -> Callable:
         if not ExprCompiler._numeric(a.type):
             raise ex.error(f"{fname} of {a.type.name}")
         t = a.type if is_real(a.type) and a.type is not LIT_REAL else LREAL
+        if t is REAL:
+            return X(f"_f32({py}({a.code}))", t)
         return X(f"{py}({a.code})", t)
     return handler
 
@@ -1101,7 +1171,7 @@ def _abs(ex: ExprCompiler, fname: str, positional: list[X], named: dict) -> X:
     (a,) = _args(ex, fname, positional, named, 1)
     if not ExprCompiler._numeric(a.type):
         raise ex.error(f"ABS of {a.type.name}")
-    return X(f"abs({a.code})", a.type, None if a.const is None else abs(a.const))
+    return X(f"abs({a.code})", a.type, None if a.const is None else abs(a.const), wide=a.wide)
 
 
 def _minmax(py: str) -> Callable:
@@ -1110,7 +1180,8 @@ def _minmax(py: str) -> Callable:
         if len(values) < 2:
             raise ex.error(f"{fname} takes at least two arguments")
         t = _common(ex, fname, values)
-        return X(f"{py}({', '.join(v.code for v in values)})", t)
+        return X(f"{py}({', '.join(v.code for v in values)})", t,
+                 wide=any(v.wide for v in values))
     return handler
 
 
@@ -1140,7 +1211,8 @@ def _limit(ex: ExprCompiler, fname: str, positional: list[X], named: dict) -> X:
         raise ex.error("LIMIT takes MN, IN, MX")
     mn, value, mx = values
     t = _common(ex, fname, values)
-    return X(f"min(max({value.code}, {mn.code}), {mx.code})", t)
+    return X(f"min(max({value.code}, {mn.code}), {mx.code})", t,
+             wide=any(v.wide for v in values))
 
 
 def _sel(ex: ExprCompiler, fname: str, positional: list[X], named: dict) -> X:
@@ -1148,7 +1220,7 @@ def _sel(ex: ExprCompiler, fname: str, positional: list[X], named: dict) -> X:
     if not is_bool(g.type):
         raise ex.error("SEL needs a BOOL selector")
     t = in0.type if in0.type is in1.type else _common(ex, fname, [in0, in1])
-    return X(f"({in1.code} if {g.code} else {in0.code})", t)
+    return X(f"({in1.code} if {g.code} else {in0.code})", t, wide=in0.wide or in1.wide)
 
 
 def _trunc(ex: ExprCompiler, fname: str, positional: list[X], named: dict) -> X:

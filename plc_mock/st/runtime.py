@@ -6,12 +6,20 @@ clock. Time is simulated: ``now_ms`` is the start of the current cycle (0 for th
 first), so a TON with PT = 300 ms called every cycle from cycle k on gives Q on
 cycle k + 30, whatever the wall-clock speed. ``F_GetSystemTime()`` returns
 ``start_filetime_100ns + now_ms * 10_000`` (100 ns units since 1601-01-01).
+
+The task timing can be made imperfect, as a real task's is (``CycleTiming``): each
+cycle may start up to ``jitter_ms`` after its tick, and a cycle may overrun (run longer
+than the cycle time), so that the next one or more ticks are skipped as a TwinCAT task
+skips them ("cycle time exceeded"). Timers and axes always see the task time that
+actually passed, so ST that counts time with TON rather than cycles does not notice.
 """
 
 from __future__ import annotations
 
+import random
 import threading
 import traceback
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from .errors import StError, StRuntimeError
@@ -23,22 +31,51 @@ if TYPE_CHECKING:
     from .memory import SymbolInfo
     from .project import Project
 
-__all__ = ["Runtime", "GENERATED_FILENAME", "DEFAULT_START_FILETIME_100NS"]
+__all__ = ["Runtime", "CycleTiming", "GENERATED_FILENAME", "DEFAULT_START_FILETIME_100NS"]
 
 GENERATED_FILENAME = "<st-generated>"
 # 2026-01-01T00:00:00Z as a Windows FILETIME (100 ns since 1601-01-01).
 DEFAULT_START_FILETIME_100NS = 134_115_552_000_000_000
 
 
+@dataclass(frozen=True)
+class CycleTiming:
+    """Imperfect task timing, drawn from a seeded generator (runs repeat exactly).
+
+    ``jitter_ms``: each cycle starts 0..jitter_ms after its tick (less than the cycle
+    time). ``overrun_share``: the share of cycles that overrun; an overrun skips 1 to
+    ``max_skipped_ticks`` ticks before the next cycle starts.
+    """
+
+    jitter_ms: int = 0
+    overrun_share: float = 0.0
+    max_skipped_ticks: int = 1
+    seed: int = 0
+
+    def check(self, cycle_ms: int) -> None:
+        if not 0 <= self.jitter_ms < cycle_ms:
+            raise ValueError(f"jitter_ms must be 0..{cycle_ms - 1} (below the cycle time), "
+                             f"not {self.jitter_ms}")
+        if not 0.0 <= self.overrun_share <= 1.0:
+            raise ValueError(f"overrun_share must be 0..1, not {self.overrun_share}")
+        if self.max_skipped_ticks < 1:
+            raise ValueError(f"max_skipped_ticks must be at least 1, not {self.max_skipped_ticks}")
+
+
 class Runtime:
     """Instantiated project. Build with :meth:`Project.instantiate`."""
 
     def __init__(self, project: Project, programs: list[str], cycle_ms: int = 10,
-                 start_filetime_100ns: int = DEFAULT_START_FILETIME_100NS) -> None:
+                 start_filetime_100ns: int = DEFAULT_START_FILETIME_100NS,
+                 timing: CycleTiming | None = None) -> None:
         if cycle_ms <= 0:
             raise ValueError("cycle_ms must be positive")
         self.project = project
         self.cycle_ms = cycle_ms
+        self.timing = timing or CycleTiming()
+        self.timing.check(cycle_ms)
+        self._random = random.Random(self.timing.seed)
+        self._tick = 0                 # the task tick the current cycle belongs to
         self.cycle_count = 0
         self.now_ms = 0
         self.start_filetime_100ns = start_filetime_100ns
@@ -86,19 +123,32 @@ class Runtime:
             except Exception as exc:  # noqa: BLE001 - mapped to the ST statement below
                 raise StRuntimeError(f"{self._st_location(exc)}: {type(exc).__name__}: {exc} "
                                      f"(cycle {self.cycle_count})") from exc
-            dt_s = self.cycle_ms / 1000.0
+            next_ms = self._next_start_ms()
+            dt_s = (next_ms - self.now_ms) / 1000.0
             for axis in self._axes:
                 axis.step(dt_s)
             self.cycle_count += 1
-            self.now_ms += self.cycle_ms
+            self.now_ms = next_ms
+
+    def _next_start_ms(self) -> int:
+        """When the next cycle starts: the next tick (or a later one after an overrun),
+        plus this cycle's start jitter."""
+        timing = self.timing
+        self._tick += 1
+        if timing.overrun_share and self._random.random() < timing.overrun_share:
+            self._tick += self._random.randint(1, timing.max_skipped_ticks)
+        jitter = self._random.randint(0, timing.jitter_ms) if timing.jitter_ms else 0
+        return self._tick * self.cycle_ms + jitter
 
     def run_cycles(self, count: int) -> None:
         for _ in range(count):
             self.cycle()
 
     def run_for_ms(self, duration_ms: int) -> None:
-        """Run as many cycles as fit in ``duration_ms`` of simulated time."""
-        self.run_cycles(duration_ms // self.cycle_ms)
+        """Run cycles until ``duration_ms`` of task time have passed."""
+        end_ms = self.now_ms + duration_ms
+        while self.now_ms < end_ms:
+            self.cycle()
 
     def run_tcunit(self, max_cycles: int = 100_000) -> list[TestResult]:
         """Cycle until every TcUnit test finished (or ``max_cycles``); returns the results."""

@@ -820,6 +820,9 @@ class ExprCompiler:
             fname = str(name_node.name)
             low = fname.lower()
             decl_here = self._is_variable(low)
+            if low == "adr" and not decl_here:
+                raise self.unsupported(node, "ADR outside MEMCPY(destAddr := ADR(..), "
+                                             "srcAddr := ADR(..), n := ..): no pointers")
             if not decl_here:
                 handler = _BUILTIN_FUNCTIONS.get(low)
                 if handler is not None:

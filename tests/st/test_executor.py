@@ -2,12 +2,19 @@
 
 from __future__ import annotations
 
+import re
 import struct
 from pathlib import Path
 
 import pytest
 
-from plc_mock.st import StRuntimeError, SymbolError, UnsupportedConstruct, load_project
+from plc_mock.st import (
+    StCompileError,
+    StRuntimeError,
+    SymbolError,
+    UnsupportedConstruct,
+    load_project,
+)
 from plc_mock.st.types import f32
 
 XML_POU = """<?xml version="1.0" encoding="utf-8"?>
@@ -25,6 +32,13 @@ XML_DUT = """<?xml version="1.0" encoding="utf-8"?>
   <DUT Name="{name}" Id="{{00000000-0000-0000-0000-000000000002}}">
     <Declaration><![CDATA[{decl}]]></Declaration>
   </DUT>
+</TcPlcObject>
+"""
+XML_GVL = """<?xml version="1.0" encoding="utf-8"?>
+<TcPlcObject Version="1.1.0.1" ProductVersion="3.1.4024.12">
+  <GVL Name="{name}" Id="{{00000000-0000-0000-0000-000000000003}}">
+    <Declaration><![CDATA[{decl}]]></Declaration>
+  </GVL>
 </TcPlcObject>
 """
 
@@ -347,3 +361,169 @@ def test_integer_arithmetic_matches_twos_complement(arithmetic, type_name):
             assert getattr(p, f"r{type_name}") == _wrap(a - b * _trunc_div(a, b), bits, signed)
 
     check()
+
+
+# --- TcUnit as strict as TcUnit ---------------------------------------------------------------
+def suite_project(tmp_path: Path, decl_vars: str, body: str):
+    """A project with one TcUnit suite FB_S (``body`` between TEST and TEST_FINISHED) run by
+    PROGRAM P; returns the results of one TcUnit run."""
+    root = tmp_path / "suite"
+    root.mkdir(exist_ok=True)
+    (root / "FB_S.TcPOU").write_text(XML_POU.format(
+        name="FB_S", decl=f"FUNCTION_BLOCK FB_S EXTENDS FB_TestSuite\nVAR\n{decl_vars}\nEND_VAR",
+        impl=f"TEST('T');\n{body}\nTEST_FINISHED();"))
+    (root / "P.TcPOU").write_text(XML_POU.format(
+        name="P", decl="PROGRAM P\nVAR\n    fbSuite : FB_S;\nEND_VAR", impl="TcUnit.RUN();"))
+    (root / "E_Colour.TcDUT").write_text(XML_DUT.format(
+        name="E_Colour", decl="{attribute 'qualified_only'}\n{attribute 'strict'}\n"
+                              "TYPE E_Colour :\n(\n    RED := 0,\n    GREEN := 1\n) INT;\nEND_TYPE"))
+    return load_project(root).instantiate(programs=["P"]).run_tcunit(max_cycles=5)
+
+
+@pytest.mark.parametrize(("decl", "call", "reason"), [
+    ("n : INT;", "AssertEquals(Expected := 3, Actual := n, Message := 'm');",
+     "Expected is a literal, constant or expression"),
+    ("e : E_Colour;", "AssertEquals(Expected := e, Actual := E_Colour.GREEN, Message := 'm');",
+     "Actual is a literal, constant or expression"),
+    ("n : INT; k : INT;", "AssertEquals(Expected := n + 1, Actual := k, Message := 'm');",
+     "Expected is a literal, constant or expression"),
+    ("n : INT; u : UINT;", "AssertEquals(Expected := n, Actual := u, Message := 'm');",
+     "Expected is INT and Actual is UINT"),
+    ("r : REAL;", "AssertEquals_REAL(Expected := 1.0, Actual := r, Message := 'm');",
+     "AssertEquals_REAL needs delta"),
+    ("n : INT;", "AssertEquals_INT(Expected := 70000, Actual := n, Message := 'm');",
+     "70000 does not fit INT"),
+    ("n : INT;", "AssertEquals_INT(Expected := 1, Actual := n, Msg := 'm');",
+     "AssertEquals_INT has no input Msg"),
+    ("d : DATE;", "AssertEquals_DATE(Expected := d, Actual := d, Message := 'm');",
+     "unknown type DATE"),
+])
+def test_tcunit_refuses_what_tcunit_refuses(tmp_path, decl, call, reason):
+    with pytest.raises(StCompileError) as info:
+        suite_project(tmp_path, decl, call)
+    text = str(info.value)
+    assert text.startswith("suite/FB_S.TcPOU:") and reason in text, text
+
+
+def test_typed_asserts_take_tcunits_parameters_and_compare(tmp_path):
+    results = suite_project(tmp_path, """
+        n : INT := 3; u : UDINT := 16#FFFFFFFF; e : E_Colour := E_Colour.GREEN; r : REAL := 0.1;
+        l : LREAL := 0.1; s : STRING := 'abc'; t : TIME := T#1S; b : BOOL := TRUE; n2 : INT := 3;
+        w : WORD := 16#FFFF; q : ULINT := 5;""", """
+        AssertEquals_INT(Expected := 3, Actual := n, Message := 'int');
+        AssertEquals_UDINT(Expected := 16#FFFFFFFF, Actual := u, Message := 'udint');
+        AssertEquals_INT(Expected := E_Colour.GREEN, Actual := e, Message := 'enum as its INT');
+        AssertEquals_REAL(Expected := 0.1, Actual := r, Delta := 0.0, Message := 'real');
+        AssertEquals_LREAL(Expected := 0.1, Actual := l, Delta := 0.0, Message := 'lreal');
+        AssertEquals_STRING(Expected := 'abc', Actual := s, Message := 'string');
+        AssertEquals_TIME(Expected := T#1000MS, Actual := t, Message := 'time');
+        AssertEquals_BOOL(Expected := TRUE, Actual := b, Message := 'bool');
+        AssertEquals_WORD(Expected := 16#FFFF, Actual := w, Message := 'word');
+        AssertEquals_ULINT(Expected := ULINT#5, Actual := q, Message := 'ulint');
+        AssertEquals(Expected := n2, Actual := n, Message := 'two variables of one type');
+        AssertEquals_INT(Expected := 4, Actual := n, Message := 'this one fails');""")
+    (result,) = results
+    assert result.finished and result.assertions == 12
+    assert len(result.failures) == 1 and "Expected 4, Actual 3, this one fails" in \
+        result.failures[0]
+
+
+# --- x64 integer intermediates, float32 REAL --------------------------------------------------
+def test_integer_intermediates_are_64_bit_and_stores_truncate(tmp_path):
+    plc, p = program(tmp_path, """
+        w1 : WORD := 65535; w2 : WORD := 0; w3 : WORD; u8 : USINT := 0; i16 : INT := 32767;
+        d : DINT := 2147483647; l : LINT; nA : UDINT := 3; nB : UDINT := 5; nCut : LINT;
+        bSumIsZero, bStoredIsZero, bByteUnderflow, bNoIntOverflow, bUnsignedDiffHuge : BOOL;
+        bWrapped : BOOL;""", """
+        bSumIsZero := (w1 + 1) = w2;           (* 65536 in the register: FALSE *)
+        w3 := w1 + 1;                          (* truncated on the store: 0 *)
+        bStoredIsZero := w3 = w2;
+        bByteUnderflow := u8 - 1 <> 255;       (* 2^64 - 1, not 255: TRUE *)
+        bNoIntOverflow := i16 + 1 > i16;       (* 32768 in the register: TRUE *)
+        l := d + 1;                            (* 2^31: DINT + DINT is not cut to DINT *)
+        bUnsignedDiffHuge := nA - nB > 16#FFFFFFFF;  (* 2^64 - 2 as an unsigned register *)
+        nCut := UDINT_TO_LINT(nA - nB);        (* a conversion cuts to UDINT first *)
+        bWrapped := UDINT_TO_LINT(nA - nB) = 16#FFFFFFFE;""")
+    plc.cycle()
+    assert (p.bSumIsZero, p.w3, p.bStoredIsZero, p.bByteUnderflow, p.bNoIntOverflow) == \
+        (False, 0, True, True, True)
+    assert p.l == 2**31 and p.bUnsignedDiffHuge is True
+    assert p.nCut == 2**32 - 2 and p.bWrapped is True
+
+
+def test_real_operations_round_to_float32_each_time(tmp_path):
+    plc, p = program(tmp_path, """
+        r : REAL := 16777216.0; rDiff : REAL; bSame : BOOL; l : LREAL := 16777216.0;
+        lDiff : LREAL; n : DINT := 16777217; rN : REAL; r3 : REAL := 3.0; rOneThird : REAL;
+        lFromReal : LREAL;""", """
+        rDiff := r + 1.0 - r;       (* 2^24 + 1 is not a float32: (r + 1.0) = r *)
+        bSame := (r + 1.0) = r;
+        lDiff := l + 1.0 - l;
+        rN := n + r3 - r3;          (* DINT -> REAL rounds the operand, too *)
+        rOneThird := 1.0 / r3;
+        lFromReal := REAL_TO_LREAL(1.0 / r3);""")
+    plc.cycle()
+    assert p.rDiff == 0.0 and p.bSame is True and p.lDiff == 1.0
+    assert p.rN == 16777216.0
+    assert p.rOneThird == f32(1.0 / 3.0) and p.lFromReal == f32(1.0 / 3.0) != 1.0 / 3.0
+
+
+# --- BOOL bytes and MEMCPY ------------------------------------------------------------------
+def test_a_bool_keeps_the_byte_ads_wrote_and_memcpy_sees_it(tmp_path):
+    duts = {"ST_Flags": "{attribute 'pack_mode' := '1'}\nTYPE ST_Flags :\nSTRUCT\n"
+                        "b1 : BOOL; b2 : BOOL; n : UDINT;\nEND_STRUCT\nEND_TYPE"}
+    root = tmp_path / "src"
+    root.mkdir()
+    (root / "GVL_X.TcGVL").write_text(XML_GVL.format(
+        name="GVL_X", decl="{attribute 'qualified_only'}\nVAR_GLOBAL\n    stFlags : ST_Flags;\n"
+                           "    bRaw : BOOL;\nEND_VAR"))
+    plc, p = program(tmp_path, "nByte1 : BYTE; nByte2 : BYTE; nRawByte : BYTE; "
+                               "aCopy : ARRAY[0..5] OF BYTE;", """
+        MEMCPY(destAddr := ADR(nByte1), srcAddr := ADR(GVL_X.stFlags.b1), n := SIZEOF(nByte1));
+        MEMCPY(destAddr := ADR(nByte2), srcAddr := ADR(GVL_X.stFlags.b2), n := 1);
+        MEMCPY(destAddr := ADR(nRawByte), srcAddr := ADR(GVL_X.bRaw), n := 1);
+        MEMCPY(destAddr := ADR(aCopy), srcAddr := ADR(GVL_X.stFlags), n := SIZEOF(aCopy));""",
+                     duts)
+    plc.write_bytes("GVL_X.stFlags", bytes([2, 255, 7, 0, 0, 0]))
+    plc.write_bytes("GVL_X.bRaw", bytes([1]))
+    assert plc.read_bytes("GVL_X.stFlags") == bytes([2, 255, 7, 0, 0, 0])
+    assert plc.get("GVL_X.stFlags.b1") == 2 and plc.get("GVL_X.bRaw") is True
+    plc.cycle()
+    assert (p.nByte1, p.nByte2, p.nRawByte) == (2, 255, 1)
+    assert p.aCopy == [2, 255, 7, 0, 0, 0]
+
+
+@pytest.mark.parametrize(("impl", "reason"), [
+    ("MEMCPY(destAddr := nByte, srcAddr := ADR(nWord), n := 1);", "destAddr must be ADR(variable)"),
+    ("MEMCPY(destAddr := ADR(nByte), srcAddr := ADR(nWord), n := 2);", "n must be a constant of 1..1"),
+    ("MEMCPY(ADR(nByte), ADR(nWord), 1);", "ADR outside MEMCPY"),
+    ("MEMCPY(destAddr := ADR(nByte), srcAddr := ADR(nWord));", "MEMCPY needs destAddr"),
+    ("nByte := SIZEOF(fbTon);", "SIZEOF of TON"),
+])
+def test_memcpy_refuses_what_it_cannot_do_exactly(tmp_path, impl, reason):
+    with pytest.raises(StCompileError, match=re.escape(reason)):
+        program(tmp_path, "nByte : BYTE; nWord : WORD; fbTon : TON;", impl)
+
+
+# --- task timing ----------------------------------------------------------------------------
+def test_cycle_timing_jitters_and_skips_ticks_reproducibly(tmp_path):
+    from plc_mock.st.runtime import CycleTiming
+
+    def starts(timing):
+        plc, p = program(tmp_path, "nCycles : UDINT;", "nCycles := nCycles + 1;")
+        plc = plc.project.instantiate(programs=["P"], timing=timing)
+        seen = []
+        for _ in range(400):
+            seen.append(plc.now_ms)
+            plc.cycle()
+        return seen, plc.program("P").nCycles
+
+    timing = CycleTiming(jitter_ms=4, overrun_share=0.05, max_skipped_ticks=2, seed=7)
+    seen, cycles = starts(timing)
+    steps = [b - a for a, b in zip(seen, seen[1:], strict=False)]
+    assert cycles == 400 and seen == starts(timing)[0]
+    assert all(b > a for a, b in zip(seen, seen[1:], strict=False))
+    assert all(s % 10 <= 4 for s in seen) and max(steps) > 20 and min(steps) < 10
+    with pytest.raises(ValueError, match="jitter_ms must be 0..9"):
+        plc, _ = program(tmp_path, "n : INT;", "n := 1;")
+        plc.project.instantiate(programs=["P"], timing=CycleTiming(jitter_ms=10))

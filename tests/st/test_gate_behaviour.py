@@ -3,7 +3,9 @@ as raw bytes, exactly as the real gateway does over ADS.
 
 The observations come from the simulated plant (axis commands), not from the gate's own
 variables, and each check is also run against deliberately broken copies of FB_AnomalyGate
-(made from the real file by text substitution) to show that it detects them.
+(made from the real file by text substitution) to show that it detects them. The gateway
+writes by task time (every 100 ms), so the same checks also run with a jittering task
+whose cycles overrun and skip ticks: the gate counts time with TON, not cycles.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from pathlib import Path
 import pytest
 
 from plc_mock.st import load_project
+from plc_mock.st.runtime import CycleTiming
 
 TWINCAT_ST = Path(__file__).resolve().parents[2] / "twincat_st"
 GATE_FILE = Path("CDPR/POUs/FB_AnomalyGate.TcPOU")
@@ -24,7 +27,7 @@ RELEASE_LINE = "bMayProceed := bAtStop AND NOT bFault AND bVerdictSafe AND tonSa
 STATUS = struct.Struct("<II??hf")          # ST_GatewayStatus, pack_mode 1, 16 bytes
 MONITORING, FAULT = 2, 4
 HEARTBEAT_LOST, STALE_VERDICT = 10, 11
-WRITE_PERIOD_CYCLES = 10                  # the gateway writes every 100 ms
+WRITE_PERIOD_MS = 100                     # the gateway writes every 100 ms
 MIN_SAFE_MS = 2000                         # GVL_Config.tMinSafeTime default
 HEARTBEAT_TIMEOUT_MS = 300
 
@@ -43,6 +46,8 @@ class Run:
     move_starts_ms: list[int] = field(default_factory=list)
     unsafe_at_start: list[str] = field(default_factory=list)
     last_unsafe_ms: int = -10**9
+    last_write_ms: int | None = None
+    slack_ms: int = 10                    # the longest gap between two cycle starts
 
     def __post_init__(self) -> None:
         for i, axis in enumerate(self.plc.axes.values(), start=1):
@@ -52,7 +57,10 @@ class Run:
     def step(self) -> None:
         plc = self.plc
         t = plc.now_ms
-        if plc.cycle_count % WRITE_PERIOD_CYCLES == 0 and self.gateway_alive(t):
+        period = t // WRITE_PERIOD_MS
+        due = self.last_write_ms is None or period != self.last_write_ms // WRITE_PERIOD_MS
+        if due and self.gateway_alive(t):
+            self.last_write_ms = t
             self.heartbeat = self.heartbeat % 0xFFFFFFFF + 1
             if not self.detector_stalled(t):
                 self.evaluated_seq = max(plc.get("GVL_CDPR.nSampleCount") - 1, 0)
@@ -82,9 +90,29 @@ def _anomaly_windows(t_ms: int) -> bool:
     return (t_ms % 11_000) < 3_000 + (t_ms // 11_000 % 3) * 2_000
 
 
+def _run(project, **script) -> Run:
+    """A Run of MAIN; ``project`` may be a _Jittery one (then its timing's slack counts)."""
+    run = Run(project.instantiate(), **script)
+    timing = run.plc.timing
+    run.slack_ms = run.plc.cycle_ms * (1 + (timing.max_skipped_ticks if timing.overrun_share
+                                            else 0)) + timing.jitter_ms
+    return run
+
+
+@dataclass
+class _Jittery:
+    """A project whose runtimes start cycles late and overrun (skipping ticks)."""
+
+    project: object
+    timing: CycleTiming
+
+    def instantiate(self, **kwargs):
+        return self.project.instantiate(timing=self.timing, **kwargs)
+
+
 # --- the checks (each takes a project so it can run on mutated sources) ------------------------
 def check_never_starts_a_move_while_unsafe(project) -> None:
-    run = Run(project.instantiate(), anomaly=_anomaly_windows)
+    run = _run(project, anomaly=_anomaly_windows)
     run.run_until_ms(120_000)
     assert len(run.move_starts_ms) >= 8, f"only {len(run.move_starts_ms)} moves in 120 s"
     assert not run.unsafe_at_start, run.unsafe_at_start[:3]
@@ -92,34 +120,36 @@ def check_never_starts_a_move_while_unsafe(project) -> None:
 
 def check_resumes_after_the_hold_clears(project) -> None:
     # Anomaly from 0.5 s to 20 s while the platform rests on stop 1.
-    run = Run(project.instantiate(), anomaly=lambda t: 500 <= t < 20_000)
+    run = _run(project, anomaly=lambda t: 500 <= t < 20_000)
     run.run_until_ms(30_000)
     assert run.move_starts_ms, "never moved on after the anomaly cleared"
     first = run.move_starts_ms[0]
     assert first >= 20_000 + MIN_SAFE_MS, f"moved at {first} ms, during the hold"
-    # Verdict written every 100 ms: the safe one arrives <= 100 ms after the anomaly ends.
-    assert first <= 20_000 + 100 + MIN_SAFE_MS + 20, f"resumed late, at {first} ms"
+    # Verdict written every 100 ms: the safe one arrives <= 100 ms (and a cycle) after the
+    # anomaly ends; the toolpath starts the move in a cycle after the release.
+    late_ms = 20_000 + WRITE_PERIOD_MS + MIN_SAFE_MS + 2 * run.slack_ms
+    assert first <= late_ms, f"resumed late, at {first} ms"
 
 
 def check_heartbeat_loss_trips_within_the_timeout(project) -> None:
-    run = Run(project.instantiate(), gateway_alive=lambda t: t < 10_000)
+    run = _run(project, gateway_alive=lambda t: t < 10_000)
     run.run_until_ms(10_000 + 2_000)
     reasons = run.plc.get("GVL_CDPR.eGateReason")
     assert reasons == HEARTBEAT_LOST, f"eGateReason {reasons} 2 s after the gateway died"
-    # The last write happened at or before 9.99 s; find when the gate tripped.
-    run2 = Run(project.instantiate(), gateway_alive=lambda t: t < 10_000)
+    # Find when the gate tripped, after the last write (at or before 10 s).
+    run2 = _run(project, gateway_alive=lambda t: t < 10_000)
     run2.run_until_ms(10_000)
-    last_write_ms = (run2.plc.now_ms - 1) // 100 * 100
     while run2.plc.get("GVL_CDPR.eGateReason") != HEARTBEAT_LOST:
         assert run2.plc.now_ms < 12_000, "no trip within 2 s"
+        tripped_ms = run2.plc.now_ms          # the start of the cycle that tripped
         run2.step()
-    tripped_ms = run2.plc.now_ms - 10
-    assert tripped_ms - last_write_ms <= WRITE_PERIOD_CYCLES * 10 + HEARTBEAT_TIMEOUT_MS + 10
+    elapsed = tripped_ms - run2.last_write_ms
+    assert elapsed <= HEARTBEAT_TIMEOUT_MS + 2 * run2.slack_ms, f"tripped {elapsed} ms late"
     assert not run2.plc.get("GVL_CDPR.bMayProceed")
 
 
 def check_stale_verdict_trips(project) -> None:
-    run = Run(project.instantiate(), detector_stalled=lambda t: t >= 5_000)
+    run = _run(project, detector_stalled=lambda t: t >= 5_000)
     run.run_until_ms(5_000)
     while run.plc.get("GVL_CDPR.eGateReason") != STALE_VERDICT:
         assert run.plc.now_ms < 5_000 + 1_000, "a stalled detector was not detected within 1 s"
@@ -130,7 +160,7 @@ def check_stale_verdict_trips(project) -> None:
 
 def check_fault_latches_and_resets(project) -> None:
     # The gateway is down from 3 s to 4 s, then healthy again.
-    run = Run(project.instantiate(), gateway_alive=lambda t: not 3_000 <= t < 4_000)
+    run = _run(project, gateway_alive=lambda t: not 3_000 <= t < 4_000)
     run.run_until_ms(15_000)
     plc = run.plc
     assert plc.get("GVL_CDPR.eGateReason") == HEARTBEAT_LOST, "fault did not latch"
@@ -152,6 +182,14 @@ CHECKS = [check_never_starts_a_move_while_unsafe, check_resumes_after_the_hold_c
 @pytest.mark.parametrize("check", CHECKS, ids=[c.__name__[6:] for c in CHECKS])
 def test_behaviour(project, check):
     check(project)
+
+
+JITTER = CycleTiming(jitter_ms=6, overrun_share=0.05, max_skipped_ticks=3, seed=11)
+
+
+@pytest.mark.parametrize("check", CHECKS, ids=[c.__name__[6:] for c in CHECKS])
+def test_behaviour_does_not_depend_on_exact_cycle_times(project, check):
+    check(_Jittery(project, JITTER))
 
 
 def _gate_after(project, writes: list[tuple], cycles_between: int = 10):

@@ -2,8 +2,9 @@
 
 Every value the executor holds is a plain Python object:
 
-    BOOL -> bool (or the raw byte as an int when ADS wrote one other than 0/1); integers, enums -> int; REAL/LREAL -> float (REAL rounded to
-    float32 on every store); TIME -> int milliseconds, LTIME -> int nanoseconds;
+    BOOL -> bool (an int when ADS wrote a byte other than 0/1: it is kept as it is);
+    integers, enums -> int; REAL/LREAL -> float (REAL rounded to float32 after every
+    operation and on every store); TIME -> int milliseconds, LTIME -> int nanoseconds;
     STRING -> str; ARRAY -> list (index 0 holds the lower bound); STRUCT -> an
     instance of a generated slotted class; FB instance -> generated class.
 

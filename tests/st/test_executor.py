@@ -376,7 +376,8 @@ def suite_project(tmp_path: Path, decl_vars: str, body: str):
         name="P", decl="PROGRAM P\nVAR\n    fbSuite : FB_S;\nEND_VAR", impl="TcUnit.RUN();"))
     (root / "E_Colour.TcDUT").write_text(XML_DUT.format(
         name="E_Colour", decl="{attribute 'qualified_only'}\n{attribute 'strict'}\n"
-                              "TYPE E_Colour :\n(\n    RED := 0,\n    GREEN := 1\n) INT;\nEND_TYPE"))
+                              "TYPE E_Colour :\n(\n    RED := 0,\n    GREEN := 1\n) INT;\n"
+                              "END_TYPE"))
     return load_project(root).instantiate(programs=["P"]).run_tcunit(max_cycles=5)
 
 
@@ -494,8 +495,10 @@ def test_a_bool_keeps_the_byte_ads_wrote_and_memcpy_sees_it(tmp_path):
 
 
 @pytest.mark.parametrize(("impl", "reason"), [
-    ("MEMCPY(destAddr := nByte, srcAddr := ADR(nWord), n := 1);", "destAddr must be ADR(variable)"),
-    ("MEMCPY(destAddr := ADR(nByte), srcAddr := ADR(nWord), n := 2);", "n must be a constant of 1..1"),
+    ("MEMCPY(destAddr := nByte, srcAddr := ADR(nWord), n := 1);",
+     "destAddr must be ADR(variable)"),
+    ("MEMCPY(destAddr := ADR(nByte), srcAddr := ADR(nWord), n := 2);",
+     "n must be a constant of 1..1"),
     ("MEMCPY(ADR(nByte), ADR(nWord), 1);", "ADR outside MEMCPY"),
     ("MEMCPY(destAddr := ADR(nByte), srcAddr := ADR(nWord));", "MEMCPY needs destAddr"),
     ("nByte := SIZEOF(fbTon);", "SIZEOF of TON"),

@@ -1266,6 +1266,11 @@ def _adr_of(ex: ExprCompiler, node: Any, what: str) -> X:
     return x
 
 
+def _byte_exact_scalar(t: StType, n: int) -> bool:
+    return t.size == n and (isinstance(t, EnumType) or (
+        isinstance(t, ElementaryType) and t.kind in ("int", "bool")))
+
+
 def _memcpy(ex: ExprCompiler, fname: str, positional: list[X], named: dict) -> X:
     if positional or set(named) != {"destaddr", "srcaddr", "n"}:
         raise ex.error("MEMCPY needs destAddr := ADR(var), srcAddr := ADR(var), n := ...")
@@ -1275,6 +1280,15 @@ def _memcpy(ex: ExprCompiler, fname: str, positional: list[X], named: dict) -> X
     if not isinstance(n.const, int) or not 0 < n.const <= min(dst.type.size, src.type.size):
         raise ex.error(f"MEMCPY n must be a constant of 1..{min(dst.type.size, src.type.size)} "
                        f"bytes (the smaller of destination and source)")
+    if _byte_exact_scalar(dst.type, n.const) and _byte_exact_scalar(src.type, n.const):
+        # Same-size integers, enums and BOOL bytes: the image of one is the value of the
+        # other, read as the destination type (the fast path the gate uses every cycle).
+        if dst.type is BOOL:
+            value = f"{ex.c.tref(BOOL)}.from_flat(int({src.code}) & 0xFF)"
+        else:
+            base = dst.type.base if isinstance(dst.type, EnumType) else dst.type
+            value = wrap_code(f"int({src.code})", base)
+        return X(f"{dst.code} = {value}", ELEMENTARY["UDINT"])
     call = f"{ex.c.tref(dst.type)}.memcpy({dst.code}, {ex.c.tref(src.type)}, {src.code}, {n.const})"
     if isinstance(dst.type, (StructType, ArrayType)):
         return X(call, ELEMENTARY["UDINT"])

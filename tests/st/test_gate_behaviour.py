@@ -26,7 +26,7 @@ GATE_FILE = Path("CDPR/POUs/FB_AnomalyGate.TcPOU")
 RELEASE_LINE = "bMayProceed := bAtStop AND NOT bFault AND bVerdictSafe AND tonSafe.Q;"
 STATUS = struct.Struct("<II??hf")          # ST_GatewayStatus, pack_mode 1, 16 bytes
 MONITORING, FAULT = 2, 4
-HEARTBEAT_LOST, STALE_VERDICT = 10, 11
+HEARTBEAT_LOST, STALE_VERDICT, MAX_HOLD = 10, 11, 13
 WRITE_PERIOD_MS = 100                     # the gateway writes every 100 ms
 MIN_SAFE_MS = 2000                         # GVL_Config.tMinSafeTime default
 HEARTBEAT_TIMEOUT_MS = 300
@@ -222,6 +222,26 @@ def test_unknown_detector_state_is_a_gateway_fault(project):
     plc = _gate_after(project, [(1, 0, False, True, 7, 0.1)], cycles_between=2)
     assert plc.get("GVL_CDPR.eGateReason") == 12          # GATEWAY_FAULT
     assert not plc.get("GVL_CDPR.bMayProceed")
+
+
+def test_parameters_written_over_ads_cannot_disable_the_gate(project):
+    """GVL_Config is writable over ADS: zero and huge values are clamped by the gate."""
+    run = _run(project, anomaly=lambda t: 500 <= t < 5_000, gateway_alive=lambda t: t < 20_000)
+    for name, value in (("tMinSafeTime", 0), ("tHeartbeatTimeout", 0xFFFFFFFF),
+                        ("nMaxSeqLag", 0xFFFFFFFF), ("tMaxHold", 1)):
+        run.plc.write_bytes(f"GVL_Config.{name}", struct.pack("<I", value))
+    reasons = set()
+    while run.plc.now_ms < 20_000:
+        run.step()
+        reasons.add(run.plc.get("GVL_CDPR.eGateReason"))
+    assert not reasons & {HEARTBEAT_LOST, STALE_VERDICT, MAX_HOLD}, reasons
+    first = min(t for t in run.move_starts_ms if t >= 5_000)
+    # tMinSafeTime 0 is raised to its floor of 1 s (not the 2 s default, not 0).
+    assert 5_000 + 1_000 <= first <= 5_000 + WRITE_PERIOD_MS + 1_000 + 2 * run.slack_ms, first
+    # A 49-day heartbeat timeout is capped at 1 s: the dead gateway still trips.
+    run.run_until_ms(20_000 + WRITE_PERIOD_MS + 1_000 + 2 * run.slack_ms)
+    assert run.plc.get("GVL_CDPR.eGateReason") in (HEARTBEAT_LOST, STALE_VERDICT)
+    assert not run.plc.get("GVL_CDPR.bMayProceed")
 
 
 def test_axis_error_halts_every_axis_and_the_redo_waits_for_reset_and_gate(project):

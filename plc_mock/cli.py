@@ -199,3 +199,41 @@ def serve(recording_path: Path | None, scenario_name: str | None, speed: float, 
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(0)
+
+
+@main.command("test")
+@click.option("--project", "project_dir", default=None, metavar="DIR",
+              type=click.Path(path_type=Path),
+              help="PLC project to test: a folder holding one .plcproj, or the .plcproj"
+                   " (default: this project's twincat_st/).")
+@click.option("--program", default="PRG_TEST", show_default=True, metavar="NAME",
+              help="The PROGRAM that instantiates the suites and calls TcUnit.RUN().")
+@click.option("--max-cycles", type=click.IntRange(min=1), default=10_000, show_default=True,
+              help="Stop after this many 10 ms cycles; unfinished tests fail.")
+def test_project(project_dir: Path | None, program: str, max_cycles: int) -> None:
+    """Compile the PLC project as the mock does and run every TcUnit suite.
+
+    Prints each failed test and a last line `N passed, N failed`. Exit status:
+    0 all passed, 1 a test failed, 2 the project was refused (file:line: reason)."""
+    import sys
+
+    from plc_mock.plc import DEFAULT_PROJECT_DIR
+    from plc_mock.st import StError, load_project
+    from plc_mock.st.testrun import run_all_tests
+
+    try:
+        project = load_project(project_dir or DEFAULT_PROJECT_DIR)
+        outcomes = run_all_tests(project, program, max_cycles)
+    except StError as error:  # refused at load, or a cycle failed in ST code
+        click.echo(f"error: {error}", err=True)
+        sys.exit(2)
+    except KeyError as error:
+        click.echo(f"error: {error.args[0]}", err=True)
+        sys.exit(2)
+    failed = [o for o in outcomes if not o.passed]
+    for outcome in failed:
+        click.echo(f"FAIL {outcome.suite}.{outcome.name}")
+        for reason in outcome.failures:
+            click.echo(f"    {reason}")
+    click.echo(f"{len(outcomes) - len(failed)} passed, {len(failed)} failed")
+    sys.exit(1 if failed or not outcomes else 0)

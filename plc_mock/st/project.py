@@ -1,7 +1,9 @@
-"""Loading a folder of TwinCAT 3 sources: parse with blark, declare, compile, instantiate.
+"""Loading a TwinCAT 3 PLC project: parse with blark, declare, compile, instantiate.
 
-``load_project(root)`` parses every ``*.TcDUT``, ``*.TcGVL`` and ``*.TcPOU`` below
-``root`` once (blark), builds the types (enums, then structs in dependency
+``load_project(root)`` reads the ``.plcproj`` at or below ``root`` and parses
+exactly its ``Compile`` items (``*.TcDUT``, ``*.TcGVL``, ``*.TcPOU``) once
+(blark); a source on disk the project does not list, or a listed file that is
+missing, is refused (see ``plcproj``). It then builds the types (enums, then structs in dependency
 order), the GVL layouts, the FB/PROGRAM/FUNCTION signatures, and compiles every
 body into one Python code object. ``Project.instantiate`` gives a fresh
 :class:`Runtime` (own memory, axes and clock) from that code object in
@@ -40,12 +42,12 @@ from .compiler import (
 )
 from .errors import StCompileError, UnsupportedConstruct
 from .memory import INDEX_GROUP_INPUTS, INDEX_GROUP_MEMORY, INDEX_GROUP_OUTPUTS
+from .plcproj import SOURCE_SUFFIXES, PlcTask, find_plcproj, read_plcproj
 from .runtime import GENERATED_FILENAME, Runtime
 from .tcunit import FB_TestSuite, _FbBase
 
 __all__ = ["load_project", "Project", "SOURCE_SUFFIXES"]
 
-SOURCE_SUFFIXES = (".TcDUT", ".TcGVL", ".TcPOU")
 _CACHE_FORMAT = 1
 _PRAGMA = re.compile(r"\{attribute\s+'([A-Za-z_]+)'(?:\s*:=\s*'([^']*)')?\s*\}")
 
@@ -78,13 +80,16 @@ def _line_comment(node: Any) -> str:
 
 
 class Project:
-    """The parsed and compiled sources of one folder."""
+    """The parsed and compiled sources of one PLC project (``root``: its folder or .plcproj)."""
 
     def __init__(self, root: Path) -> None:
-        self.root = Path(root)
-        self.files = sorted(p for p in self.root.rglob("*") if p.suffix in SOURCE_SUFFIXES)
-        if not self.files:
-            raise StCompileError(f"{self.root}: no {', '.join(SOURCE_SUFFIXES)} files")
+        root = Path(root)
+        self.plcproj_path = find_plcproj(root)
+        self.root = root if root.is_dir() else self.plcproj_path.parent
+        listing = read_plcproj(self.plcproj_path, self.root.parent)
+        self.files = list(listing.sources)
+        self.tasks: tuple[PlcTask, ...] = listing.tasks
+        self.references: dict[str, str] = listing.references
         self.c = Compiler()
         self.dut_nodes: list[tuple[Any, Where]] = []
         self.gvl_nodes: list[tuple[Any, Where]] = []
@@ -93,6 +98,7 @@ class Project:
             self._parse_file(path)
         self._declare_types()
         self._declare_pous()
+        self._check_tasks()
         self._declare_gvls()
         self._emit()
 
@@ -300,6 +306,13 @@ class Project:
                 pou.where, [d for d in decls if d.direction in ("temp", "var", "const")])
         self._fbs = fbs
 
+    def _check_tasks(self) -> None:
+        for task in self.tasks:
+            for name in task.calls:
+                if name.lower() not in self.c.programs:
+                    raise StCompileError(f"{self._rel(task.file)}:1: task {task.name} calls "
+                                         f"{name}, which is not a PROGRAM of the project")
+
     def _declare_gvls(self) -> None:
         self.gvl_layouts: dict[str, tuple[types.StructType, list[int]]] = {}
         self._gvl_decls: dict[str, tuple[list[VarDecl], Where]] = {}
@@ -484,5 +497,6 @@ def _to_string(value: Any) -> str:
 
 
 def load_project(root: Path | str) -> Project:
-    """Parse and compile every TwinCAT source below ``root`` (raises StCompileError)."""
+    """Parse and compile the PLC project at or below ``root``: a folder holding one
+    ``.plcproj``, or the ``.plcproj`` itself (raises StCompileError ``file:line: reason``)."""
     return Project(Path(root))

@@ -32,7 +32,7 @@ def _cycle_run(project) -> list[float]:
     plc = project.instantiate(programs=["MAIN"])
     for i, axis in enumerate(plc.axes.values(), start=1):
         axis.position = plc.call_function("F_CableLength", 0.0, 0.0, 0.7, i)
-    plc.set("GVL_IO.afActTorque", [0.72, 0.50, 0.68, 0.57])
+    plc.set("GVL_IO.aiTorqueRaw", [1975, 1372, 1866, 1564])  # 0.72, 0.50, 0.68, 0.57 N·m
     times_us = []
     heartbeat = 0
     for k in range(CYCLES_PER_RUN):

@@ -7,14 +7,17 @@ Owns the sample feed and the cycle body that ``plc.PlcTask`` calls:
   background thread, so the cycle only slices bytes). With ``loop`` it starts
   over at row 0 after the last one.
 * ``Replay`` is the cycle body: cycle ``k`` writes row ``k`` (of the looped
-  sequence) into the ST program's torque input and runs MAIN, or, without the
-  program, fills the ring buffer exactly as INTERFACES.md section 3 says:
-  ``aTorqueBuffer[k MOD 512] = (k, nDcTime, torques)``, ``nSampleCount = k + 1``,
-  ``bAtStop = TRUE``, ``nStopId = 1``.
+  sequence) into the ST program's torque input as the EL7211s would deliver it
+  (``TorqueScale``: INT counts of 1/1000 of the motor's rated current) and runs
+  MAIN, which scales it back to N·m. Without the program it fills the ring
+  buffer itself, with the same quantised torques, exactly as INTERFACES.md
+  section 3 says: ``aTorqueBuffer[k MOD 512] = (k, nDcTime, torques)``,
+  ``nSampleCount = k + 1``, ``bAtStop = TRUE``, ``nStopId = 1``.
 """
 
 from __future__ import annotations
 
+import math
 import queue
 import struct
 import threading
@@ -23,8 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ProgramInputs", "Replay", "TorqueFeed", "TorqueSourceError", "RING_LENGTH",
-           "TORQUE_SAMPLE", "chunks_of_scenario"]
+__all__ = ["ProgramInputs", "Replay", "TorqueFeed", "TorqueScale", "TorqueSourceError",
+           "RING_LENGTH", "TORQUE_SAMPLE", "chunks_of_scenario"]
 
 # ST_TorqueSample (INTERFACES.md section 3, pack_mode 1): nSeq UDINT, nDcTime
 # ULINT, afTorque ARRAY[1..4] OF REAL. Checked against the ST sources' layout
@@ -32,6 +35,9 @@ __all__ = ["ProgramInputs", "Replay", "TorqueFeed", "TorqueSourceError", "RING_L
 TORQUE_SAMPLE = struct.Struct("<IQ4f")
 RING_LENGTH = 512
 DC_TICKS_PER_CYCLE = 100_000  # 10 ms in 100 ns units
+_ROW = struct.Struct("<4f")   # a feed row: four REAL torques, N·m
+_RAW = struct.Struct("<4h")   # GVL_IO.aiTorqueRaw: four INT counts
+_INT_MIN, _INT_MAX = -32768, 32767
 
 
 class TorqueSourceError(RuntimeError):
@@ -122,10 +128,50 @@ def chunks_of_scenario(name: str, seed: int, hours: float | None,
 
 @dataclass(frozen=True)
 class ProgramInputs:
-    """The ST input symbols the mock writes before each cycle."""
+    """The ST symbols the mock writes before each cycle, or reads the torque scale from."""
 
-    torque: str = "GVL_IO.afActTorque"  # ARRAY[1..4] OF REAL, N·m
+    torque_raw: str = "GVL_IO.aiTorqueRaw"  # ARRAY[1..4] OF INT, 1/1000 of rated current
+    rated_current: str = "GVL_IO.fMotorRatedCurrent"  # REAL, A
+    torque_constant: str = "GVL_IO.fMotorTorqueConstant"  # REAL, N·m/A
     hold_at_stop: str = "GVL_IO.bHoldAtStop"  # replay: the toolpath rests at stop 1
+
+
+@dataclass(frozen=True)
+class TorqueScale:
+    """The EL7211 torque PDO: an INT in thousandths of the motor's rated current.
+
+    ``counts`` is what the drive reports for a torque (nearest count, saturating
+    at the INT's range; the drive cannot report a non-number, so NaN is refused);
+    ``newton_metres`` is FB_TorqueSampler's scaling back, as a REAL.
+    """
+
+    rated_current_a: float
+    torque_constant_nm_per_a: float
+
+    @classmethod
+    def of(cls, runtime, inputs: ProgramInputs | None = None) -> TorqueScale:
+        """The scale the ST sources declare (GVL_IO's motor data)."""
+        inputs = inputs or ProgramInputs()
+        scale = cls(runtime.get(inputs.rated_current), runtime.get(inputs.torque_constant))
+        if not scale.nm_per_count > 0:
+            raise ValueError(f"{inputs.rated_current} x {inputs.torque_constant} must be > 0, "
+                             f"got {scale.rated_current_a} x {scale.torque_constant_nm_per_a}")
+        return scale
+
+    @property
+    def nm_per_count(self) -> float:
+        return self.rated_current_a * self.torque_constant_nm_per_a / 1000
+
+    def counts(self, torque_nm: float) -> int:
+        if math.isnan(torque_nm):
+            raise ValueError("a NaN torque cannot be sent as an EL7211 INT")
+        if math.isinf(torque_nm):
+            return _INT_MAX if torque_nm > 0 else _INT_MIN
+        return max(_INT_MIN, min(_INT_MAX, round(torque_nm / self.nm_per_count)))
+
+    def newton_metres(self, counts: int) -> float:
+        # the order of FB_TorqueSampler: raw * 0.001 * rated current * torque constant
+        return counts * 0.001 * self.rated_current_a * self.torque_constant_nm_per_a
 
 
 @dataclass(frozen=True)
@@ -154,6 +200,7 @@ class Replay:
         self.dc_time = dc_time
         self.run_program = run_program
         self.inputs = inputs or ProgramInputs()
+        self.scale = TorqueScale.of(runtime, self.inputs)
         self._ring = _RingSymbols()
         if run_program:
             # Replay rests at stop 1 (INTERFACES.md section 3); --toolpath lets
@@ -173,12 +220,17 @@ class Replay:
         if torque is None:
             return False
         runtime = self.runtime
-        runtime.write_bytes(self.inputs.torque, torque)
+        try:
+            counts = [self.scale.counts(v) for v in _ROW.unpack(torque)]
+        except ValueError as error:
+            raise TorqueSourceError(f"torque row {k}: {error}") from None
+        runtime.write_bytes(self.inputs.torque_raw, _RAW.pack(*counts))
         if self.run_program:
             runtime.cycle()
             return True
         ring = self._ring
-        sample = struct.pack("<IQ", k & 0xFFFFFFFF, self.dc_time(k)) + torque
+        recorded = _ROW.pack(*(self.scale.newton_metres(c) for c in counts))
+        sample = struct.pack("<IQ", k & 0xFFFFFFFF, self.dc_time(k)) + recorded
         runtime.write_bytes(f"{ring.ring}[{k % RING_LENGTH}]", sample)
         runtime.write_bytes(ring.sample_count, struct.pack("<I", (k + 1) & 0xFFFFFFFF))
         runtime.write_bytes(ring.at_stop, b"\x01")

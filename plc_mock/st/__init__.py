@@ -20,7 +20,7 @@ API (what the ADS/OPC-UA servers and the tests use)::
     plc.read_bytes("GVL_CDPR.aTorqueBuffer")         # 14336 bytes, TwinCAT layout
     plc.write_bytes("GVL_CDPR.stGateway", data16)    # seen by the program on the next cycle
     plc.get("GVL_CDPR.bMayProceed")                  # -> False
-    plc.set("GVL_IO.afActTorque", [0.5, 0.6, 0.7, 0.5])
+    plc.set("GVL_IO.aiTorqueRaw", [1372, 1646, 1920, 1372])
     plc.resolve("GVL_CDPR.aTorqueBuffer[3].nSeq")    # SymbolInfo of any sub-path
     plc.program("MAIN").fbGate.bHold                 # program instances, for tests
     plc.axes                                         # {"GVL_IO.aAxis[1]": SimAxis, ...}

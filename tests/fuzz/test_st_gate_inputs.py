@@ -75,7 +75,7 @@ def test_may_proceed_only_on_fresh_healthy_evidence(project, script) -> None:
     plc = project.instantiate(programs=["MAIN"])
     place_platform_at_stop_1(plc)
     plc.set("GVL_IO.bHoldAtStop", True)
-    plc.set("GVL_IO.afActTorque", [0.72, 0.50, 0.68, 0.57])
+    plc.set("GVL_IO.aiTorqueRaw", [1975, 1372, 1866, 1564])  # 0.72, 0.50, 0.68, 0.57 N·m
     heartbeat = 0
     written = (0, 0, 0, 0, 0, 0.0)
     last_rise_ms: int | None = None  # when the heartbeat last stepped forward

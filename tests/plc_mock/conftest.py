@@ -95,3 +95,25 @@ def mock_plc_connect() -> Iterator[Callable[[MockProcess], pyads.Connection]]:
     yield connect
     for connection in connections:
         connection.close()
+
+
+# Far below one EL7211 count (0.36 mN·m) and above a REAL's rounding of the scaling.
+TORQUE_ATOL_NM = 1e-6
+
+
+@pytest.fixture
+def mock_plc_as_reported() -> Callable[[pyads.Connection, np.ndarray], np.ndarray]:
+    """Factory: the torques the ring must hold for ``torque`` (n, 4) N·m: each one sent as the
+    EL7211 INT (1/1000 of rated current) and scaled back, with the motor data read from the
+    mock over ADS. Checks on the way that no torque moved by more than half a count."""
+    from plc_mock.replay import TorqueScale
+
+    def as_reported(plc: pyads.Connection, torque: np.ndarray) -> np.ndarray:
+        scale = TorqueScale(plc.read_by_name("GVL_IO.fMotorRatedCurrent", pyads.PLCTYPE_REAL),
+                            plc.read_by_name("GVL_IO.fMotorTorqueConstant", pyads.PLCTYPE_REAL))
+        reported = np.float32([[scale.newton_metres(scale.counts(v)) for v in row]
+                               for row in np.asarray(torque, dtype=float)])
+        assert np.all(np.abs(reported - torque) <= scale.nm_per_count / 2 + TORQUE_ATOL_NM)
+        return reported
+
+    return as_reported

@@ -15,6 +15,8 @@ import pytest
 
 from plc_mock.plc import dc_time_100ns
 
+from .conftest import TORQUE_ATOL_NM
+
 SAMPLE = struct.Struct("<IQ4f")  # ST_TorqueSample, INTERFACES.md section 3
 GATEWAY = struct.Struct("<IIBBhf")  # ST_GatewayStatus
 RING = 512
@@ -67,23 +69,30 @@ def collect_samples(plc: pyads.Connection, mock, rows: int, timeout_s: float) ->
     return samples
 
 
-def assert_rows_match(samples: dict[int, tuple], torque: np.ndarray, dc_start: int) -> None:
+def assert_torques(values, expected: np.ndarray, what: str = "") -> None:
+    np.testing.assert_allclose(np.float32(values), expected, rtol=0, atol=TORQUE_ATOL_NM,
+                               err_msg=what)
+
+
+def assert_rows_match(samples: dict[int, tuple], reported: np.ndarray, dc_start: int) -> None:
+    """``reported``: the recording's torques as the drives report them (mock_plc_as_reported)."""
     for k, (seq, dc_time, *values) in samples.items():
         assert seq == k
         assert dc_time == dc_start + k * 100_000, f"nDcTime of sample {k}"
-        np.testing.assert_array_equal(np.float32(values), torque[k].astype(np.float32),
-                                      err_msg=f"torques of sample {k}")
+        assert_torques(values, reported[k], f"torques of sample {k}")
 
 
 @pytest.mark.parametrize("mode", [["--no-program"], []], ids=["no-program", "program"])
 def test_ring_holds_every_row_in_order_across_wraparound(mode, mock_plc_recording,
-                                                         mock_plc_start, mock_plc_connect):
+                                                         mock_plc_start, mock_plc_connect,
+                                                         mock_plc_as_reported):
     recording = mock_plc_recording(1300)
     mock = mock_plc_start(["--recording", str(recording.path), "--speed", "10", *mode])
     plc = mock_plc_connect(mock)
     samples = collect_samples(plc, mock, 1300, timeout_s=30)
     assert sorted(samples) == list(range(1300)), "gaps in the samples read back"
-    assert_rows_match(samples, recording.torque, dc_time_100ns(recording.start))
+    assert_rows_match(samples, mock_plc_as_reported(plc, recording.torque),
+                      dc_time_100ns(recording.start))
     assert mock.wait(10) == 0
     assert "SUMMARY cycles=1300" in mock.output()
 
@@ -98,7 +107,8 @@ def test_too_slow_for_the_speed_says_so(mock_plc_recording, mock_plc_start):
     assert "SUMMARY cycles=3000" in summary and "WARNING: too slow for --speed 100000" in summary
 
 
-def test_struct_layouts_match_interfaces(mock_plc_recording, mock_plc_start, mock_plc_connect):
+def test_struct_layouts_match_interfaces(mock_plc_recording, mock_plc_start, mock_plc_connect,
+                                        mock_plc_as_reported):
     recording = mock_plc_recording(3000)
     mock = mock_plc_start(["--recording", str(recording.path), "--no-program"])
     plc = mock_plc_connect(mock)
@@ -114,7 +124,7 @@ def test_struct_layouts_match_interfaces(mock_plc_recording, mock_plc_start, moc
     raw = bytes(plc.read_by_name("GVL_CDPR.aTorqueBuffer[2]", pyads.PLCTYPE_BYTE * 28))
     seq, dc_time, *values = SAMPLE.unpack(raw)
     assert (seq, dc_time) == (2, dc_time_100ns(recording.start) + 2 * 100_000)
-    np.testing.assert_array_equal(np.float32(values), recording.torque[2].astype(np.float32))
+    assert_torques(values, mock_plc_as_reported(plc, recording.torque[2:3])[0])
     assert plc.read_by_name("GVL_CDPR.aTorqueBuffer[2].nSeq", pyads.PLCTYPE_UDINT) == 2
     ring = symbol_entry(plc, "GVL_CDPR.aTorqueBuffer")  # the same bytes by index group/offset
     assert bytes(plc.read(ring.iGroup, ring.iOffs + 2 * 28, pyads.PLCTYPE_BYTE * 28)) == raw
@@ -145,7 +155,8 @@ def test_only_the_gateway_status_is_writable(mock_plc_recording, mock_plc_start,
     plc = mock_plc_connect(mock)
     for name, plc_type, value in [("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT, 0),
                                   ("GVL_CDPR.bMayProceed", pyads.PLCTYPE_BOOL, True),
-                                  ("GVL_IO.afActTorque", pyads.PLCTYPE_REAL * 4, [0.0] * 4)]:
+                                  ("GVL_IO.aiTorqueRaw", pyads.PLCTYPE_INT * 4, [0] * 4),
+                                  ("GVL_IO.fMotorTorqueConstant", pyads.PLCTYPE_REAL, 1.0)]:
         with pytest.raises(pyads.ADSError) as refused:
             plc.write_by_name(name, value, plc_type)
         assert refused.value.err_code == 0x704, name
@@ -171,19 +182,19 @@ def test_only_the_gateway_status_is_writable(mock_plc_recording, mock_plc_start,
 
 
 def test_loop_keeps_counting_and_replays_from_row_zero(mock_plc_recording, mock_plc_start,
-                                                       mock_plc_connect):
+                                                       mock_plc_connect, mock_plc_as_reported):
     recording = mock_plc_recording(100)
     mock = mock_plc_start(["--recording", str(recording.path), "--speed", "10", "--loop",
                            "--no-program"])
     plc = mock_plc_connect(mock)
     count = wait_for(lambda: (n := sample_count(plc)) > 250 and n, 20, "250 samples")
     ring = read_ring(plc)
+    reported = mock_plc_as_reported(plc, recording.torque)
     newest = count - 1
     for k in range(newest - 200, newest + 1):
         slot = ring[k % RING]
         if slot[0] == k:  # not yet overwritten
-            np.testing.assert_array_equal(np.float32(slot[2:]),
-                                          recording.torque[k % 100].astype(np.float32))
+            assert_torques(slot[2:], reported[k % 100])
     assert mock.process.poll() is None, "a looping mock must not stop at the end"
 
 
@@ -201,7 +212,8 @@ def test_sigterm_stops_promptly_and_frees_the_port(mock_plc_recording, mock_plc_
     assert again.wait(5) == 0
 
 
-def test_two_mocks_serve_side_by_side(mock_plc_recording, mock_plc_start, mock_plc_connect):
+def test_two_mocks_serve_side_by_side(mock_plc_recording, mock_plc_start, mock_plc_connect,
+                                      mock_plc_as_reported):
     first = mock_plc_recording(600, seed=1, name="first.csv")
     second = mock_plc_recording(600, seed=2, name="second.csv")
     mocks = [mock_plc_start(["--recording", str(r.path), "--speed", "5", "--no-program"])
@@ -212,10 +224,10 @@ def test_two_mocks_serve_side_by_side(mock_plc_recording, mock_plc_start, mock_p
         wait_for(lambda plc=plc: sample_count(plc) > 300, 20, "300 samples")
     for plc, recording in zip(plcs, (first, second), strict=True):
         ring = read_ring(plc)
+        reported = mock_plc_as_reported(plc, recording.torque)
         for k in range(100, 300):
             assert ring[k][0] == k
-            np.testing.assert_array_equal(np.float32(ring[k][2:]),
-                                          recording.torque[k].astype(np.float32))
+            assert_torques(ring[k][2:], reported[k])
 
 
 _OTHER_CLIENT = """
@@ -327,7 +339,8 @@ def test_bad_arguments_give_one_line_errors(mock_plc_recording, mock_plc_start, 
     assert len(in_use.stderr.strip().splitlines()) == 1, in_use.stderr
 
 
-def test_scenario_is_simulated_on_the_fly_like_simulate(mock_plc_start, mock_plc_connect):
+def test_scenario_is_simulated_on_the_fly_like_simulate(mock_plc_start, mock_plc_connect,
+                                                        mock_plc_as_reported):
     from plc_mock.cli import _SIMULATED_START
     from plc_mock.simulator import simulate
 
@@ -337,7 +350,8 @@ def test_scenario_is_simulated_on_the_fly_like_simulate(mock_plc_start, mock_plc
     plc = mock_plc_connect(mock)
     samples = collect_samples(plc, mock, 700, timeout_s=20)
     assert sorted(samples) == list(range(700)), "gaps in the samples read back"
-    assert_rows_match(samples, expected, dc_time_100ns(_SIMULATED_START))
+    assert_rows_match(samples, mock_plc_as_reported(plc, expected),
+                      dc_time_100ns(_SIMULATED_START))
 
 
 def test_project_runs_a_copy_of_the_st_with_its_own_tuning(mock_plc_recording, mock_plc_start,

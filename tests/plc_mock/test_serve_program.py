@@ -14,6 +14,8 @@ import time
 import numpy as np
 import pyads
 
+from .conftest import TORQUE_ATOL_NM
+
 SAMPLE = struct.Struct("<IQ4f")  # ST_TorqueSample: nSeq, nDcTime, afTorque[1..4]
 STATUS = struct.Struct("<IIBBhf")  # ST_GatewayStatus
 RING = 512
@@ -23,7 +25,7 @@ WINDOW_S = 10.0
 
 
 def test_independent_client_reads_every_sample_at_100_hz_and_drives_the_gate(
-        mock_plc_recording, mock_plc_start, mock_plc_connect):
+        mock_plc_recording, mock_plc_start, mock_plc_connect, mock_plc_as_reported):
     recording = mock_plc_recording(2500)
     mock = mock_plc_start(["--recording", str(recording.path)])
     plc = mock_plc_connect(mock)
@@ -69,12 +71,14 @@ def test_independent_client_reads_every_sample_at_100_hz_and_drives_the_gate(
         seen.append((time.monotonic() - start, phase, may_proceed, reason))
         time.sleep(0.01)
 
-    # Every sample, no gaps, each carrying its recording row.
+    # Every sample, no gaps, each carrying its recording row as the EL7211s report it,
+    # scaled to N·m by FB_TorqueSampler.
     newest = max(samples)
     assert sorted(samples) == list(range(newest + 1)), "gaps in the samples read back"
+    reported = mock_plc_as_reported(plc, recording.torque)
     for seq, (_, _, *torque) in samples.items():
-        np.testing.assert_array_equal(np.float32(torque),
-                                      recording.torque[seq].astype(np.float32))
+        np.testing.assert_allclose(np.float32(torque), reported[seq], rtol=0,
+                                   atol=TORQUE_ATOL_NM)
     assert plc.read_by_name("GVL_CDPR.bAtStop", pyads.PLCTYPE_BOOL) is True
     assert plc.read_by_name("GVL_CDPR.nStopId", pyads.PLCTYPE_UINT) == 1
 

@@ -14,3 +14,16 @@ TWINCAT_ST = Path(__file__).resolve().parents[2] / "twincat_st"
 @pytest.fixture(scope="session")
 def project():
     return load_project(TWINCAT_ST)
+
+
+def write_plcproj(folder: Path, name: str = "P") -> Path:
+    """A minimal .plcproj listing every source in ``folder`` (for projects written by a test)."""
+    includes = ["\\".join(p.relative_to(folder).parts) for p in sorted(folder.rglob("*"))
+                if p.suffix in (".TcDUT", ".TcGVL", ".TcPOU")]
+    items = "".join(f'    <Compile Include="{i}">\n      <SubType>Code</SubType>\n'
+                    "    </Compile>\n" for i in includes)
+    path = folder / f"{name}.plcproj"
+    path.write_text('<?xml version="1.0" encoding="utf-8"?>\n<Project DefaultTargets="Build" '
+                    'xmlns="http://schemas.microsoft.com/developer/msbuild/2003">\n'
+                    f"  <ItemGroup>\n{items}  </ItemGroup>\n</Project>\n", encoding="utf-8")
+    return path

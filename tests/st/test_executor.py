@@ -10,6 +10,8 @@ import pytest
 from plc_mock.st import StRuntimeError, SymbolError, UnsupportedConstruct, load_project
 from plc_mock.st.types import f32
 
+from .conftest import write_plcproj
+
 XML_POU = """<?xml version="1.0" encoding="utf-8"?>
 <TcPlcObject Version="1.1.0.1" ProductVersion="3.1.4024.12">
   <POU Name="{name}" Id="{{00000000-0000-0000-0000-000000000001}}" SpecialFunc="None">
@@ -37,6 +39,7 @@ def program(tmp_path: Path, decl_vars: str, impl: str, duts: dict[str, str] | No
     (root / "P.TcPOU").write_text(XML_POU.format(name="P", decl=decl, impl=impl))
     for name, text in (duts or {}).items():
         (root / f"{name}.TcDUT").write_text(XML_DUT.format(name=name, decl=text))
+    write_plcproj(root)
     plc = load_project(root).instantiate(programs=["P"])
     return plc, plc.program("P")
 
@@ -276,13 +279,15 @@ def test_bytes_written_are_seen_by_the_program_next_cycle(project):
     data = struct.pack("<II??hf", 7, 0, False, True, 2, 0.25)
     plc.write_bytes("GVL_CDPR.stGateway", data)
     assert plc.read_bytes("GVL_CDPR.stGateway") == data
-    plc.set("GVL_IO.afActTorque", [0.5, 0.25, 0.75, 1.0])
+    plc.set("GVL_IO.fMotorRatedCurrent", 1.0)    # one count: 1 mN·m
+    plc.set("GVL_IO.fMotorTorqueConstant", 1.0)
+    plc.set("GVL_IO.aiTorqueRaw", [500, 250, 750, 1000])
     plc.cycle()
     gate = plc.program("MAIN").fbGate
     assert gate.stGatewayStatus.nHeartbeat == 7 and gate.stGatewayStatus.fRelDistance == 0.25
     ring = plc.read_bytes("GVL_CDPR.aTorqueBuffer")
     seq, dc, *torque = struct.unpack_from("<IQ4f", ring, 0)
-    assert seq == 0 and torque == [0.5, 0.25, 0.75, 1.0] and dc > 0
+    assert seq == 0 and torque == pytest.approx([0.5, 0.25, 0.75, 1.0], abs=1e-6) and dc > 0
     assert plc.get("GVL_CDPR.nSampleCount") == 1
 
 

@@ -47,7 +47,7 @@ class Run:
     def __post_init__(self) -> None:
         for i, axis in enumerate(self.plc.axes.values(), start=1):
             axis.position = self.plc.call_function("F_CableLength", 0.0, 0.0, 0.7, i)
-        self.plc.set("GVL_IO.afActTorque", [0.72, 0.50, 0.68, 0.57])
+        self.plc.set("GVL_IO.aiTorqueRaw", [1975, 1372, 1866, 1564])  # 0.72, 0.50, 0.68, 0.57 N·m
 
     def step(self) -> None:
         plc = self.plc
@@ -217,7 +217,7 @@ def test_axis_error_halts_every_axis_and_the_redo_waits_for_reset_and_gate(proje
 # --- mutations: the same checks must catch a broken gate ------------------------------------
 def _mutated(tmp_path: Path, old: str, new: str):
     root = tmp_path / "twincat_st"
-    shutil.copytree(TWINCAT_ST, root, ignore=shutil.ignore_patterns("Tests"))
+    shutil.copytree(TWINCAT_ST, root)
     gate = root / GATE_FILE
     text = gate.read_text(encoding="utf-8")
     assert text.count(old) == 1, f"mutation target {old!r} not found once in {GATE_FILE}"

@@ -1,4 +1,4 @@
-"""`cdpr-plc-mock test` as a real subprocess: the project's suites, a failing assert, a syntax error."""
+"""`cdpr-plc-mock test` as a real subprocess: the suites, a failing assert, a syntax error."""
 
 from __future__ import annotations
 

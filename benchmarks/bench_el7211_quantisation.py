@@ -7,7 +7,10 @@ scales it back. This compares, on simulated recordings:
 * the quantisation error (quantised minus simulated torque) with the drive
   noise already in the simulation: the residual about a 1 s moving average of
   the calm calibration segment, per motor;
-* the adaptive detector's scores on the simulated and the quantised torques.
+* the adaptive detector's scores on the simulated and the quantised torques,
+  and on a control: the simulated torques plus independent white noise of the
+  quantisation error's standard deviation (any perturbation that small moves a
+  borderline verdict; the control says how much of a change is only that).
 
     .venv/bin/python -m benchmarks.bench_el7211_quantisation [SCENARIO ...]
 """
@@ -19,7 +22,7 @@ import sys
 import numpy as np
 
 SCENARIOS = ("paper-04", "gust-cycles")
-SEED = 0
+SEEDS = (0, 1, 2)
 HOURS = 1.0
 
 
@@ -51,22 +54,26 @@ def run(scenarios: tuple[str, ...] = SCENARIOS) -> list[dict]:
 
     scale = _scale()
     rows = []
-    for name in scenarios:
-        rec = simulate(name, seed=SEED, hours=HOURS)
+    for name, seed in ((n, s) for n in scenarios for s in SEEDS):
+        rec = simulate(name, seed=seed, hours=HOURS)
         reported = _as_reported(scale, rec.torque_nm)
         calm = int(rec.calibration_s * 100)
         error = reported - rec.torque_nm
-        row = {"scenario": name, "nm_per_count": scale.nm_per_count,
+        control = rec.torque_nm + np.random.default_rng(seed).normal(0, error.std(),
+                                                                     rec.torque_nm.shape)
+        row = {"scenario": name, "seed": seed, "nm_per_count": scale.nm_per_count,
                "quantisation_std_mnm": float(error.std()) * 1e3,
                "noise_std_mnm": [round(float(v) * 1e3, 3) for v in _noise_std(rec.torque_nm,
                                                                               calm)]}
-        for label, torque in (("simulated", rec.torque_nm), ("quantised", reported)):
+        for label, torque in (("simulated", rec.torque_nm), ("quantised", reported),
+                              ("control", control)):
             result = evaluate_recording(rec.time_s, torque, rec.calibration_s, rec.labels,
                                         ["adaptive"])[0]
             score = result.score
             row[label] = {"tp_pct": score.tp_pct, "tn_pct": score.tn_pct,
                           "event_recall_pct": score.event_recall_pct,
                           "false_alarms_per_hour": score.false_alarms_per_hour,
+                          "events_missed": sum(not e.detected for e in score.events),
                           "flagged_samples": int(result.anomaly.sum())}
         rows.append(row)
     return rows
@@ -74,10 +81,10 @@ def run(scenarios: tuple[str, ...] = SCENARIOS) -> list[dict]:
 
 def main(argv: list[str]) -> int:
     for row in run(tuple(argv) or SCENARIOS):
-        print(f"{row['scenario']}: one count {row['nm_per_count'] * 1e3:.4f} mN·m, "
+        print(f"{row['scenario']} seed {row['seed']}: one count {row['nm_per_count'] * 1e3:.4f} mN·m, "
               f"quantisation error std {row['quantisation_std_mnm']:.4f} mN·m, "
               f"drive noise std per motor {row['noise_std_mnm']} mN·m")
-        for label in ("simulated", "quantised"):
+        for label in ("simulated", "quantised", "control"):
             s = row[label]
             print(f"  {label}: TP {s['tp_pct']:.2f} %  TN {s['tn_pct']:.2f} %  "
                   f"events {s['event_recall_pct']:.1f} %  false alarms/h "

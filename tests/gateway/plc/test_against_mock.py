@@ -1,7 +1,8 @@
 """The PLC link against the real mock PLC (``cdpr-plc-mock serve`` in a subprocess).
 
 Real ADS and OPC-UA over loopback TCP to another process; the mock replays a
-recording, so every sample read must equal its row (REAL = float32).
+recording, so every sample read must equal its row as the drives report it (an
+EL7211 INT scaled back to N·m, REAL = float32).
 """
 
 from __future__ import annotations
@@ -60,8 +61,19 @@ def start(recording, *extra):
     )
 
 
+def as_the_drives_report(torque: np.ndarray) -> np.ndarray:
+    """The recording's torques sent as the EL7211 INT and scaled back (what the mock's ring
+    holds), with the motor data of the ST sources."""
+    from plc_mock.plc import DEFAULT_PROJECT_DIR
+    from plc_mock.replay import TorqueScale
+    from plc_mock.st import load_project
+
+    scale = TorqueScale.of(load_project(DEFAULT_PROJECT_DIR).instantiate(programs=[]))
+    return np.float32([[scale.newton_metres(scale.counts(v)) for v in row] for row in torque])
+
+
 def assert_rows_match(batches: list[SampleBatch], recording) -> np.ndarray:
-    rows = read_recording(recording).torque.astype(np.float32)
+    rows = as_the_drives_report(read_recording(recording).torque)
     seq = np.concatenate([b.seq for b in batches]).astype(np.int64)
     torque = np.concatenate([b.torque_nm for b in batches])
     assert seq[0] == 0 and np.all(np.diff(seq) == 1), "samples missing or repeated"

@@ -12,7 +12,8 @@ scales it back. This compares, on simulated recordings:
   quantisation error's standard deviation (any perturbation that small moves a
   borderline verdict; the control says how much of a change is only that).
 
-    .venv/bin/python -m benchmarks.bench_el7211_quantisation [SCENARIO ...]
+    .venv/bin/python -m benchmarks.bench_el7211_quantisation [SCENARIO ...]   # prints
+    .venv/bin/python -m benchmarks el7211_quantisation     # also docs/PERFORMANCE.md
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ def _noise_std(torque: np.ndarray, samples: int) -> np.ndarray:
     return residual.std(axis=0)
 
 
-def run(scenarios: tuple[str, ...] = SCENARIOS) -> list[dict]:
+def run(scenarios: tuple[str, ...] = SCENARIOS) -> dict:
     from gateway.evaluate import evaluate_recording
     from plc_mock.simulator import simulate
 
@@ -76,12 +77,32 @@ def run(scenarios: tuple[str, ...] = SCENARIOS) -> list[dict]:
                           "events_missed": sum(not e.detected for e in score.events),
                           "flagged_samples": int(result.anomaly.sum())}
         rows.append(row)
-    return rows
+    return {"hours": HOURS, "runs": rows}
+
+
+def markdown(result: dict) -> str:
+    lines = [f"### EL7211 torque quantisation ({result['hours']:g} h simulated recordings)", "",
+             "`python -m benchmarks el7211_quantisation`: each simulated torque sent as the "
+             "EL7211 INT (1/1000 of the AM8112's rated current) and scaled back, against the "
+             "drive noise already simulated; adaptive detector on the simulated torques, the "
+             "quantised ones, and a control with white noise of the quantisation error's size.",
+             "", "| scenario | seed | error std, mN·m | noise std, mN·m | false alarms/h "
+             "simulated / quantised / control | TP % simulated / quantised |",
+             "| --- | ---: | ---: | --- | --- | --- |"]
+    for row in result["runs"]:
+        fa = " / ".join(f"{row[k]['false_alarms_per_hour']:.2f}"
+                        for k in ("simulated", "quantised", "control"))
+        tp = " / ".join(f"{row[k]['tp_pct']:.2f}" for k in ("simulated", "quantised"))
+        noise = ", ".join(f"{v:.2f}" for v in row["noise_std_mnm"])
+        lines.append(f"| {row['scenario']} | {row['seed']} | {row['quantisation_std_mnm']:.3f} "
+                     f"| {noise} | {fa} | {tp} |")
+    return "\n".join(lines)
 
 
 def main(argv: list[str]) -> int:
-    for row in run(tuple(argv) or SCENARIOS):
-        print(f"{row['scenario']} seed {row['seed']}: one count {row['nm_per_count'] * 1e3:.4f} mN·m, "
+    for row in run(tuple(argv) or SCENARIOS)["runs"]:
+        print(f"{row['scenario']} seed {row['seed']}: "
+              f"one count {row['nm_per_count'] * 1e3:.4f} mN·m, "
               f"quantisation error std {row['quantisation_std_mnm']:.4f} mN·m, "
               f"drive noise std per motor {row['noise_std_mnm']} mN·m")
         for label in ("simulated", "quantised", "control"):

@@ -106,8 +106,9 @@ def simulate(scenario_name: str, out_path: Path, hours: float | None, seed: int,
                    " FB_AnomalyGate) instead of resting at stop 1.")
 @click.option("--project", "project_dir", default=None, metavar="DIR",
               type=click.Path(file_okay=False, path_type=Path),
-              help="TwinCAT sources whose ST the mock runs, e.g. a copy with your own"
-                   " GVL_Config tuning (default: this project's twincat_st/).")
+              help="PLC project (a folder holding one .plcproj) whose ST the mock runs, e.g."
+                   " a copy with your own GVL_Config tuning (default: this project's"
+                   " twincat_st/).")
 @click.option("--loop", is_flag=True, help="Start the source over at its end (nSeq keeps rising).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of --scenario.")
 @click.option("--hours", type=float, default=None,

@@ -3,9 +3,10 @@
 ``load_project(root)`` reads the ``.plcproj`` at or below ``root`` and parses
 exactly its ``Compile`` items (``*.TcDUT``, ``*.TcGVL``, ``*.TcPOU``) once
 (blark); a source on disk the project does not list, or a listed file that is
-missing, is refused (see ``plcproj``). It then builds the types (enums, then structs in dependency
-order), the GVL layouts, the FB/PROGRAM/FUNCTION signatures, and compiles every
-body into one Python code object. ``Project.instantiate`` gives a fresh
+missing, is refused (see ``plcproj``). It then builds the types (enums, then
+structs in dependency order), the GVL layouts, the FB/PROGRAM/FUNCTION
+signatures, checks that each task calls a PROGRAM, and compiles every body into
+one Python code object. ``Project.instantiate`` gives a fresh
 :class:`Runtime` (own memory, axes and clock) from that code object in
 milliseconds, so tests can make many.
 """

@@ -44,8 +44,8 @@ def test_the_repository_project_passes_every_suite(project):
 
 def test_a_broken_assert_fails_and_is_printed(copy, project):
     line = _replace_once(copy / SAMPLER_TEST,
-                         "AssertEquals(Expected := 2, Actual := fbSampler.nSampleCount",
-                         "AssertEquals(Expected := 3, Actual := fbSampler.nSampleCount")
+                         "AssertEquals_UDINT(Expected := 2, Actual := fbSampler.nSampleCount",
+                         "AssertEquals_UDINT(Expected := 3, Actual := fbSampler.nSampleCount")
     done = _run("--project", str(copy))
     assert done.returncode == 1, done.stdout + done.stderr
     lines = done.stdout.splitlines()

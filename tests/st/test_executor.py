@@ -383,6 +383,7 @@ def suite_project(tmp_path: Path, decl_vars: str, body: str):
         name="E_Colour", decl="{attribute 'qualified_only'}\n{attribute 'strict'}\n"
                               "TYPE E_Colour :\n(\n    RED := 0,\n    GREEN := 1\n) INT;\n"
                               "END_TYPE"))
+    write_plcproj(root)
     return load_project(root).instantiate(programs=["P"]).run_tcunit(max_cycles=5)
 
 

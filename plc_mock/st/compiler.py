@@ -22,7 +22,7 @@ from typing import Any
 from blark import transform as tf
 
 from .errors import StCompileError, UnsupportedConstruct
-from .stdlib import BUILTIN_FBS
+from .stdlib import BUILTIN_FBS, EXT_SET_POINT_GEN_FEED_VARS, LIBRARY_TYPES
 from .types import (
     ADST_BIGTYPE,
     ELEMENTARY,
@@ -222,6 +222,7 @@ class Compiler:
     def __init__(self) -> None:
         self.types: dict[str, StType] = {k.lower(): v for k, v in ELEMENTARY.items()}
         self.types["axis_ref"] = AXIS_REF
+        self.types.update({name.lower(): t for name, t in LIBRARY_TYPES.items()})
         for name, cls in BUILTIN_FBS.items():
             fb = FbType(name, "builtin", cls)
             for var, (direction, tname) in cls.ST_VARS.items():
@@ -1164,6 +1165,29 @@ def _concat(ex: ExprCompiler, fname: str, positional: list[X], named: dict) -> X
     return X("(" + " + ".join(v.code for v in values) + ")", STRING)
 
 
+def _ext_set_point_gen_feed(ex: ExprCompiler, fname: str, positional: list[X], named: dict
+                            ) -> X:
+    """Tc2_MC2's FUNCTION MC_ExtSetPointGenFeed(Position, Velocity, Acceleration, Direction,
+    Axis): every input given (the Axis is a VAR_IN_OUT), by name or in order."""
+    if len(positional) + len(named) != len(EXT_SET_POINT_GEN_FEED_VARS):
+        raise ex.error(f"{fname} takes Position, Velocity, Acceleration, Direction and Axis")
+    codes = []
+    for i, (name, tname) in enumerate(EXT_SET_POINT_GEN_FEED_VARS):
+        if i < len(positional):
+            value = positional[i]
+        elif name.lower() in named:
+            value = ex.expr(named[name.lower()][1])
+        else:
+            raise ex.error(f"{fname}: {name} not given")
+        if tname == "AXIS_REF":
+            if value.type is not AXIS_REF:
+                raise ex.error(f"{fname}: Axis must be an AXIS_REF, not {value.type.name}")
+            codes.append(value.code)
+        else:
+            codes.append(ex.coerce(value, ELEMENTARY[tname], f"input {name} of {fname}"))
+    return X(f"_ext_feed({codes[4]}, {codes[0]}, {codes[1]}, {codes[2]}, {codes[3]})", BOOL)
+
+
 def _system_time(ex: ExprCompiler, fname: str, positional: list[X], named: dict) -> X:
     _args(ex, fname, positional, named, 0)
     return X("_rt.system_time_100ns()", ELEMENTARY["ULINT"])
@@ -1186,5 +1210,6 @@ _BUILTIN_FUNCTIONS: dict[str, Callable] = {
     "expt": _expt,
     "concat": _concat,
     "f_getsystemtime": _system_time,
+    "mc_extsetpointgenfeed": _ext_set_point_gen_feed,
 }
 

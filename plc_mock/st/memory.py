@@ -68,6 +68,8 @@ class Memory:
         self._cache: dict[str, _Access] = {}
         self.symbols: dict[str, SymbolInfo] = {}
         self._offsets: dict[tuple[str, str], tuple[int, int]] = {}
+        # Read-only values that live outside the GVL objects (the NC axes' NcToPlc data).
+        self._computed: dict[str, tuple[SymbolInfo, struct.Struct, Any]] = {}
         next_offset = {INDEX_GROUP_MEMORY: 0, INDEX_GROUP_INPUTS: 0, INDEX_GROUP_OUTPUTS: 0}
         for name, (gtype, _obj, groups) in gvls.items():
             for field, group in zip(gtype.fields, groups, strict=True):
@@ -85,9 +87,21 @@ class Memory:
             for f in stype.layout_fields:
                 self._add_symbols(f"{path}.{f.name}", f.type, group, offset + f.offset, f.comment)
 
+    def add_computed(self, path: str, stype: ElementaryType, getter: Any, comment: str = ""
+                     ) -> None:
+        """A read-only symbol whose value ``getter()`` gives (by name and handle only, it has
+        no address of its own and is not uploaded with the GVL symbols)."""
+        info = SymbolInfo(path, stype.name, stype.size, INDEX_GROUP_INPUTS, 0, stype.ads_type,
+                          comment)
+        self._computed[path.lower().replace(" ", "")] = (info, struct.Struct("<" + stype.fmt),
+                                                         getter)
+
     # --- resolution -------------------------------------------------------------------
     def resolve(self, path: str) -> SymbolInfo:
         """SymbolInfo of any path, array elements included; raises SymbolError."""
+        computed = self._computed.get(path.lower().replace(" ", ""))
+        if computed is not None:
+            return computed[0]
         return self._access(path).info
 
     def _access(self, path: str) -> _Access:
@@ -145,6 +159,10 @@ class Memory:
     # --- bytes ------------------------------------------------------------------------
     def read_bytes(self, path: str) -> bytes:
         """The symbol's current value in its TwinCAT byte layout."""
+        computed = self._computed.get(path.lower().replace(" ", ""))
+        if computed is not None:
+            with self._lock:
+                return computed[1].pack(computed[2]())
         access = self._access(path)
         with self._lock:
             owner = self._owner(path, access)
@@ -182,6 +200,10 @@ class Memory:
     # --- Python values ----------------------------------------------------------------
     def get(self, path: str) -> Any:
         """The symbol's value: scalars as Python values, arrays as lists, structs as dicts."""
+        computed = self._computed.get(path.lower().replace(" ", ""))
+        if computed is not None:
+            with self._lock:
+                return computed[2]()
         access = self._access(path)
         with self._lock:
             owner = self._owner(path, access)

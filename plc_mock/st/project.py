@@ -395,6 +395,7 @@ class Project:
             "_ix": _ix,
             "_assign": types.assign_value,
             "_SimAxis": stdlib.SimAxis,
+            "_ext_feed": stdlib.ext_set_point_gen_feed,
             "_FbBase": _FbBase,
             "_c_FB_TestSuite": FB_TestSuite,
         }

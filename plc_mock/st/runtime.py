@@ -66,6 +66,7 @@ class Runtime:
             self._scheduled.append(inst)
         self.memory = Memory(gvls, self.lock)
         self.axes: dict[str, SimAxis] = self._name_axes(gvls)
+        self._publish_axes()
 
     # --- used by generated code and stdlib ----------------------------------------------
     def register_axis(self, axis: SimAxis) -> None:
@@ -155,6 +156,21 @@ class Runtime:
 
     def set(self, path: str, value: Any) -> None:
         self.memory.set(path, value)
+
+    def _publish_axes(self) -> None:
+        """Link every named axis (a GVL or PROGRAM variable: what the I/O configuration links
+        to an NC axis) and serve its NcToPlc values by symbol name, as TwinCAT does."""
+        from .types import ELEMENTARY
+
+        lreal = ELEMENTARY["LREAL"]
+        for path, axis in self.axes.items():
+            axis.linked = True
+            for name, getter, comment in (
+                    ("ActPos", lambda a=axis: a.position, "actual position"),
+                    ("ActVelo", lambda a=axis: a.velocity, "actual velocity"),
+                    ("SetPos", lambda a=axis: a.set_position, "set position"),
+                    ("PosDiff", lambda a=axis: a.following_error, "following error")):
+                self.memory.add_computed(f"{path}.NcToPlc.{name}", lreal, getter, comment)
 
     def _name_axes(self, gvls: dict[str, tuple[Any, Any, list[int]]]) -> dict[str, SimAxis]:
         named: dict[str, SimAxis] = {}

@@ -48,6 +48,7 @@ class Run:
         for i, axis in enumerate(self.plc.axes.values(), start=1):
             axis.position = self.plc.call_function("F_CableLength", 0.0, 0.0, 0.7, i)
         self.plc.set("GVL_IO.afActTorque", [0.72, 0.50, 0.68, 0.57])
+        self.plc.set("GVL_IO.bMachineEnable", True)   # the cell's enable chain grants it
 
     def step(self) -> None:
         plc = self.plc
@@ -62,10 +63,9 @@ class Run:
         verdict_unsafe = self.last_write[2] or not self.last_write[3]
         if verdict_unsafe or not self.gateway_alive(t) or self.detector_stalled(t):
             self.last_unsafe_ms = t
-        modes = [axis.mode for axis in plc.axes.values()]
+        moving = [axis.moving for axis in plc.axes.values()]
         plc.cycle()
-        started = [a.mode == "move" and m != "move" for a, m in
-                   zip(plc.axes.values(), modes, strict=True)]
+        started = [a.moving and not m for a, m in zip(plc.axes.values(), moving, strict=True)]
         if any(started):
             self.move_starts_ms.append(t)
             if t - self.last_unsafe_ms < MIN_SAFE_MS:
@@ -192,7 +192,7 @@ def test_axis_error_halts_every_axis_and_the_redo_waits_for_reset_and_gate(proje
     toolpath = plc.program("MAIN").fbToolpath
     run.run_until_ms(4_000)
     assert run.move_starts_ms, "the platform never left stop 1"
-    while not any(a.mode == "move" for a in plc.axes.values()):
+    while not any(a.moving for a in plc.axes.values()):
         run.step()
     run.run_until_ms(plc.now_ms + 300)                   # well into the move
     plc.axes["GVL_IO.aAxis[2]"].inject_fault()

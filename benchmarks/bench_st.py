@@ -13,6 +13,7 @@ import struct
 import time
 from pathlib import Path
 
+from plc_mock.plc import start_cell
 from plc_mock.st import load_project
 from plc_mock.st import project as st_project
 
@@ -30,8 +31,7 @@ def _percentile(values: list[float], q: float) -> float:
 
 def _cycle_run(project) -> list[float]:
     plc = project.instantiate(programs=["MAIN"])
-    for i, axis in enumerate(plc.axes.values(), start=1):
-        axis.position = plc.call_function("F_CableLength", 0.0, 0.0, 0.7, i)
+    start_cell(plc)
     plc.set("GVL_IO.afActTorque", [0.72, 0.50, 0.68, 0.57])
     times_us = []
     heartbeat = 0

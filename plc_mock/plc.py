@@ -46,6 +46,7 @@ __all__ = [
     "load_runtime",
     "place_platform_at_stop_1",
     "serve",
+    "start_cell",
 ]
 
 CYCLE_S = 0.010  # the 10 ms PLC task (simulated time per cycle, always)
@@ -226,8 +227,8 @@ def place_platform_at_stop_1(runtime) -> None:
 
     Puts the four simulated axes at the cable lengths of stop 1 as the ST
     program itself computes them (``MAIN.fbToolpath``'s stop table and
-    ``F_CableLength``), so FB_CdprToolpath powers up "already resting on
-    stop 1" instead of approaching it.
+    ``F_CableLength``): the platform on the park fixture, where
+    FB_CdprToolpath references the axes (MC_Home, MC_Direct) and rests.
     """
     toolpath = runtime.program("MAIN").fbToolpath
     # ST arrays are lists whose index 0 holds the lower bound (stop 1).
@@ -235,6 +236,17 @@ def place_platform_at_stop_1(runtime) -> None:
     for cable in range(1, 5):
         length_mm = runtime.call_function("F_CableLength", x_m, y_m, z_m, cable)
         runtime.axes[f"GVL_IO.aAxis[{cable}]"].position = length_mm
+
+
+MACHINE_ENABLE = "GVL_IO.bMachineEnable"  # AT %I*, FALSE until the cell's enable chain closes
+
+
+def start_cell(runtime) -> None:
+    """The cell at start-up as the mock simulates it: the platform rests on the park fixture
+    at stop 1 (``place_platform_at_stop_1``) and the enable chain is closed
+    (``GVL_IO.bMachineEnable`` = TRUE), so MAIN powers, references and engages the axes."""
+    place_platform_at_stop_1(runtime)
+    runtime.set(MACHINE_ENABLE, True)
 
 
 def serve(config: ServeConfig, feed: TorqueFeed, dc_start_100ns: int, stop: threading.Event,
@@ -253,7 +265,7 @@ def serve(config: ServeConfig, feed: TorqueFeed, dc_start_100ns: int, stop: thre
     runtime = load_runtime(config.project_dir, config.run_program, dc_start_100ns)
     lock = runtime.lock
     if config.run_program:
-        place_platform_at_stop_1(runtime)
+        start_cell(runtime)
     replay = Replay(runtime, feed, lambda k: dc_start_100ns + k * DC_TICKS_PER_CYCLE,
                     run_program=config.run_program, hold_at_stop=not config.toolpath)
     handler = PlcAdsHandler(SymbolTable(runtime), lock, ams_net_id=config.ams_net_id)

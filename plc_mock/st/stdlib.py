@@ -25,11 +25,13 @@ from typing import Any
 from .types import ELEMENTARY, EnumType
 
 __all__ = ["BUILTIN_FBS", "LIBRARY_TYPES", "SimAxis", "ext_set_point_gen_feed",
-           "ERR_NOT_POWERED", "ERR_BAD_PARAMETER", "ERR_AXIS_FAULT", "ERR_NOT_LINKED"]
+           "ERR_NOT_POWERED", "ERR_BAD_PARAMETER", "ERR_AXIS_FAULT", "ERR_FOLLOWING_ERROR",
+           "ERR_NOT_LINKED"]
 
 ERR_NOT_POWERED = 0x4260      # move or halt on an axis that is not powered
 ERR_BAD_PARAMETER = 0x4221    # velocity <= 0, acceleration < 0, non-finite target, homing mode
-ERR_AXIS_FAULT = 0x4550       # the (simulated) drive reports a fault
+ERR_AXIS_FAULT = 0x4650       # the (simulated) drive reports a fault
+ERR_FOLLOWING_ERROR = 0x4550  # following error above SimAxis.FOLLOWING_ERROR_LIMIT
 ERR_NOT_LINKED = 0x4FFF       # the AXIS_REF is not linked to an NC axis
 
 
@@ -187,7 +189,9 @@ class SimAxis:
     own profile (MC_MoveAbsolute, MC_Halt) or fed by the PLC (external set-point generator),
     and the actual position (``position``), which follows the set point after a dead time of
     ``LAG_CYCLES`` cycles: the following error ``set_position - position`` is the velocity
-    times that dead time, like a position loop with velocity feed-forward. Only a *linked*
+    times that dead time, like a position loop with velocity feed-forward, and the NC's
+    following-error monitoring faults the axis (``ERR_FOLLOWING_ERROR``) when it exceeds
+    ``FOLLOWING_ERROR_LIMIT`` (a set point that jumps, an axis that cannot follow). Only a *linked*
     axis (``linked``: the mock links every AXIS_REF that is a GVL or PROGRAM variable, as
     the I/O configuration links those to NC axes) powers and moves; every command on an
     unlinked one fails with ``ERR_NOT_LINKED``.
@@ -195,6 +199,7 @@ class SimAxis:
 
     STANDSTILL_TOLERANCE = 1e-6
     LAG_CYCLES = 2                  # following error = velocity x 20 ms
+    FOLLOWING_ERROR_LIMIT = 5.0     # unit: the NC's default position-lag limit, 5 mm
     DEFAULT_ACCELERATION = 500.0    # unit/s^2: the NC's value when a command passes 0
     DEFAULT_DECELERATION = 500.0
 
@@ -293,6 +298,8 @@ class SimAxis:
         if len(self._lag) > self.LAG_CYCLES:
             self._position, self.velocity = self._lag.pop(0)
         self.peak_velocity = max(self.peak_velocity, abs(self.velocity))
+        if abs(self.following_error) > self.FOLLOWING_ERROR_LIMIT:
+            self.inject_fault(ERR_FOLLOWING_ERROR)
 
     def _generate(self, dt_s: float) -> None:
         if self.mode == "external":

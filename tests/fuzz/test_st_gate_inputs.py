@@ -19,7 +19,7 @@ import pytest
 from hypothesis import HealthCheck, Phase, example, given, settings
 from hypothesis import strategies as st
 
-from plc_mock.plc import place_platform_at_stop_1
+from plc_mock.plc import start_cell
 from plc_mock.st import load_project
 
 TWINCAT_ST = Path(__file__).resolve().parents[2] / "twincat_st"
@@ -73,7 +73,7 @@ def _healthy(status: tuple, sample_count: int) -> bool:
 ])
 def test_may_proceed_only_on_fresh_healthy_evidence(project, script) -> None:
     plc = project.instantiate(programs=["MAIN"])
-    place_platform_at_stop_1(plc)
+    start_cell(plc)
     plc.set("GVL_IO.bHoldAtStop", True)
     plc.set("GVL_IO.afActTorque", [0.72, 0.50, 0.68, 0.57])
     heartbeat = 0
@@ -131,7 +131,7 @@ def test_may_proceed_only_on_fresh_healthy_evidence(project, script) -> None:
 def test_the_oracle_is_not_vacuous(project) -> None:
     """A steady healthy gateway does get bMayProceed (so the property above can fail)."""
     plc = project.instantiate(programs=["MAIN"])
-    place_platform_at_stop_1(plc)
+    start_cell(plc)
     plc.set("GVL_IO.bHoldAtStop", True)
     heartbeat = 0
     for cycle in range(300):

@@ -9,6 +9,7 @@ import pytest
 
 from plc_mock.st import StRuntimeError, SymbolError, UnsupportedConstruct, load_project
 from plc_mock.st.types import f32
+from plc_mock.st.stdlib import SimAxis
 
 XML_POU = """<?xml version="1.0" encoding="utf-8"?>
 <TcPlcObject Version="1.1.0.1" ProductVersion="3.1.4024.12">
@@ -188,8 +189,9 @@ def test_move_absolute_honours_velocity_and_acceleration(tmp_path):
     assert max(velocities) <= 50.0 + 1e-9
     accel = [(b - a) / 0.01 for a, b in zip(velocities, velocities[1:], strict=False)]
     assert max(accel) <= 200.0 + 1e-6 and min(accel) >= -100.0 * 1.05
-    # Trapezoid: 0.25 s up, 0.5 s down, 1.625 s at 50 mm/s = 2.375 s; allow two cycles.
-    assert abs(len(velocities) * 0.01 - 2.375) <= 0.03
+    # Trapezoid: 0.25 s up, 0.5 s down, 1.625 s at 50 mm/s = 2.375 s, plus the axis' dead time
+    # (its following error); allow two cycles.
+    assert abs(len(velocities) * 0.01 - (2.375 + SimAxis.LAG_CYCLES * 0.01)) <= 0.03
 
 
 def test_halt_aborts_a_move_and_unpowered_moves_fail(tmp_path):

@@ -142,7 +142,9 @@ class SymbolTable:
 
     def __init__(self, memory: PlcMemory, writable: Iterable[str] = WRITABLE_SYMBOLS) -> None:
         self.memory = memory
-        self.top_level = sorted((s for s in memory.symbols.values() if s.name.count(".") == 1),
+        # The NC axes' NcToPlc values (computed_symbols) have addresses of their own as well.
+        self.top_level = sorted([*(s for s in memory.symbols.values() if s.name.count(".") == 1),
+                                 *getattr(memory, "computed_symbols", ())],
                                 key=lambda s: (s.index_group, s.index_offset))
         self._starts = [(s.index_group, s.index_offset) for s in self.top_level]
         self._writable = tuple(name.lower() for name in writable)

@@ -80,6 +80,7 @@ class Memory:
                 next_offset[group] = offset + field.type.size
                 self._offsets[(name.lower(), field.name.lower())] = (group, offset)
                 self._add_symbols(f"{name}.{field.name}", field.type, group, offset, field.comment)
+        self._next_offset = next_offset
 
     def _add_symbols(self, path: str, stype: StType, group: int, offset: int, comment: str) -> None:
         self.symbols[path] = _info(path, stype, group, offset, comment)
@@ -89,12 +90,18 @@ class Memory:
 
     def add_computed(self, path: str, stype: ElementaryType, getter: Any, comment: str = ""
                      ) -> None:
-        """A read-only symbol whose value ``getter()`` gives (by name and handle only, it has
-        no address of its own and is not uploaded with the GVL symbols)."""
-        info = SymbolInfo(path, stype.name, stype.size, INDEX_GROUP_INPUTS, 0, stype.ads_type,
-                          comment)
+        """A read-only input whose value ``getter()`` gives, addressed after the GVL inputs
+        (by name, handle or address; not listed in ``symbols``, see ``computed_symbols``)."""
+        offset = -(-self._next_offset[INDEX_GROUP_INPUTS] // 8) * 8
+        self._next_offset[INDEX_GROUP_INPUTS] = offset + stype.size
+        info = SymbolInfo(path, stype.name, stype.size, INDEX_GROUP_INPUTS, offset,
+                          stype.ads_type, comment)
         self._computed[path.lower().replace(" ", "")] = (info, struct.Struct("<" + stype.fmt),
                                                          getter)
+
+    @property
+    def computed_symbols(self) -> list[SymbolInfo]:
+        return [info for info, _codec, _getter in self._computed.values()]
 
     # --- resolution -------------------------------------------------------------------
     def resolve(self, path: str) -> SymbolInfo:

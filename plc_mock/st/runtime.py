@@ -142,6 +142,11 @@ class Runtime:
     def symbols(self) -> dict[str, SymbolInfo]:
         return self.memory.symbols
 
+    @property
+    def computed_symbols(self) -> list[SymbolInfo]:
+        """Read-only inputs outside the GVLs: each named axis' ``.NcToPlc.ActPos`` etc."""
+        return self.memory.computed_symbols
+
     def resolve(self, path: str) -> SymbolInfo:
         return self.memory.resolve(path)
 

@@ -53,10 +53,12 @@ def main(argv: list[str]) -> int:
         results = json.loads(RESULTS.read_text()) if RESULTS.exists() else results
         results[name] = result
         RESULTS.write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
-        doc = replace_section(DOC.read_text() if DOC.exists() else doc, name,
+        # A benchmark may name the document its figures belong in (DOC, under docs/).
+        target = DOC.parent / module.DOC if hasattr(module, "DOC") else DOC
+        doc = replace_section(target.read_text() if target.exists() else doc, name,
                               module.markdown(result))
-        DOC.parent.mkdir(exist_ok=True)
-        DOC.write_text(doc)
+        target.parent.mkdir(exist_ok=True)
+        target.write_text(doc)
         print(module.markdown(result), flush=True)
     return 0
 

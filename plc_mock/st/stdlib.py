@@ -1,6 +1,7 @@
 """Standard function blocks the ST sources call: IEC timers and edge triggers, and
-PLCopen motion (MC_Power, MC_MoveAbsolute, MC_Halt, MC_Reset, MC_ReadActualPosition)
-on simulated axes.
+Tc2_MC2 motion (MC_Power, MC_MoveAbsolute, MC_Halt, MC_Home, MC_Reset,
+MC_ReadActualPosition, MC_ReadAxisError, MC_ExtSetPointGenEnable/Disable and the
+function MC_ExtSetPointGenFeed) on simulated axes.
 
 Each class declares its ST interface in ``ST_VARS`` (name -> (direction, type
 name)); the compiler type-checks calls against it. Instances are built with the
@@ -14,7 +15,8 @@ trapezoidal profile planned when it starts: ramp at ``Acceleration`` to at
 most ``Velocity``, cruise, brake at ``Deceleration`` to stop on the target (a
 triangle when the move is short; an axis moving away from the target, or too
 fast to stop in time, first brakes to rest). The profile is sampled once per
-cycle, after the programs ran. Error ids are the executor's own (docs/PLC.md).
+cycle, after the programs ran; the actual position follows it after a dead time
+(the following error). Error ids are the executor's own (docs/PLC.md).
 """
 
 from __future__ import annotations

@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 
 from plc_mock.st import StRuntimeError, SymbolError, UnsupportedConstruct, load_project
-from plc_mock.st.types import f32
 from plc_mock.st.stdlib import SimAxis
+from plc_mock.st.types import f32
 
 XML_POU = """<?xml version="1.0" encoding="utf-8"?>
 <TcPlcObject Version="1.1.0.1" ProductVersion="3.1.4024.12">

@@ -187,7 +187,8 @@ def test_homing_direct_sets_the_position_without_a_move(tmp_path):
     plc, p = program(tmp_path, """
         ax : AXIS_REF; pw : MC_Power; hm : MC_Home;""", """
         pw(Axis := ax, Enable := TRUE);
-        hm(Axis := ax, Execute := pw.Status, Position := 1180.7, HomingMode := MC_HomingMode.MC_Direct);""")
+        hm(Axis := ax, Execute := pw.Status, Position := 1180.7,
+           HomingMode := MC_HomingMode.MC_Direct);""")
     plc.run_cycles(3)
     axis = plc.axes["P.ax"]
     assert p.hm.Done and axis.homed and axis.position == 1180.7 and axis.peak_velocity == 0.0

@@ -98,8 +98,8 @@ def markdown(result: dict) -> str:
     return f"""## ST executor (`bench_st`)
 
 One MAIN cycle of the TwinCAT sources in `twincat_st/` (FB_TorqueSampler,
-FB_AnomalyGate, FB_CdprToolpath with MC_Power/MC_MoveAbsolute/MC_Halt on four
-simulated axes), compiled once from blark's dataclasses to Python.
+FB_AnomalyGate, FB_CdprToolpath feeding straight-line set points through
+MC_ExtSetPointGenFeed to four simulated axes), compiled once from blark's dataclasses to Python.
 {result['runs']} runs of {result['cycles_per_run']} cycles (60 s simulated each), the
 toolpath moving between stops and a scripted gateway writing `stGateway` every
 10th cycle. Machine: {result['machine']}, {result['measured_on']}.

@@ -13,6 +13,7 @@ import struct
 import time
 from pathlib import Path
 
+from plc_mock.plc import start_cell
 from plc_mock.st import load_project
 from plc_mock.st import project as st_project
 
@@ -30,8 +31,7 @@ def _percentile(values: list[float], q: float) -> float:
 
 def _cycle_run(project) -> list[float]:
     plc = project.instantiate(programs=["MAIN"])
-    for i, axis in enumerate(plc.axes.values(), start=1):
-        axis.position = plc.call_function("F_CableLength", 0.0, 0.0, 0.7, i)
+    start_cell(plc)
     plc.set("GVL_IO.aiTorqueRaw", [1975, 1372, 1866, 1564])  # 0.72, 0.50, 0.68, 0.57 N·m
     times_us = []
     heartbeat = 0
@@ -98,8 +98,8 @@ def markdown(result: dict) -> str:
     return f"""## ST executor (`bench_st`)
 
 One MAIN cycle of the TwinCAT sources in `twincat_st/` (FB_TorqueSampler,
-FB_AnomalyGate, FB_CdprToolpath with MC_Power/MC_MoveAbsolute/MC_Halt on four
-simulated axes), compiled once from blark's dataclasses to Python.
+FB_AnomalyGate, FB_CdprToolpath feeding straight-line set points through
+MC_ExtSetPointGenFeed to four simulated axes), compiled once from blark's dataclasses to Python.
 {result['runs']} runs of {result['cycles_per_run']} cycles (60 s simulated each), the
 toolpath moving between stops and a scripted gateway writing `stGateway` every
 10th cycle. Machine: {result['machine']}, {result['measured_on']}.

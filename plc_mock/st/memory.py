@@ -68,6 +68,8 @@ class Memory:
         self._cache: dict[str, _Access] = {}
         self.symbols: dict[str, SymbolInfo] = {}
         self._offsets: dict[tuple[str, str], tuple[int, int]] = {}
+        # Read-only values that live outside the GVL objects (the NC axes' NcToPlc data).
+        self._computed: dict[str, tuple[SymbolInfo, struct.Struct, Any]] = {}
         next_offset = {INDEX_GROUP_MEMORY: 0, INDEX_GROUP_INPUTS: 0, INDEX_GROUP_OUTPUTS: 0}
         for name, (gtype, _obj, groups) in gvls.items():
             for field, group in zip(gtype.fields, groups, strict=True):
@@ -78,6 +80,7 @@ class Memory:
                 next_offset[group] = offset + field.type.size
                 self._offsets[(name.lower(), field.name.lower())] = (group, offset)
                 self._add_symbols(f"{name}.{field.name}", field.type, group, offset, field.comment)
+        self._next_offset = next_offset
 
     def _add_symbols(self, path: str, stype: StType, group: int, offset: int, comment: str) -> None:
         self.symbols[path] = _info(path, stype, group, offset, comment)
@@ -85,9 +88,27 @@ class Memory:
             for f in stype.layout_fields:
                 self._add_symbols(f"{path}.{f.name}", f.type, group, offset + f.offset, f.comment)
 
+    def add_computed(self, path: str, stype: ElementaryType, getter: Any, comment: str = ""
+                     ) -> None:
+        """A read-only input whose value ``getter()`` gives, addressed after the GVL inputs
+        (by name, handle or address; not listed in ``symbols``, see ``computed_symbols``)."""
+        offset = -(-self._next_offset[INDEX_GROUP_INPUTS] // 8) * 8
+        self._next_offset[INDEX_GROUP_INPUTS] = offset + stype.size
+        info = SymbolInfo(path, stype.name, stype.size, INDEX_GROUP_INPUTS, offset,
+                          stype.ads_type, comment)
+        self._computed[path.lower().replace(" ", "")] = (info, struct.Struct("<" + stype.fmt),
+                                                         getter)
+
+    @property
+    def computed_symbols(self) -> list[SymbolInfo]:
+        return [info for info, _codec, _getter in self._computed.values()]
+
     # --- resolution -------------------------------------------------------------------
     def resolve(self, path: str) -> SymbolInfo:
         """SymbolInfo of any path, array elements included; raises SymbolError."""
+        computed = self._computed.get(path.lower().replace(" ", ""))
+        if computed is not None:
+            return computed[0]
         return self._access(path).info
 
     def _access(self, path: str) -> _Access:
@@ -145,6 +166,10 @@ class Memory:
     # --- bytes ------------------------------------------------------------------------
     def read_bytes(self, path: str) -> bytes:
         """The symbol's current value in its TwinCAT byte layout."""
+        computed = self._computed.get(path.lower().replace(" ", ""))
+        if computed is not None:
+            with self._lock:
+                return computed[1].pack(computed[2]())
         access = self._access(path)
         with self._lock:
             owner = self._owner(path, access)
@@ -182,6 +207,10 @@ class Memory:
     # --- Python values ----------------------------------------------------------------
     def get(self, path: str) -> Any:
         """The symbol's value: scalars as Python values, arrays as lists, structs as dicts."""
+        computed = self._computed.get(path.lower().replace(" ", ""))
+        if computed is not None:
+            with self._lock:
+                return computed[2]()
         access = self._access(path)
         with self._lock:
             owner = self._owner(path, access)

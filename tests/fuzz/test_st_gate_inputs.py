@@ -22,7 +22,7 @@ import pytest
 from hypothesis import HealthCheck, Phase, example, given, settings
 from hypothesis import strategies as st
 
-from plc_mock.plc import place_platform_at_stop_1
+from plc_mock.plc import start_cell
 from plc_mock.st import load_project
 
 TWINCAT_ST = Path(__file__).resolve().parents[2] / "twincat_st"
@@ -90,7 +90,7 @@ def _malformed(status: tuple) -> bool:
 ])
 def test_may_proceed_only_on_fresh_healthy_evidence(project, script) -> None:
     plc = project.instantiate(programs=["MAIN"])
-    place_platform_at_stop_1(plc)
+    start_cell(plc)
     plc.set("GVL_IO.bHoldAtStop", True)
     plc.set("GVL_IO.aiTorqueRaw", [1975, 1372, 1866, 1564])  # 0.72, 0.50, 0.68, 0.57 N·m
     heartbeat = 0
@@ -152,7 +152,7 @@ def test_may_proceed_only_on_fresh_healthy_evidence(project, script) -> None:
 def test_the_oracle_is_not_vacuous(project) -> None:
     """A steady healthy gateway does get bMayProceed (so the property above can fail)."""
     plc = project.instantiate(programs=["MAIN"])
-    place_platform_at_stop_1(plc)
+    start_cell(plc)
     plc.set("GVL_IO.bHoldAtStop", True)
     heartbeat = 0
     for cycle in range(300):

@@ -71,6 +71,9 @@ def test_the_task_runs_main_every_10_ms(project):
 
 
 def test_tsproj_names_the_plc_project_and_four_scaled_axes():
+    toolpath = (PLC_FOLDER / "POUs" / "FB_CdprToolpath.TcPOU").read_text()
+    toolpath_limits = [float(re.search(rf"{name} : LREAL := ([0-9.]+);", toolpath).group(1))
+                       for name in ("fMinCable", "fMaxCable")]
     tsproj = ET.parse(TWINCAT_ST / "CDPR.tsproj").getroot()
     plc = tsproj.find(".//Plc/Project")
     assert Path(*PureWindowsPath(plc.get("PrjFilePath")).parts) == Path("CDPR/CDPR.plcproj")
@@ -88,6 +91,9 @@ def test_tsproj_names_the_plc_project_and_four_scaled_axes():
         low, high = enc.find("SoftEndMinControl"), enc.find("SoftEndMaxControl")
         assert low.get("Enable") == high.get("Enable") == "true"
         assert float(low.get("Range")) < 1180.7 < float(high.get("Range"))   # stop 1 inside
+        # The NC's limits are the backstop: outside the toolpath's own cable limits.
+        assert float(low.get("Range")) < toolpath_limits[0]
+        assert toolpath_limits[1] < float(high.get("Range"))
         lag = axis.find("Controller/CtrPara/PosDiffControl")
         assert lag.get("Enable") == "true" and float(lag.get("Range")) > 0
         window = axis.find("AxisPara/TargetPosControl")

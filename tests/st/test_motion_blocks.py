@@ -18,6 +18,8 @@ from plc_mock.st.stdlib import (
     SimAxis,
 )
 
+from .conftest import write_plcproj
+
 XML_POU = """<?xml version="1.0" encoding="utf-8"?>
 <TcPlcObject Version="1.1.0.1" ProductVersion="3.1.4024.12">
   <POU Name="{name}" Id="{{00000000-0000-0000-0000-000000000001}}" SpecialFunc="None">
@@ -36,6 +38,7 @@ def program(tmp_path: Path, decl_vars: str, impl: str):
     root.mkdir(exist_ok=True)
     decl = f"PROGRAM P\nVAR\n{decl_vars}\nEND_VAR"
     (root / "P.TcPOU").write_text(XML_POU.format(name="P", decl=decl, impl=impl))
+    write_plcproj(root)
     plc = load_project(root).instantiate(programs=["P"])
     return plc, plc.program("P")
 
@@ -173,6 +176,7 @@ def test_an_unlinked_axis_never_powers_or_moves(tmp_path):
              "rs(Axis := ax, Execute := TRUE);\nrd(Axis := ax, Enable := TRUE);"))
     (root / "P.TcPOU").write_text(XML_POU.format(
         name="P", decl="PROGRAM P\nVAR\nfb : FB_Local;\nEND_VAR", impl="fb();"))
+    write_plcproj(root)
     plc = load_project(root).instantiate(programs=["P"])
     plc.run_cycles(20)
     fb = plc.program("P").fb

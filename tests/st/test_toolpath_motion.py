@@ -85,7 +85,7 @@ def test_after_an_axis_stops_dead_the_cables_return_to_one_pose_and_the_stop_is_
 
 def test_a_stop_outside_the_workspace_is_refused_before_any_motion(tmp_path):
     root = tmp_path / "twincat_st"
-    shutil.copytree(TWINCAT_ST, root, ignore=shutil.ignore_patterns("Tests"))
+    shutil.copytree(TWINCAT_ST, root)
     source = root / TOOLPATH_FILE
     text = source.read_text(encoding="utf-8")
     assert text.count(STOP_TABLE_X) == 1

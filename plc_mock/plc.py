@@ -31,6 +31,8 @@ from typing import Protocol
 
 import numpy as np
 
+from plc_mock.ads.datatypes import DataTypeCatalog
+from plc_mock.ads.state import PlcRunState
 from plc_mock.ads_server import AMS_PORT_PLC, MockAdsServer, PlcAdsHandler, SymbolTable
 from plc_mock.replay import DC_TICKS_PER_CYCLE, Replay, TorqueFeed
 
@@ -116,11 +118,16 @@ class PlcTask:
 
     ``run`` returns when ``cycles`` cycles have run (None: no limit), the
     body returned False, or ``stop`` is set; it returns the timing summary.
+    While ``run_state`` is not RUN (an ADS WriteControl STOP) no cycle runs;
+    on RUN the schedule starts afresh from then. ``after_cycle()`` runs after
+    each cycle's body, still under ``lock`` (the ADS notifications' sampling).
     """
 
     def __init__(self, cycle_body: Callable[[int], bool], lock: threading.RLock, *,
                  speed: float = 1.0, max_behind_cycles: int = 50,
-                 warn: Callable[[str], None] | None = None) -> None:
+                 warn: Callable[[str], None] | None = None,
+                 run_state: PlcRunState | None = None,
+                 after_cycle: Callable[[], None] | None = None) -> None:
         if not speed > 0:
             raise ValueError(f"speed must be > 0, got {speed}")
         self.cycle_body = cycle_body
@@ -130,6 +137,8 @@ class PlcTask:
         self.max_behind_cycles = max_behind_cycles
         self.warn = warn or (lambda text: print(text, file=sys.stderr, flush=True))
         self.cycles_done = 0
+        self.run_state = run_state
+        self.after_cycle = after_cycle
 
     def run(self, stop: threading.Event, cycles: int | None = None) -> CycleSummary:
         lateness_s = array.array("f")
@@ -141,6 +150,10 @@ class PlcTask:
         anchor_cycle = 0
         k = 0
         while not stop.is_set() and (cycles is None or k < cycles):
+            if self.run_state is not None and not self.run_state.running:
+                self.run_state.wait_running(stop)
+                anchor, anchor_cycle = clock(), k  # no burst of catch-up cycles after STOP
+                continue
             deadline = anchor + (k - anchor_cycle) * period
             now = clock()
             if deadline > now:
@@ -157,7 +170,11 @@ class PlcTask:
                 reanchors += 1
                 anchor, anchor_cycle = now, k
             with self.lock:
+                if self.run_state is not None and not self.run_state.running:
+                    continue  # stopped while this cycle waited for its deadline
                 more = self.cycle_body(k)
+                if more and self.after_cycle is not None:
+                    self.after_cycle()
             if not more:
                 break
             lateness_s.append(late)
@@ -254,9 +271,22 @@ def serve(config: ServeConfig, feed: TorqueFeed, dc_start_100ns: int, stop: thre
     lock = runtime.lock
     if config.run_program:
         place_platform_at_stop_1(runtime)
-    replay = Replay(runtime, feed, lambda k: dc_start_100ns + k * DC_TICKS_PER_CYCLE,
-                    run_program=config.run_program, hold_at_stop=not config.toolpath)
-    handler = PlcAdsHandler(SymbolTable(runtime), lock, ams_net_id=config.ams_net_id)
+
+    def dc_time(k: int) -> int:
+        return dc_start_100ns + k * DC_TICKS_PER_CYCLE
+
+    replay = Replay(runtime, feed, dc_time, run_program=config.run_program,
+                    hold_at_stop=not config.toolpath)
+    run_state = PlcRunState()
+    task = PlcTask(replay, lock, speed=config.speed, run_state=run_state)
+    catalog = DataTypeCatalog({name: layout for name, (layout, _groups)
+                               in runtime.project.gvl_layouts.items()})
+    # Notification time stamps: the DC time of the cycle that ran last (during
+    # a cycle's sampling, that cycle's own, the nDcTime its sample carries).
+    handler = PlcAdsHandler(SymbolTable(runtime, catalog=catalog), lock,
+                            ams_net_id=config.ams_net_id, run_state=run_state,
+                            clock=lambda: dc_time(task.cycles_done))
+    task.after_cycle = handler.notifications.after_cycle
     try:
         ads = MockAdsServer(handler, config.ip, config.ads_port)
     except OSError as error:
@@ -285,7 +315,6 @@ def serve(config: ServeConfig, feed: TorqueFeed, dc_start_100ns: int, stop: thre
         gc.collect()
         gc.freeze()
         announce(ready)
-        task = PlcTask(replay, lock, speed=config.speed)
         summary = task.run(stop, config.cycles)
         stop.wait(config.linger_s)  # returns at once after a signal
         return summary

@@ -1,0 +1,99 @@
+'use strict';
+// npm ads-client 2.x (its own defaults) against the mock PLC, connected
+// directly to the mock's AMS/TCP port as to a router.
+// Argument (JSON): {ip, amsNetId, localAmsNetId, localAdsPort, step, ...}
+//   step "access":  read/write/decode by name (slot, gateway), errors
+//   step "control": WriteControl STOP / RUN and the PLC state it leaves
+//   step "notify":  on-change notifications of GVL_CDPR.nSampleCount for seconds
+// Prints one JSON line (BigInt as strings).
+const { Client } = require('ads-client');
+
+const args = JSON.parse(process.argv[2]);
+const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
+const adsCode = (err) => (err && err.adsError ? err.adsError.errorCode : null);
+
+async function access(client) {
+  const out = {};
+  out.sampleCount = (await client.readValue('GVL_CDPR.nSampleCount')).value;
+  out.torqueSample = (await client.readValue(`GVL_CDPR.aTorqueBuffer[${args.slot}]`)).value;
+  out.eGateReasonType = (await client.getDataType('E_GateReason')).enumInfos.map((e) => e.name);
+  await client.writeValue('GVL_CDPR.stGateway', args.gateway);
+  out.gateway = (await client.readValue('GVL_CDPR.stGateway')).value;
+  const handle = await client.createVariableHandle('GVL_CDPR.stGateway');
+  out.handle = { size: handle.size, dataType: handle.dataType };
+  out.rawByHandle = (await client.readRawByHandle(handle)).toString('hex');
+  await client.deleteVariableHandle(handle);
+  try {
+    await client.writeValue('GVL_CDPR.bMayProceed', true);
+    out.refusedWrite = 0;
+  } catch (err) {
+    out.refusedWrite = adsCode(err);
+  }
+  try {
+    await client.readValue('GVL_CDPR.nNoSuchSymbol');
+    out.unknownSymbol = 0;
+  } catch (err) {
+    out.unknownSymbol = adsCode(err);
+  }
+  return out;
+}
+
+async function control(client) {
+  const out = { stateEvents: [] };
+  client.on('plcRuntimeStateChange', (state) => out.stateEvents.push(state.adsStateStr));
+  await client.stopPlc();
+  out.afterStop = (await client.readPlcRuntimeState()).adsStateStr;
+  const before = (await client.readValue('GVL_CDPR.nSampleCount')).value;
+  await sleep(args.stoppedMs);
+  out.stoppedAdvance = (await client.readValue('GVL_CDPR.nSampleCount')).value - before;
+  await client.startPlc();
+  out.afterStart = (await client.readPlcRuntimeState()).adsStateStr;
+  const started = (await client.readValue('GVL_CDPR.nSampleCount')).value;
+  await sleep(args.stoppedMs);
+  out.runningAdvance = (await client.readValue('GVL_CDPR.nSampleCount')).value - started;
+  await sleep(200); // the state notifications of the last change arrive
+  return out;
+}
+
+async function notify(client) {
+  const values = [];
+  const subscription = await client.subscribe({
+    target: 'GVL_CDPR.nSampleCount',
+    callback: (data) => values.push(data.value),
+    cycleTime: 0,
+    sendOnChange: true,
+  });
+  const started = Date.now();
+  await sleep(args.seconds * 1000);
+  const elapsed = (Date.now() - started) / 1000;
+  await subscription.unsubscribe();
+  return { values, elapsed };
+}
+
+async function main() {
+  const client = new Client({
+    targetAmsNetId: args.amsNetId,
+    targetAdsPort: 851,
+    routerAddress: args.ip,
+    routerTcpPort: 48898,
+    localAmsNetId: args.localAmsNetId,
+    localAdsPort: args.localAdsPort,
+  });
+  const connection = await client.connect();
+  const out = {
+    connected: connection.connected,
+    plcRuntimeState: client.metaData.plcRuntimeState.adsStateStr,
+    symbolVersion: client.metaData.plcSymbolVersion,
+    uploadInfo: client.metaData.plcUploadInfo,
+    deviceName: client.metaData.plcDeviceInfo.deviceName,
+  };
+  const steps = { access, control, notify };
+  out.result = await steps[args.step](client);
+  await client.disconnect();
+  console.log(JSON.stringify(out, (_key, value) => (typeof value === 'bigint' ? value.toString() : value)));
+}
+
+main().catch((err) => {
+  console.error(err && err.stack ? err.stack : err);
+  process.exit(1);
+});

@@ -247,7 +247,7 @@ class PlcAdsHandler(AdvancedHandler):
         self.lock = lock
         self.device_name = device_name
         self.run_state = run_state or PlcRunState()
-        self.notifications = DeviceNotifications(clock)
+        self.notifications = DeviceNotifications(clock, lock)
         self.run_state.on_change(self.notifications.on_event)
 
     # -- memory access ----------------------------------------------------

@@ -168,10 +168,15 @@ def stream_frames(batch: list[tuple[Registration, int, bytes]]) -> list[bytes]:
 
 
 class DeviceNotifications:
-    """All registrations of one server, by handle; ``clock()`` gives the FILETIME stamp."""
+    """All registrations of one server, by handle; ``clock()`` gives the FILETIME stamp.
 
-    def __init__(self, clock: Callable[[], int]) -> None:
+    Every sample is taken under ``cycle_lock`` (the PLC's cycle lock, re-entrant),
+    so a registration's samples are in cycle order and none is taken twice.
+    """
+
+    def __init__(self, clock: Callable[[], int], cycle_lock: threading.RLock) -> None:
         self.clock = clock
+        self.cycle_lock = cycle_lock
         self._lock = threading.Lock()
         self._by_handle: dict[int, Registration] = {}
         self._cycle_sampled: tuple[Registration, ...] = ()
@@ -210,11 +215,14 @@ class DeviceNotifications:
         """After an answer went out: new registrations send their current value."""
         with self._lock:
             new = [r for r in self._by_handle.values() if r.session is session and not r.armed]
-        stamp = self.clock()
-        for registration in new:
-            registration.countdown = registration.every_cycles
-            registration.sample(stamp)
-            registration.armed = True
+        if not new:
+            return
+        with self.cycle_lock:  # between two cycles: the next cycle's sample follows this one
+            stamp = self.clock()
+            for registration in new:
+                registration.countdown = registration.every_cycles
+                registration.armed = True
+                registration.sample(stamp)
 
     def after_cycle(self) -> None:
         """Called by the PLC task after each cycle, under the cycle lock."""
@@ -234,9 +242,10 @@ class DeviceNotifications:
         """The PLC state changed: event-sampled registrations send if their value did."""
         with self._lock:
             registrations = [r for r in self._by_handle.values() if r.on_events and r.armed]
-        stamp = self.clock()
-        for registration in registrations:
-            registration.sample(stamp)
+        with self.cycle_lock:
+            stamp = self.clock()
+            for registration in registrations:
+                registration.sample(stamp)
 
     def count(self, session: Session | None = None) -> int:
         with self._lock:

@@ -39,8 +39,10 @@ async function access(client) {
 }
 
 async function control(client) {
-  const out = { stateEvents: [] };
-  client.on('plcRuntimeStateChange', (state) => out.stateEvents.push(state.adsStateStr));
+  // The PLC state (ADS state, device state) as a raw notification of its own.
+  const out = { stateNotifications: [] };
+  const states = await client.subscribeRaw(0xF100, 0, 4,
+    (data) => out.stateNotifications.push(data.value.readUInt16LE(0)), 0, true);
   await client.stopPlc();
   out.afterStop = (await client.readPlcRuntimeState()).adsStateStr;
   const before = (await client.readValue('GVL_CDPR.nSampleCount')).value;
@@ -51,7 +53,8 @@ async function control(client) {
   const started = (await client.readValue('GVL_CDPR.nSampleCount')).value;
   await sleep(args.stoppedMs);
   out.runningAdvance = (await client.readValue('GVL_CDPR.nSampleCount')).value - started;
-  await sleep(200); // the state notifications of the last change arrive
+  await sleep(200); // the state notification of the last change arrives
+  await states.unsubscribe();
   return out;
 }
 

@@ -86,7 +86,6 @@ __all__ = [
     "PlcAdsHandler",
     "PlcMemory",
     "SymbolTable",
-    "packed_entry",
 ]
 
 ADS_TCP_PORT = 48898
@@ -152,11 +151,6 @@ class PlcMemory(Protocol):
     def read_bytes(self, path: str) -> bytes: ...
 
     def write_bytes(self, path: str, data: bytes) -> None: ...
-
-
-def packed_entry(symbol: SymbolLike) -> bytes:
-    """A symbol as an ADS symbol entry (the AdsSymbolEntry layout, no flags or bounds)."""
-    return symbol_entry(symbol, None)
 
 
 class SymbolTable:
@@ -406,7 +400,7 @@ class PlcAdsHandler(AdvancedHandler):
             return struct.pack("<II", ERR_TRANSMODE, 0)
         if length == READ_ANY_LENGTH:
             length = self._length_at(group, offset)
-            if isinstance(length, int) and length < 0:
+            if length < 0:
                 return struct.pack("<II", -length, 0)
         if length > MAX_NOTIFICATION_BYTES:
             return struct.pack("<II", ERR_NOTIFY_SIZE, 0)

@@ -50,6 +50,7 @@ keeps nothing.
 from __future__ import annotations
 
 import bisect
+import functools
 import select
 import socket
 import struct
@@ -339,12 +340,14 @@ class PlcAdsHandler(AdvancedHandler):
                 ADSCOMMAND_WRITECONTROL: self._write_control,
                 constants.ADSCOMMAND_READWRITE: self._command_read_write,
             }.get(command)
-            if command in (ADSCOMMAND_ADDNOTIFICATION, ADSCOMMAND_DELNOTIFICATION) and session:
-                add = command == ADSCOMMAND_ADDNOTIFICATION
-                reply_to = bytes(header.source_net_id) + bytes(header.source_port)
-                source = self.ams_net_id + struct.pack("<H", target_port)
-                handler = ((lambda data: self._add_notification(data, session, reply_to, source))
-                           if add else (lambda data: self._delete_notification(data, session)))
+            if session is not None and command == ADSCOMMAND_ADDNOTIFICATION:
+                # The stream goes back to the address the client sent this from.
+                handler = functools.partial(
+                    self._add_notification, session=session,
+                    reply_to=bytes(header.source_net_id) + bytes(header.source_port),
+                    source=self.ams_net_id + struct.pack("<H", target_port))
+            elif session is not None and command == ADSCOMMAND_DELNOTIFICATION:
+                handler = functools.partial(self._delete_notification, session=session)
         if handler is None:
             payload = struct.pack("<I", ERR_NOT_SUPPORTED)
         else:

@@ -281,8 +281,8 @@ def serve(config: ServeConfig, feed: TorqueFeed, dc_start_100ns: int, stop: thre
     task = PlcTask(replay, lock, speed=config.speed, run_state=run_state)
     catalog = DataTypeCatalog({name: layout for name, (layout, _groups)
                                in runtime.project.gvl_layouts.items()})
-    # Notification time stamps: the DC time of the cycle that ran last (during
-    # a cycle's sampling, that cycle's own, the nDcTime its sample carries).
+    # Notification time stamps, the PLC clock: while a cycle's samples are taken,
+    # that cycle's DC time (the nDcTime its sample carries); between cycles, the next's.
     handler = PlcAdsHandler(SymbolTable(runtime, catalog=catalog), lock,
                             ams_net_id=config.ams_net_id, run_state=run_state,
                             clock=lambda: dc_time(task.cycles_done))

@@ -223,6 +223,11 @@ def test_errors_are_twincat_return_codes(raw):
     assert struct.unpack("<I", raw.request(CMD_CONTROL, config_state))[0] == 0x70B
     assert struct.unpack("<IHH", raw.request(CMD_STATE, b"")) == (0, pyads.ADSSTATE_RUN, 0)
     assert struct.unpack("<I", raw.request(99, b"")[:4])[0] == 0x701
+    # truncated requests: a size error, and the connection stays usable
+    assert struct.unpack("<I", raw.request(CMD_ADD, b"\x00" * 10)[:4])[0] == 0x705
+    assert struct.unpack("<I", raw.request(CMD_CONTROL, b"\x06\x00")[:4])[0] == 0x705
+    assert struct.unpack("<I", raw.request(CMD_DELETE, b"\x01")[:4])[0] == 0x705
+    assert struct.unpack("<IHH", raw.request(CMD_STATE, b"")) == (0, pyads.ADSSTATE_RUN, 0)
 
 
 def test_handle_by_name_gives_twincat3s_extended_answer(mock, raw, mock_plc_connect):
@@ -401,3 +406,20 @@ def test_registrations_end_with_the_connection():
         second.close()
     finally:
         server.close()
+
+
+def test_on_change_notification_by_handle_sends_only_changes(raw):
+    result, answer = raw.read_write(0xF003, 0, 4, name("GVL_CDPR.stGateway"))
+    assert result == 0
+    handle = struct.unpack("<I", answer)[0]
+    result, notification = raw.add(0xF005, handle, 0xFFFFFFFF, ON_CHANGE)  # the whole symbol
+    assert result == 0
+    raw.collect(1.0)  # 100 cycles: the status does not change by itself
+    status = struct.pack("<IIBBhf", 9, 77, 1, 0, 2, 0.5)
+    write = struct.pack("<III", 0xF005, handle, len(status)) + status
+    assert raw.request(3, write) == bytes(4)
+    raw.collect(1.0)
+    assert raw.delete(notification) == 0
+    values = [value for _header, data in raw.notifications
+              for _stamp, _handle, value in parse_stream(data)]
+    assert values == [bytes(16), status]  # the first value, then the one change

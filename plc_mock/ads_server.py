@@ -456,7 +456,9 @@ class PlcAdsHandler(AdvancedHandler):
 
     def _command_read(self, data: bytes) -> bytes:
         group, offset, length = struct.unpack_from("<III", data)
-        if group in (constants.ADSIGRP_SYM_UPLOADINFO2, ADSIGRP_SYM_UPLOADINFO):
+        if group == ADSIGRP_SYM_UPLOADINFO:  # version 1: symbol count and length only
+            return self._with_length(self.upload_info()[:min(length, 8)])
+        if group == constants.ADSIGRP_SYM_UPLOADINFO2:
             return self._with_length(self.upload_info()[:length])
         if group == constants.ADSIGRP_SYM_UPLOAD:
             return self._with_length(self.table.upload[:length])

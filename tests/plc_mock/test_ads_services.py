@@ -251,7 +251,7 @@ def test_symbols_and_data_types_by_name_and_upload(raw):
     assert result == 0 and len(info) == 64
     symbol_count, symbol_length, type_count, type_length = struct.unpack_from("<4I", info)
     assert struct.unpack_from("<I", info, 28)[0] == 65001          # UTF-8 names and comments
-    assert raw.read(0xF00C, 0, 8) == (0, info[:8])
+    assert raw.read(0xF00C, 0, 64) == (0, info[:8])  # version 1: 8 bytes
 
     result, upload = raw.read(0xF00B, 0, symbol_length)
     symbols = {entry["name"]: entry for entry in symbol_entries(upload)}

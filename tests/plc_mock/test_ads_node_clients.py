@@ -16,7 +16,6 @@ import struct
 import sys
 from pathlib import Path
 
-import numpy as np
 import pyads
 import pytest
 
@@ -68,7 +67,7 @@ def run_client(script: str, mock, step: str, timeout: float = 90.0, **args) -> d
 
 
 @pytest.mark.parametrize("script", SCRIPTS.values(), ids=SCRIPTS.keys())
-def test_reads_writes_and_decodes_by_name(script, running, st_types):
+def test_reads_writes_and_decodes_by_name(script, running, st_types, mock_plc_as_reported):
     recording, mock, plc = running
     slot = 3
     out = run_client(script, mock, "access", slot=slot, gateway=GATEWAY)
@@ -78,11 +77,13 @@ def test_reads_writes_and_decodes_by_name(script, running, st_types):
     assert out["uploadInfo"]["symbolCount"] == len(symbols)
     assert result["sampleCount"] > slot
 
-    # ST_TorqueSample decoded by name: the replayed row, as REAL, and its DC time
+    # ST_TorqueSample decoded by name: the replayed row as the drives report it, and its DC time
     sample = result["torqueSample"]
     assert sample["nSeq"] == slot
     assert int(sample["nDcTime"]) == dc_time_100ns(recording.start) + slot * 100_000
-    assert sample["afTorque"] == np.float32(recording.torque[slot]).tolist()
+    reported = mock_plc_as_reported(plc, recording.torque[slot:slot + 1])[0]
+    # (the ST's float32 arithmetic may differ in the last bit from the scale's)
+    assert sample["afTorque"] == pytest.approx(reported.tolist(), abs=1e-6)
 
     # ST_GatewayStatus written by name, read back by the client and by pyads
     enum_of_state = st_types["GVL_CDPR"].by_lower["stgateway"].type.by_lower["estate"].type

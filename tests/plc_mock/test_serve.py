@@ -216,7 +216,9 @@ def test_two_mocks_serve_side_by_side(mock_plc_recording, mock_plc_start, mock_p
                                       mock_plc_as_reported):
     first = mock_plc_recording(600, seed=1, name="first.csv")
     second = mock_plc_recording(600, seed=2, name="second.csv")
-    mocks = [mock_plc_start(["--recording", str(r.path), "--speed", "5", "--no-program"])
+    # --linger: the first keeps serving its ring while the second starts (seconds under load)
+    mocks = [mock_plc_start(["--recording", str(r.path), "--speed", "5", "--no-program",
+                             "--linger", "60"])
              for r in (first, second)]
     assert mocks[0].ip != mocks[1].ip
     plcs = [mock_plc_connect(m) for m in mocks]

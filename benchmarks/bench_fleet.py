@@ -72,7 +72,7 @@ MOCK_IPS = tuple(f"127.0.0.{x}" for x in range(201, 231))
 SAMPLE_PERIOD_S = 0.01
 CLOCK_TICKS_S = os.sysconf("SC_CLK_TCK")
 MONITORING = 2
-STATUS = struct.Struct("<IIBBhf")  # ST_GatewayStatus, INTERFACES.md section 3
+STATUS = struct.Struct("<IIBBhf")  # ST_GatewayStatus, docs/INTERFACES.md section 3
 
 CPU_NS = (1, 8, 16)
 RUNS = 3

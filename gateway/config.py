@@ -244,7 +244,7 @@ class OpcUaUser(_Section):
 
 
 class OpcUaConfig(_Section):
-    """``[opcua]``: the gateway's own OPC-UA flag server (INTERFACES.md section 4)."""
+    """``[opcua]``: the gateway's own OPC-UA flag server (docs/INTERFACES.md section 4)."""
 
     endpoint: OpcTcpUrl = "opc.tcp://0.0.0.0:4840/cdpr-gateway"
     #: Must appear in the server certificate's subjectAltName; clients check it.

@@ -13,7 +13,7 @@ The mock runs X times faster than real time; ``--speed X`` divides the
 gateway's poll and write intervals by X, so in PLC time it still polls every
 50 ms and writes every 100 ms (the gate's heartbeat timeout is 300 ms of PLC
 time). This command is a fourth, independent observer: it reads GVL_CDPR
-over ADS (pyads, INTERFACES.md section 3 layouts) and prints a live timeline
+over ADS (pyads, docs/INTERFACES.md section 3 layouts) and prints a live timeline
 of what the PLC sees, then scores the anomaly flags *as they reached the PLC*
 against the true intervals (gateway.scoring, the paper's protocol) and
 writes a plot. The demo never imports ``plc_mock``: it runs its command line.

@@ -2,7 +2,7 @@
 
 This module owns the offline evaluation: :func:`evaluate_recording` (used by
 the CLI, the benchmarks and ``benchmarks/results_table.py``), the JSON
-document of INTERFACES.md section 2, the stdout table and the ``--plot``
+document of docs/INTERFACES.md section 2, the stdout table and the ``--plot``
 figure. The numerics are :mod:`gateway.detector`, the scoring
 :mod:`gateway.scoring`, the file reading :mod:`gateway.recordings`.
 """
@@ -102,7 +102,7 @@ def evaluate_recording(
 
 def evaluation_json(recording_path: str, samples: int, duration_s: float,
                     calibration_s: float, results: Sequence[MethodResult]) -> dict:
-    """The ``--json`` document (INTERFACES.md section 2)."""
+    """The ``--json`` document (docs/INTERFACES.md section 2)."""
     methods = {}
     for result in results:
         entry: dict[str, object] = {}

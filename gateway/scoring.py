@@ -3,7 +3,7 @@
 This module owns the one scoring function that the CLI, the tests and the
 benchmarks use. It is pure numpy and has no side effects.
 
-Protocol (paper, section 5; INTERFACES.md section 2):
+Protocol (paper, section 5; docs/INTERFACES.md section 2):
 
 * TP % is the share of true anomaly time that is flagged.
 * TN % is the share of normal time that is not flagged.

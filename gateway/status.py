@@ -5,7 +5,7 @@ pipeline updates and hands it to every sink (the PLC write-back, the OPC-UA
 flag server, metrics). It is a frozen value, checked on construction, so a
 sink never has to guess at ranges or types.
 
-:class:`DetectorState` mirrors the PLC's ``E_DetectorState`` (INTERFACES.md
+:class:`DetectorState` mirrors the PLC's ``E_DetectorState`` (docs/INTERFACES.md
 section 3) value for value.
 
 The default status is the safe one: OFFLINE, not safe to proceed.

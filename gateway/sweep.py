@@ -255,7 +255,7 @@ def sweep(client, recordings: Sequence[str], grid: Sequence[Mapping[str, object]
 
 
 def sweep_json(results: Sequence[SweepResult], method: str) -> dict:
-    """The ``--json`` document (INTERFACES.md section 2), plus the method."""
+    """The ``--json`` document (docs/INTERFACES.md section 2), plus the method."""
     return {"method": method, "results": [r.as_json() for r in results]}
 
 

@@ -131,7 +131,7 @@ UPLOAD_FLAGS = 0x3                  # 64-bit platform, base types included
 MAX_NOTIFICATION_BYTES = 0x10000
 PLC_CYCLE_100NS = 100_000           # the 10 ms task, in ADS time units
 
-# What a client may write: the gateway's status (INTERFACES.md section 3,
+# What a client may write: the gateway's status (docs/INTERFACES.md section 3,
 # gateway -> PLC) and the operator's reset button (clears latched gate faults;
 # tests of fault recovery press it). Everything else is the PLC's own.
 WRITABLE_SYMBOLS = ("GVL_CDPR.stGateway", "GVL_IO.bReset")

@@ -86,7 +86,7 @@ def simulate(scenario_name: str, out_path: Path, hours: float | None, seed: int,
 
 @main.command()
 @click.option("--recording", "recording_path", metavar="REC.csv",
-              type=click.Path(path_type=Path), help="Recording to replay (INTERFACES.md §1).")
+              type=click.Path(path_type=Path), help="Recording to replay (docs/INTERFACES.md §1).")
 @click.option("--scenario", "scenario_name", metavar="NAME",
               help="Simulate this preset on the fly instead (see `simulate`).")
 @click.option("--speed", type=float, default=1.0, show_default=True,

@@ -6,7 +6,7 @@ Owns the cycle scheduler and what one cycle does, nothing else:
    and the cycle's DC time into the ST program's input GVL;
 2. then MAIN runs (the ST executor), or with ``run_program=False`` the
    cycle fills the ring buffer itself (``aTorqueBuffer[nSeq MOD 512]``,
-   ``nSampleCount``, ``bAtStop``, ``nStopId``) as INTERFACES.md section 3 says.
+   ``nSampleCount``, ``bAtStop``, ``nStopId``) as docs/INTERFACES.md section 3 says.
 
 Deadlines are absolute (``start + k * period``), so nothing drifts; a cycle
 that starts late is measured (lateness) and the next ones catch up back to
@@ -240,7 +240,7 @@ def load_runtime(project_dir: Path, run_program: bool, dc_start_100ns: int):
 
 
 def place_platform_at_stop_1(runtime) -> None:
-    """Replay: the platform rests at stop 1 from power-up (INTERFACES.md section 3).
+    """Replay: the platform rests at stop 1 from power-up (docs/INTERFACES.md section 3).
 
     Puts the four simulated axes at the cable lengths of stop 1 as the ST
     program itself computes them (``MAIN.fbToolpath``'s stop table and

@@ -10,7 +10,7 @@ Owns the sample feed and the cycle body that ``plc.PlcTask`` calls:
   sequence) into the ST program's torque input as the EL7211s would deliver it
   (``TorqueScale``: INT counts of 1/1000 of the motor's rated current) and runs
   MAIN, which scales it back to N·m. Without the program it fills the ring
-  buffer itself, with the same quantised torques, exactly as INTERFACES.md
+  buffer itself, with the same quantised torques, exactly as docs/INTERFACES.md
   section 3 says: ``aTorqueBuffer[k MOD 512] = (k, nDcTime, torques)``,
   ``nSampleCount = k + 1``, ``bAtStop = TRUE``, ``nStopId = 1``.
 """
@@ -29,7 +29,7 @@ import numpy as np
 __all__ = ["ProgramInputs", "Replay", "TorqueFeed", "TorqueScale", "TorqueSourceError",
            "RING_LENGTH", "TORQUE_SAMPLE", "chunks_of_scenario"]
 
-# ST_TorqueSample (INTERFACES.md section 3, pack_mode 1): nSeq UDINT, nDcTime
+# ST_TorqueSample (docs/INTERFACES.md section 3, pack_mode 1): nSeq UDINT, nDcTime
 # ULINT, afTorque ARRAY[1..4] OF REAL. Checked against the ST sources' layout
 # when a no-program Replay is built, so a change cannot go unnoticed.
 TORQUE_SAMPLE = struct.Struct("<IQ4f")
@@ -203,7 +203,7 @@ class Replay:
         self.scale = TorqueScale.of(runtime, self.inputs)
         self._ring = _RingSymbols()
         if run_program:
-            # Replay rests at stop 1 (INTERFACES.md section 3); --toolpath lets
+            # Replay rests at stop 1 (docs/INTERFACES.md section 3); --toolpath lets
             # the ST toolpath travel its stops instead.
             runtime.write_bytes(self.inputs.hold_at_stop, b"\x01" if hold_at_stop else b"\x00")
         else:

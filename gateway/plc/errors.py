@@ -45,7 +45,7 @@ class PlcNotRunning(PlcLinkError):
 
 
 class PlcProtocolError(PlcLinkError):
-    """The PLC answered, but not as INTERFACES.md section 3 says it must."""
+    """The PLC answered, but not as docs/INTERFACES.md section 3 says it must."""
 
 
 class WriteNotAllowed(PlcLinkError):

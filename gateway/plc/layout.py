@@ -1,4 +1,4 @@
-"""The wire contract between the gateway and the TwinCAT program (INTERFACES.md section 3).
+"""The wire contract between the gateway and the TwinCAT program (docs/INTERFACES.md section 3).
 
 The gateway is a separate program from the PLC, so it carries its own copy of
 the contract, like a protocol spec: the GVL_CDPR symbol names, the byte layout

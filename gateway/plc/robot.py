@@ -1,6 +1,6 @@
 """One robot's PLC link as the runtime uses it: its source and its sink, from its config.
 
-The sink always writes over ADS (INTERFACES.md: one ADS write of
+The sink always writes over ADS (docs/INTERFACES.md: one ADS write of
 ST_GatewayStatus); the source reads over ADS or OPC-UA as ``robot.source``
 says. With ``source = "ads"`` both share one :class:`~gateway.plc.ads_link.AdsLink`
 (one connection, one worker thread, one reconnect backoff).

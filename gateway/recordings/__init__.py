@@ -1,4 +1,4 @@
-"""Recording files and label logs of the paper authors' text format (INTERFACES.md section 1).
+"""Recording files and label logs of the paper authors' text format (docs/INTERFACES.md section 1).
 
 This package owns reading and writing those files and nothing else:
 

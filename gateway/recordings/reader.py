@@ -57,7 +57,7 @@ class Recording:
 
 
 def read_recording(path: str | Path, *, use_cache: bool = True) -> Recording:
-    """Read a recording file (INTERFACES.md section 1).
+    """Read a recording file (docs/INTERFACES.md section 1).
 
     With ``use_cache`` a parsed copy cached for the same file content is
     returned without parsing; ``use_cache=False`` (the CLI's ``--no-cache``)

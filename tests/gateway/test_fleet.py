@@ -4,7 +4,7 @@ For 20 s of PLC time at 1x, every robot's samples must be judged (the
 gateway's ``cdpr_samples_processed_total`` keeps pace with the PLC's own
 ``nSampleCount``), none lost (``cdpr_samples_lost_total`` stays 0), and
 every robot's verdict must reach its own PLC: an independent pyads client
-(the byte layout of INTERFACES.md section 3, nothing of ``gateway.plc``)
+(the byte layout of docs/INTERFACES.md section 3, nothing of ``gateway.plc``)
 sees each ``stGateway`` heartbeat rise about ten times a second, a fresh
 ``nEvaluatedSeq`` and a MONITORING verdict. On SIGTERM every PLC gets a
 last not-safe verdict.

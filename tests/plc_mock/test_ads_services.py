@@ -4,7 +4,7 @@ A bare AMS/TCP client written here from the ADS specification (requests,
 answers and the notification stream, byte by byte) and pyads (Beckhoff's
 AdsLib) talk to `cdpr-plc-mock serve` subprocesses; one test runs the server
 in-process to see its registrations end with the connection. Expected
-layouts come from INTERFACES.md, expected values from the replayed
+layouts come from docs/INTERFACES.md, expected values from the replayed
 recording. Addresses 127.0.0.170..184.
 """
 
@@ -273,7 +273,7 @@ def test_symbols_and_data_types_by_name_and_upload(raw):
         assert (by_name["name"], by_name["size"]) == (symbol["type"], symbol["size"])
         assert by_name == uploaded_types[symbol["type"].lower()]
 
-    # INTERFACES.md: ST_TorqueSample (28 bytes) = nSeq UDINT @0, nDcTime ULINT @4,
+    # docs/INTERFACES.md: ST_TorqueSample (28 bytes) = nSeq UDINT @0, nDcTime ULINT @4,
     # afTorque ARRAY[1..4] OF REAL @12; the ring buffer is ARRAY[0..511] of it
     ring = symbols["GVL_CDPR.aTorqueBuffer"]
     assert (ring["type"], ring["size"], ring["bounds"]) == (

@@ -17,7 +17,7 @@ from plc_mock.plc import dc_time_100ns
 
 from .conftest import TORQUE_ATOL_NM
 
-SAMPLE = struct.Struct("<IQ4f")  # ST_TorqueSample, INTERFACES.md section 3
+SAMPLE = struct.Struct("<IQ4f")  # ST_TorqueSample, docs/INTERFACES.md section 3
 GATEWAY = struct.Struct("<IIBBhf")  # ST_GatewayStatus
 RING = 512
 RING_TYPE = pyads.PLCTYPE_BYTE * (RING * SAMPLE.size)

@@ -1,6 +1,6 @@
 """Bad inputs and broken storage, through the real pipeline in this process (fast).
 
-A simulated PLC ring buffer (the byte layout of INTERFACES.md section 3, as
+A simulated PLC ring buffer (the byte layout of docs/INTERFACES.md section 3, as
 numpy records) is read by the gateway's own :class:`SequenceTracker` and fed
 to a real :class:`RobotPipeline` with real model files, exactly as the ADS
 source does every poll. Faults injected into the ring or the file system:

@@ -4,7 +4,7 @@
   optionally with rows replaced (bad torques);
 - :func:`write_gateway_config`: a gateway config for one robot on loopback;
 - :class:`GatewayProcess`: ``cdpr-gateway run`` in a subprocess, its log collected;
-- :class:`PlcWatcher`: an independent pyads client (INTERFACES.md section 3 byte
+- :class:`PlcWatcher`: an independent pyads client (docs/INTERFACES.md section 3 byte
   layout only) that samples what reaches the PLC every few ms in a thread;
 - :func:`read_flags`: the gateway's OPC-UA flags (None endpoint, read-only);
 - :func:`rss_kib`: resident memory of a process.

@@ -1,4 +1,4 @@
-"""The wire contract, byte for byte (INTERFACES.md section 3)."""
+"""The wire contract, byte for byte (docs/INTERFACES.md section 3)."""
 
 from __future__ import annotations
 

@@ -27,9 +27,11 @@ import base64
 import hashlib
 import hmac
 import ipaddress
+import logging
 import math
 import os
 import re
+import stat
 import sys
 import tomllib
 from pathlib import Path
@@ -59,6 +61,7 @@ __all__ = [
     "RobotConfig",
     "RuntimeConfig",
     "SECURITY_POLICIES",
+    "exposed_secret",
     "hash_password",
     "load_config",
     "verify_password",
@@ -68,10 +71,11 @@ __all__ = [
 #: Basic128Rsa15 and Basic256 are deprecated by the OPC Foundation and refused.
 SECURITY_POLICIES = ("Basic256Sha256", "Aes256_Sha256_RsaPss", "Aes128_Sha256_RsaOaep")
 
+_logger = logging.getLogger(__name__)
+
 _PASSWORD_SCHEME = "pbkdf2_sha256"
-#: 100 000 iterations cost ~25 ms on the CX-class target; the check runs inside
-#: the asyncio loop (asyncua's user manager is synchronous), so this is the
-#: trade-off between brute-force cost and a stall of the 100 Hz path at login.
+#: 100 000 iterations cost ~25 ms on the CX-class target; the OPC-UA server runs the
+#: check in a worker thread, so the cost falls on the login, not on the event loop.
 _DEFAULT_PBKDF2_ITERATIONS = 100_000
 _MIN_PBKDF2_ITERATIONS = 10_000
 _PASSWORD_HASH_RE = re.compile(
@@ -141,6 +145,28 @@ def _check_password_hash(value: str) -> str:
     return value
 
 
+# --------------------------------------------------------------------------- file modes
+
+
+def exposed_secret(path: Path) -> str | None:
+    """Why ``path`` (a private key, a config with password hashes) is exposed, or None.
+
+    Exposed means: other users may read or write it, or its group may write it.
+    Group read stays allowed, since the service reads root-owned files through its
+    group (docs/DEPLOY.md).
+    """
+    try:
+        mode = stat.S_IMODE(path.stat().st_mode)
+    except OSError:
+        return None  # a missing file is reported by whoever needs it
+    if mode & (stat.S_IRWXO | stat.S_IWGRP):
+        return (
+            f"mode {mode:04o} lets other users read or change it; "
+            f"`chmod {mode & 0o740 & ~stat.S_IWGRP:o} {path}` (owner rw, group at most r)"
+        )
+    return None
+
+
 # --------------------------------------------------------------------------- field helpers
 
 
@@ -191,7 +217,26 @@ def _check_finite(value: float) -> float:
     return value
 
 
+_DNS_LABEL = re.compile(r"^(?!-)[A-Za-z0-9-]{1,63}(?<!-)$")
+
+
+def _check_certificate_host(value: str) -> str:
+    try:
+        address = ipaddress.ip_address(value)
+    except ValueError:
+        if len(value) > 253 or not all(_DNS_LABEL.match(label) for label in value.split(".")):
+            raise ValueError(
+                f"{value!r} is neither an IP address nor a DNS name (labels of letters, "
+                "digits and '-', dot-separated)"
+            ) from None
+        return value
+    if address.is_unspecified:
+        raise ValueError(f"{value!r} names no host (use the address clients connect to)")
+    return value
+
+
 IPv4 = Annotated[str, AfterValidator(_check_ipv4)]
+CertificateHost = Annotated[str, AfterValidator(_check_certificate_host)]
 AmsNetId = Annotated[str, AfterValidator(_check_ams_net_id)]
 OpcTcpUrl = Annotated[str, AfterValidator(_check_opc_tcp_url)]
 
@@ -257,9 +302,23 @@ class OpcUaConfig(_Section):
     private_key: Annotated[Path, AfterValidator(_resolve_path)] = Path("pki/server_key.pem")
     trusted_dir: Annotated[Path, AfterValidator(_resolve_path)] = Path("pki/trusted")
     users: tuple[OpcUaUser, ...] = ()
+    #: Host names and IP addresses clients reach the server by, written into the
+    #: subjectAltName of a generated certificate (and required in an existing one).
+    certificate_hosts: tuple[CertificateHost, ...] = ()
     max_sessions: Annotated[int, Field(ge=1, le=100)] = 10
     max_subscriptions: Annotated[int, Field(ge=1, le=1000)] = 20
+    max_subscriptions_per_session: Annotated[int, Field(ge=1, le=100)] = 5
+    max_monitored_items_per_session: Annotated[int, Field(ge=1, le=100_000)] = 1000
+    #: Most nodes (or items) one request may carry: advertised as every OperationLimits
+    #: MaxNodesPer... and MaxMonitoredItemsPerCall; a larger request gets BadTooManyOperations.
+    max_nodes_per_request: Annotated[int, Field(ge=10, le=10_000)] = 1000
+    #: Publishing (and so sampling) intervals below this are revised up to it.
+    min_publishing_interval_ms: Annotated[FiniteFloat, Field(ge=10.0, le=10_000.0)] = 50.0
     session_timeout_s: Annotated[FiniteFloat, Field(ge=5.0, le=3600.0)] = 120.0
+    #: Failed logins from one client address, or with one client certificate, before
+    #: logins from it are refused for ``login_lockout_s``.
+    login_failures_before_lockout: Annotated[int, Field(ge=1, le=100)] = 5
+    login_lockout_s: Annotated[FiniteFloat, Field(ge=1.0, le=86_400.0)] = 300.0
 
     @field_validator("certificate", "private_key", "trusted_dir", mode="before")
     @classmethod
@@ -272,9 +331,9 @@ class OpcUaConfig(_Section):
     def _policies_from_list(cls, value: Any) -> Any:
         return tuple(value) if isinstance(value, list) else value
 
-    @field_validator("users", mode="before")
+    @field_validator("users", "certificate_hosts", mode="before")
     @classmethod
-    def _users_from_list(cls, value: Any) -> Any:
+    def _tuple_from_list(cls, value: Any) -> Any:
         return tuple(value) if isinstance(value, list) else value
 
     @field_validator("security_policies")
@@ -470,7 +529,7 @@ def load_config(path: str | os.PathLike[str]) -> GatewayConfig:
         # Python 3.11 folds "(at line L, column C)" into the message; 3.14 adds attributes.
         raise ConfigError(file, "", f"TOML syntax error: {exc}") from exc
     try:
-        return GatewayConfig.model_validate(data, context={"base_dir": file.resolve().parent})
+        config = GatewayConfig.model_validate(data, context={"base_dir": file.resolve().parent})
     except ValidationError as exc:
         errors = exc.errors()
         first = errors[0]
@@ -479,6 +538,12 @@ def load_config(path: str | os.PathLike[str]) -> GatewayConfig:
             more = "\n".join(f"{file}: {_dotted(e['loc'])}: {_reason(e)}" for e in errors[1:])
             error.args = (f"{error.args[0]}\n{more}",)
         raise error from None
+    # Warned, not refused: the hashes are salted PBKDF2 (a leak costs an attacker an
+    # offline search per user), and test and demo files are made with the umask's mode.
+    exposed = exposed_secret(file) if config.opcua.users else None
+    if exposed:
+        _logger.warning("%s: holds OPC-UA password hashes and %s", file, exposed)
+    return config
 
 
 def _main(argv: list[str]) -> int:

@@ -18,12 +18,18 @@ Security (asyncua's own defaults are open, so each is set explicitly):
   and reused afterwards;
 - a client certificate must be in the trust store (``trusted_dir``) both
   to open a session and to log in with a user name;
-- users come from the config with salted password hashes; ``viewer`` may
-  read, ``operator`` may also call Recalibrate; anonymous is refused unless
+- users come from the config with salted password hashes, checked in a
+  worker thread; failed logins back off and lock out per client address and
+  certificate (:mod:`gateway.opcua.logins`); ``viewer`` may read,
+  ``operator`` may also call Recalibrate; anonymous is refused unless
   ``allow_insecure_read``; no user ever gets asyncua's Admin role;
-- nobody may write (Write service refused, AccessLevel CurrentRead);
-- TCP connections (one session each), subscriptions and session timeouts
-  are bounded.
+- nobody may write (Write service refused, AccessLevel CurrentRead), and
+  UserAccessLevel, UserWriteMask and UserExecutable as read by a client say
+  what that client's session may do;
+- a client asking for a policy or mode not offered gets an ERR at once;
+- TCP connections, sessions, subscriptions and monitored items per session,
+  items per request, publishing intervals and session timeouts are bounded
+  (:mod:`gateway.opcua.limits`).
 
 Exceptions::
 
@@ -33,8 +39,10 @@ Exceptions::
 
 from __future__ import annotations
 
+import asyncio
 import contextvars
 import datetime
+import hashlib
 import ipaddress
 import logging
 import math
@@ -44,12 +52,13 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from urllib.parse import urlparse
 
 from asyncua import Server, ua
+from asyncua.common.callback import CallbackType, ServerItemCallback
 from asyncua.common.utils import ServiceError
-from asyncua.crypto import cert_gen
+from asyncua.crypto import cert_gen, uacrypto
 from asyncua.crypto.permission_rules import USER_TYPES, PermissionRuleset, User, UserRole
 from asyncua.crypto.security_policies import SecurityPolicyNone
 from asyncua.crypto.truststore import TrustStore
@@ -58,8 +67,19 @@ from cryptography import x509
 from cryptography.hazmat.primitives import serialization
 from cryptography.x509.oid import ExtendedKeyUsageOID
 
-from gateway.config import OpcUaConfig, hash_password, verify_password
+from gateway.config import OpcUaConfig, exposed_secret, hash_password, verify_password
+from gateway.opcua.limits import (
+    LOGIN_ATTEMPT,
+    GuardedBinaryServer,
+    GuardedInternalServer,
+    advertise_operation_limits,
+    operation_count,
+)
+from gateway.opcua.logins import LoginGuard, LoginKey
 from gateway.status import RobotStatus
+
+if TYPE_CHECKING:
+    from gateway.runtime.metrics import GatewayMetrics
 
 __all__ = ["NAMESPACE_URI", "VARIABLES", "FlagServer", "FlagServerError", "RecalibrateRefused",
            "node_id_string"]
@@ -142,34 +162,124 @@ class _GatewayUser(User):
     """asyncua's User plus our role; asyncua's own role stays User (never Admin)."""
 
     gateway_role: str = "viewer"
+    #: Logged in on a SignAndEncrypt channel (a None channel never allows more than reading).
+    secure_channel: bool = False
+
+    @property
+    def may_call(self) -> bool:
+        return self.gateway_role == "operator" and self.secure_channel
 
 
 class _RoleRuleset(PermissionRuleset):
-    """Which services each gateway role may use; Write and node management are in no set."""
+    """Which services each gateway role may use, and how many items one request may carry.
 
-    def __init__(self, *, read_only: bool) -> None:
+    Write and node management are in no role's set. A request with more items than
+    ``max_items`` gets BadTooManyOperations before asyncua decodes them.
+    """
+
+    def __init__(self, *, read_only: bool, max_items: int) -> None:
         self._read_only = read_only
+        self._max_items = max_items
 
     def check_validity(self, user: User, action_type_id: ua.NodeId, body: Any) -> bool:
         role = getattr(user, "gateway_role", None)
         if role == "operator" and not self._read_only:
+            allowed = action_type_id in _OPERATOR_REQUESTS
             if action_type_id in _CALL_REQUEST:
                 _CALLER.set(getattr(user, "name", None) or "anonymous")
-            return action_type_id in _OPERATOR_REQUESTS
-        if role in ("viewer", "operator"):
-            return action_type_id in _VIEWER_REQUESTS
-        return False  # not (yet) logged in through our user manager
+        elif role in ("viewer", "operator"):
+            allowed = action_type_id in _VIEWER_REQUESTS
+        else:
+            return False  # not (yet) logged in through our user manager
+        if allowed:
+            count = operation_count(action_type_id, body)
+            if count is not None and count > self._max_items:
+                _logger.warning("OPC-UA: request of %r with %d items refused: more than %d",
+                                getattr(user, "name", None), count, self._max_items)
+                raise ServiceError(ua.StatusCodes.BadTooManyOperations)
+        return allowed
+
+
+def _user_attributes(event: ServerItemCallback, _service: Any) -> None:
+    """PostRead: UserAccessLevel, UserWriteMask and UserExecutable as this session has them.
+
+    asyncua returns the stored attributes (a method's UserExecutable is true for
+    everyone); nobody may write, and only operators on a secure channel may call.
+    """
+    if not event.is_external:
+        return
+    may_call = bool(getattr(event.user, "may_call", False))
+    results = event.response_params
+    for index, item in enumerate(event.request_params.NodesToRead):
+        result = results[index]
+        if not result.StatusCode.is_good() or result.Value is None:
+            continue
+        if item.AttributeId == ua.AttributeIds.UserExecutable and not may_call:
+            revised = ua.Variant(False, ua.VariantType.Boolean)
+        elif item.AttributeId == ua.AttributeIds.UserAccessLevel:
+            revised = ua.Variant(int(result.Value.Value or 0) & _READ_ONLY_ACCESS,
+                                 ua.VariantType.Byte)
+        elif item.AttributeId == ua.AttributeIds.UserWriteMask:
+            revised = ua.Variant(0, ua.VariantType.UInt32)
+        else:
+            continue
+        results[index] = ua.DataValue(revised, SourceTimestamp=result.SourceTimestamp,
+                                      ServerTimestamp=result.ServerTimestamp)
+
+
+#: The UserAccessLevel bits a client may keep: reading the current value (no history
+#: reads: HistoryRead is refused too).
+_READ_ONLY_ACCESS = ua.AccessLevel.CurrentRead.mask
+
+
+def _thumbprint(certificate: bytes) -> str:
+    return hashlib.sha256(certificate).hexdigest()
 
 
 class _ConfigUserManager:
-    """Checks logins against the config's users; see the module docstring for the rules."""
+    """Checks logins against the config's users; see the module docstring for the rules.
 
-    def __init__(self, config: OpcUaConfig, trust_store: TrustStore | None) -> None:
+    :meth:`login` (async, called by the connection before asyncua handles
+    ActivateSession) makes the decision, hashing in a worker thread;
+    :meth:`get_user` (asyncua's synchronous hook) hands it over.
+    """
+
+    def __init__(self, config: OpcUaConfig, trust_store: TrustStore | None,
+                 guard: LoginGuard) -> None:
         self._users = {user.name: user for user in config.users}
         # Checked for unknown names too, so a login takes as long either way.
         self._dummy_hash = hash_password(os.urandom(16).hex())
         self._anonymous_ok = config.allow_insecure_read
         self._trust_store = trust_store
+        self._guard = guard
+
+    async def login(self, address: str, username: str, password: str,
+                    certificate: bytes | None, secure_channel: bool) -> _GatewayUser | None:
+        # Trust is checked before the (costly) password hash, so untrusted peers cost nothing.
+        if not certificate or self._trust_store is None:
+            _logger.warning("OPC-UA: login of %r refused: needs a secure channel", username)
+            return None
+        if not self._trust_store.validate(x509.load_der_x509_certificate(certificate)):
+            _logger.warning("OPC-UA: login of %r refused: client certificate not trusted", username)
+            return None
+        keys: list[LoginKey] = [("address", address), ("certificate", _thumbprint(certificate))]
+        held_off = self._guard.refusal(keys)
+        if held_off is not None:
+            _logger.debug("OPC-UA: login of %r refused unchecked: %s", username, held_off)
+            return None
+        user = self._users.get(username)
+        matches = await asyncio.get_running_loop().run_in_executor(
+            None, verify_password, password or "",
+            user.password_hash if user else self._dummy_hash)
+        if user is None or not matches:
+            _logger.warning("OPC-UA: login of %r from %s refused: unknown user or wrong "
+                            "password", username, address)
+            self._guard.failed(keys, username)
+            return None
+        self._guard.succeeded(keys)
+        _logger.info("OPC-UA: %r logged in as %s", username, user.role)
+        return _GatewayUser(role=UserRole.User, name=username, gateway_role=user.role,
+                            secure_channel=secure_channel)
 
     def get_user(
         self,
@@ -185,24 +295,19 @@ class _ConfigUserManager:
                 )
             _logger.warning("OPC-UA: anonymous login refused")
             return None
-        # Trust is checked before the (costly) password hash, so untrusted peers cost nothing.
-        if not certificate or self._trust_store is None:
-            _logger.warning("OPC-UA: login of %r refused: needs a secure channel", username)
-            return None
-        if not self._trust_store.validate(x509.load_der_x509_certificate(certificate)):
-            _logger.warning("OPC-UA: login of %r refused: client certificate not trusted", username)
-            return None
-        user = self._users.get(username)
-        matches = verify_password(password or "", user.password_hash if user else self._dummy_hash)
-        if user is None or not matches:
-            _logger.warning("OPC-UA: login of %r refused: unknown user or wrong password", username)
-            return None
-        _logger.info("OPC-UA: %r logged in as %s", username, user.role)
-        return _GatewayUser(role=UserRole.User, name=username, gateway_role=user.role)
+        attempt = LOGIN_ATTEMPT.get()
+        if attempt is None or (attempt.username, attempt.password) != (username, password):
+            return None  # not judged by login(): refuse (fail safe)
+        return attempt.user
 
 
 class _LockedDownServer(Server):
-    """asyncua Server whose None endpoint (if any) is read-only for every user."""
+    """asyncua Server with the guarded transport; its None endpoint is read-only for all."""
+
+    def __init__(self, config: OpcUaConfig, user_manager: _ConfigUserManager) -> None:
+        super().__init__(iserver=GuardedInternalServer(config, user_manager))
+        self._max_items = config.max_nodes_per_request
+        self._user_manager = user_manager
 
     async def _setup_server_nodes(self) -> None:
         # asyncua gives all endpoints one permission ruleset; the None channel is
@@ -210,7 +315,25 @@ class _LockedDownServer(Server):
         await super()._setup_server_nodes()
         for factory in self._policies:
             if factory.cls is SecurityPolicyNone:
-                factory.permission_ruleset = _RoleRuleset(read_only=True)
+                factory.permission_ruleset = _RoleRuleset(read_only=True,
+                                                          max_items=self._max_items)
+
+    async def start(self) -> None:
+        # asyncua's Server.start with GuardedBinaryServer in place of BinaryServer.
+        if self.iserver.certificate is not None:
+            uacrypto.check_certificate(self.iserver.certificate, self._application_uri,
+                                       socket.gethostname())
+        await self._setup_server_nodes()
+        await self.iserver.start()
+        try:
+            host, port = self._get_bind_socket_info()
+            self.bserver = GuardedBinaryServer(self.iserver, host, port, self.limits,
+                                               login=self._user_manager.login)
+            self.bserver.set_policies(self._policies)
+            await self.bserver.start()
+        except Exception:
+            await self.iserver.stop()
+            raise
 
 
 # --------------------------------------------------------------------------- PKI
@@ -218,6 +341,14 @@ class _LockedDownServer(Server):
 
 def _endpoint_host(endpoint: str) -> str:
     return urlparse(endpoint).hostname or "localhost"
+
+
+def _is_address(host: str) -> bool:
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        return False
+    return True
 
 
 def _ensure_server_certificate(config: OpcUaConfig) -> None:
@@ -232,6 +363,10 @@ def _ensure_server_certificate(config: OpcUaConfig) -> None:
                 f"{key} = {path} is missing while its partner exists; restore it, or delete both "
                 "to have a new certificate made (clients must then trust the new one)"
             )
+    # Refused, not warned: whoever can read the key can pose as the gateway to every HMI.
+    exposed = exposed_secret(key_path)
+    if exposed:
+        raise FlagServerError(f"opcua.private_key {key_path}: {exposed}")
     try:
         cert = x509.load_der_x509_certificate(cert_path.read_bytes())
         key = serialization.load_pem_private_key(key_path.read_bytes(), password=None)
@@ -249,31 +384,40 @@ def _ensure_server_certificate(config: OpcUaConfig) -> None:
         )
     try:
         san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
-        uris = san.get_values_for_type(x509.UniformResourceIdentifier)
     except x509.ExtensionNotFound:
-        uris = []
-    if config.application_uri not in uris:
+        san = x509.SubjectAlternativeName([])
+    if config.application_uri not in san.get_values_for_type(x509.UniformResourceIdentifier):
         raise FlagServerError(
             f"opcua.certificate {cert_path} is not made for "
             f"opcua.application_uri {config.application_uri!r}"
         )
+    missing = [host for host in config.certificate_hosts if _host_name(host) not in san]
+    if missing:
+        raise FlagServerError(
+            f"opcua.certificate {cert_path} does not name {', '.join(missing)} of "
+            "opcua.certificate_hosts in its subjectAltName; delete it and opcua.private_key to "
+            "have a new pair made (clients must then trust the new certificate)"
+        )
+
+
+def _host_name(host: str) -> x509.GeneralName:
+    """A subjectAltName entry for a host: IPAddress for an address, DNSName otherwise."""
+    try:
+        return x509.IPAddress(ipaddress.ip_address(host))
+    except ValueError:
+        return x509.DNSName(host)
 
 
 def _create_server_certificate(config: OpcUaConfig) -> None:
-    hostname = socket.gethostname()
-    alt_names: list[x509.GeneralName] = [
-        x509.UniformResourceIdentifier(config.application_uri),
-        x509.DNSName(hostname),
-    ]
-    host = _endpoint_host(config.endpoint)
-    try:
-        address = ipaddress.ip_address(host)
-    except ValueError:
-        if host != hostname:
-            alt_names.append(x509.DNSName(host))
-    else:
-        if not address.is_unspecified:  # 0.0.0.0 names no host
-            alt_names.append(x509.IPAddress(address))
+    alt_names: list[x509.GeneralName] = [x509.UniformResourceIdentifier(config.application_uri)]
+    endpoint_host = _endpoint_host(config.endpoint)
+    hosts = [socket.gethostname(), *config.certificate_hosts]
+    if not (_is_address(endpoint_host) and ipaddress.ip_address(endpoint_host).is_unspecified):
+        hosts.append(endpoint_host)  # 0.0.0.0 names no host
+    for host in hosts:
+        name = _host_name(host)
+        if name not in alt_names:
+            alt_names.append(name)
     key = cert_gen.generate_private_key()
     cert = cert_gen.generate_self_signed_app_certificate(
         key,
@@ -337,6 +481,8 @@ class FlagServer:
     Recalibrate method; ``user`` is the session's user name. It returns the
     text of the call's Result ("accepted: ...", "deferred: ..."; None gives
     "accepted") or raises :class:`RecalibrateRefused` (BadInvalidState).
+    ``metrics`` (optional) counts login failures and lock-outs
+    (``cdpr_opcua_login_failures_total``, ``cdpr_opcua_login_lockouts_total``).
     Use as ``async with FlagServer(...) as server:`` or call :meth:`start` and :meth:`stop`.
     """
 
@@ -345,6 +491,8 @@ class FlagServer:
         config: OpcUaConfig,
         robot_names: Sequence[str],
         on_recalibrate: Callable[[str, str], str | None] | None = None,
+        *,
+        metrics: GatewayMetrics | None = None,
     ) -> None:
         if len(set(robot_names)) != len(robot_names) or not robot_names:
             raise FlagServerError(
@@ -353,6 +501,7 @@ class FlagServer:
         self.config = config
         self.robot_names = tuple(robot_names)
         self._on_recalibrate = on_recalibrate
+        self._metrics = metrics
         self._server: _LockedDownServer | None = None
         self._namespace_index = 0
         # robot -> [(node id, RobotStatus field, variant type)], built at start.
@@ -407,8 +556,16 @@ class FlagServer:
                 raise FlagServerError(
                     "opcua.users is empty: nobody could log in to the secure endpoints"
                 )
+            if os.access(config.trusted_dir, os.W_OK):
+                _logger.warning(
+                    "OPC-UA: opcua.trusted_dir %s is writable by this process: it could trust "
+                    "any client it likes; make it root-owned and read-only to the service "
+                    "(docs/DEPLOY.md)", config.trusted_dir)
 
-        server = _LockedDownServer(user_manager=_ConfigUserManager(config, trust_store))
+        guard = LoginGuard(config.login_failures_before_lockout, config.login_lockout_s,
+                           on_lockout=self._count_lockout,
+                           on_failure=self._count_failure)
+        server = _LockedDownServer(config, _ConfigUserManager(config, trust_store, guard))
         await server.init()
         server.set_endpoint(config.endpoint)
         server.set_server_name("cdpr-gateway")
@@ -423,7 +580,8 @@ class FlagServer:
         if config.allow_insecure_read:
             policies.append(ua.SecurityPolicyType.NoSecurity)
             tokens.append(ua.AnonymousIdentityToken)
-        server.set_security_policy(policies, permission_ruleset=_RoleRuleset(read_only=False))
+        server.set_security_policy(policies, permission_ruleset=_RoleRuleset(
+            read_only=False, max_items=config.max_nodes_per_request))
         server.set_identity_tokens(tokens)
         if secure:
             _ensure_server_certificate(config)
@@ -436,6 +594,8 @@ class FlagServer:
                 else _refuse_every_certificate
             )
 
+        await advertise_operation_limits(server, config.max_nodes_per_request)
+        server.subscribe_server_callback(CallbackType.PostRead, _user_attributes)
         self._namespace_index = await server.register_namespace(NAMESPACE_URI)
         await self._build_address_space(server)
         try:
@@ -453,6 +613,14 @@ class FlagServer:
             ", ".join(config.security_policies) or "-",
             ", None read-only" if config.allow_insecure_read else "",
         )
+
+    def _count_lockout(self, key: str) -> None:
+        if self._metrics is not None:
+            self._metrics.opcua_login_lockouts.labels(key).inc()
+
+    def _count_failure(self) -> None:
+        if self._metrics is not None:
+            self._metrics.opcua_login_failures.inc()
 
     def _bound_limits(self, server: Server) -> None:
         iserver = server.iserver

@@ -131,7 +131,8 @@ async def run_gateway(
                          str(error))
             raise RecalibrateRefused(str(error)) from None
 
-    flags = FlagServer(config.opcua, [r.name for r in config.robots], on_recalibrate=recalibrate)
+    flags = FlagServer(config.opcua, [r.name for r in config.robots], on_recalibrate=recalibrate,
+                       metrics=metrics)
     try:
         try:
             await flags.start()

@@ -11,7 +11,10 @@ Served over HTTP at ``[metrics] host:port`` (``/metrics``) by
 - ``cdpr_model_fits_total`` (calibrations and refits), ``cdpr_reconnects_total``,
   ``cdpr_link_outages_total``, ``cdpr_plc_write_failures_total``;
 - gauges ``cdpr_safe_to_proceed``, ``cdpr_anomaly``, ``cdpr_detector_state``
-  (E_DetectorState value), ``cdpr_relative_distance``, ``cdpr_stop_id``.
+  (E_DetectorState value), ``cdpr_relative_distance``, ``cdpr_stop_id``;
+- ``cdpr_opcua_login_failures_total`` (wrong passwords, unknown users) and
+  ``cdpr_opcua_login_lockouts_total`` (label ``key``: ``address`` or
+  ``certificate``), from the OPC-UA server (docs/OPCUA.md).
 
 A sample's age is estimated from its sequence number: the newest sample of a
 poll is taken as read at the poll's return time, and every sample before it
@@ -73,6 +76,12 @@ class GatewayMetrics:
             label, registry=r)
         self.stop_id = Gauge("cdpr_stop_id", "Stop the platform rests at (0: none)", label,
                              registry=r)
+        self.opcua_login_failures = Counter(
+            "cdpr_opcua_login_failures", "OPC-UA logins refused for an unknown user or a "
+            "wrong password", registry=r)
+        self.opcua_login_lockouts = Counter(
+            "cdpr_opcua_login_lockouts", "OPC-UA login lock-outs after repeated failures, "
+            "per client address or certificate", ["key"], registry=r)
         self._server: WSGIServer | None = None
         self._thread: threading.Thread | None = None
 

@@ -2,8 +2,9 @@
 
 The server is built from ``config/gateway.toml`` itself: the file is copied
 into a temporary folder with its relative ``pki/`` layout, only the endpoint
-is moved to a loopback address of these tests (127.0.0.130..134) and two
-users are appended; everything else (policies, limits, certificate paths,
+is moved to a loopback address of these tests (127.0.0.130..134), the state
+directory into the temporary folder, and two users are appended; everything
+else (policies, limits, certificate paths,
 ``allow_insecure_read = false``) is the shipped default.
 """
 
@@ -100,7 +101,8 @@ def production_config_file(folder: Path, ip: str, port: int) -> Path:
     text, n = re.subn(r'^endpoint = ".*"$', f'endpoint = "opc.tcp://{ip}:{port}/cdpr-gateway"',
                       text, flags=re.M)
     assert n == 1, "config/gateway.toml has no single [opcua] endpoint line any more"
-    text = text.replace('directory = "/var/lib/cdpr-gateway/models"', 'directory = "models"')
+    # The state directory (models, the server's key pair) moves into the folder.
+    text = text.replace('"/var/lib/cdpr-gateway/', '"state/')
     text += f"""
 [[opcua.users]]
 name = "hmi"

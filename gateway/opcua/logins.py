@@ -84,6 +84,7 @@ class LoginGuard:
             self._on_failure()
         if len(self._records) >= _MAX_RECORDS:
             self._forget_expired(now)
+        locked: list[LoginKey] = []
         for key in keys:
             record = self._records.setdefault(key, _Record())
             if now >= record.not_before + self.lockout_s:  # failures long ago do not add up
@@ -92,14 +93,17 @@ class LoginGuard:
             if record.failures >= self.failures_before_lockout:
                 record.locked = True
                 record.not_before = now + self.lockout_s
-                _logger.warning(
-                    "OPC-UA: logins from %s %s locked out for %.0f s after %d failed logins "
-                    "(last as %r)", key[0], key[1], self.lockout_s, record.failures, user)
+                locked.append(key)
                 if self._on_lockout is not None:
                     self._on_lockout(key[0])
             else:
                 backoff = BACKOFF_FIRST_S * 2 ** (record.failures - 1)
                 record.not_before = now + min(backoff, self.lockout_s)
+        if locked:  # one line per lock-out, however many keys it covers
+            _logger.warning(
+                "OPC-UA: logins from %s locked out for %.0f s after %d failed logins in a row "
+                "(last as %r)", " and ".join(f"{kind} {value}" for kind, value in locked),
+                self.lockout_s, self.failures_before_lockout, user)
 
     def succeeded(self, keys: Sequence[LoginKey]) -> None:
         for key in keys:

@@ -212,6 +212,13 @@ def detector_node(client: Client, idx: int, robot: str, name: str = ""):
     return client.get_node(ua.NodeId(node_id_string(robot, name), idx))
 
 
+async def user_executable(client: Client, robot: str = "cdpr1") -> bool:
+    """Recalibrate's UserExecutable as this session reads it."""
+    idx = await client.get_namespace_index(NAMESPACE_URI)
+    node = detector_node(client, idx, robot, "Recalibrate")
+    return (await node.read_attribute(ua.AttributeIds.UserExecutable)).Value.Value
+
+
 async def call_recalibrate(client: Client, robot: str = "cdpr1") -> str:
     """Call Recalibrate; its Result (raises the call's Bad status)."""
     idx = await client.get_namespace_index(NAMESPACE_URI)
@@ -587,6 +594,7 @@ async def test_none_channel_stays_read_only_even_with_a_borrowed_certificate(
     async with client:
         with pytest.raises(ua.uaerrors.BadUserAccessDenied):
             await call_recalibrate(client)
+        assert await user_executable(client) is False  # and the session is told so
     assert mixed.recalibrations == []
     async with connected(
         mixed.config.endpoint, identity=pki.trusted, user="op", password=OPERATOR_PASSWORD
@@ -661,6 +669,39 @@ async def test_certificate_for_another_application_uri_is_refused(pki: Pki, tmp_
     )
     with pytest.raises(FlagServerError, match="is not made for"):
         opcua_server_module._ensure_server_certificate(moved)
+
+
+async def test_certificate_hosts_go_into_a_new_certificate(pki: Pki, tmp_path: Path) -> None:
+    config = secure_config(pki, certificate=tmp_path / "c.der", private_key=tmp_path / "k.pem",
+                           certificate_hosts=("gw.plant.test", "192.0.2.7", "2001:db8::7"))
+    opcua_server_module._ensure_server_certificate(config)
+    cert = x509.load_der_x509_certificate(config.certificate.read_bytes())
+    san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert "gw.plant.test" in san.get_values_for_type(x509.DNSName)
+    assert {str(a) for a in san.get_values_for_type(x509.IPAddress)} >= {
+        "192.0.2.7", "2001:db8::7", "127.0.0.1"}  # and the endpoint's host
+    assert socket.gethostname() in san.get_values_for_type(x509.DNSName)
+
+
+async def test_a_certificate_without_a_configured_host_is_refused(pki: Pki,
+                                                                  tmp_path: Path) -> None:
+    config = secure_config(pki, certificate=tmp_path / "c.der", private_key=tmp_path / "k.pem")
+    opcua_server_module._ensure_server_certificate(config)
+    moved = secure_config(pki, certificate=tmp_path / "c.der", private_key=tmp_path / "k.pem",
+                          certificate_hosts=("gw.plant.test",))
+    with pytest.raises(FlagServerError, match=r"does not name gw\.plant\.test of "
+                                              r"opcua\.certificate_hosts"):
+        opcua_server_module._ensure_server_certificate(moved)
+
+
+async def test_operators_see_recalibrate_executable_viewers_do_not(secure: Running,
+                                                                   pki: Pki) -> None:
+    async with connected(secure.config.endpoint, identity=pki.trusted, user="op",
+                         password=OPERATOR_PASSWORD) as client:
+        assert await user_executable(client) is True
+    async with connected(secure.config.endpoint, identity=pki.trusted, user="view",
+                         password=VIEWER_PASSWORD) as client:
+        assert await user_executable(client) is False
 
 
 async def test_a_taken_port_is_a_clear_error(insecure: Running) -> None:

@@ -10,6 +10,7 @@ own unit behaviour; this file checks the shipped configuration end to end.
 
 from __future__ import annotations
 
+import logging
 import math
 
 import pytest
@@ -98,17 +99,29 @@ async def test_the_raw_login_path_works_with_the_configured_policy(
     production.recalibrations.clear()
 
 
-@pytest.mark.parametrize("policy,mode", [
-    (SecurityPolicyBasic128Rsa15, ua.MessageSecurityMode.SignAndEncrypt),
-    (SecurityPolicyBasic256, ua.MessageSecurityMode.SignAndEncrypt),
-    (SecurityPolicyBasic256Sha256, ua.MessageSecurityMode.Sign),
-    (SecurityPolicyAes256Sha256RsaPss, ua.MessageSecurityMode.Sign),
+@pytest.mark.parametrize("policy,mode,refusal", [
+    (SecurityPolicyBasic128Rsa15, ua.MessageSecurityMode.SignAndEncrypt,
+     ua.uaerrors.BadSecurityPolicyRejected),
+    (SecurityPolicyBasic256, ua.MessageSecurityMode.SignAndEncrypt,
+     ua.uaerrors.BadSecurityPolicyRejected),
+    (SecurityPolicyBasic256Sha256, ua.MessageSecurityMode.Sign,
+     ua.uaerrors.BadSecurityModeRejected),
+    (SecurityPolicyAes256Sha256RsaPss, ua.MessageSecurityMode.Sign,
+     ua.uaerrors.BadSecurityModeRejected),
 ], ids=["Basic128Rsa15", "Basic256", "Basic256Sha256-Sign", "Aes256Sha256RsaPss-Sign"])
 async def test_deprecated_policies_and_sign_only_are_refused_by_the_server(
-        production: Production, policy: type, mode: ua.MessageSecurityMode) -> None:
-    with pytest.raises(REFUSED):
+        production: Production, policy: type, mode: ua.MessageSecurityMode, refusal: type,
+        caplog: pytest.LogCaptureFixture) -> None:
+    """Refused with an ERR carrying the status code (not left waiting: the client gives
+    up after 1.5 s), one server log line and no traceback."""
+    caplog.set_level(logging.WARNING)
+    with pytest.raises(refusal):
         await _login_ignoring_the_endpoint_list(production, policy, mode)
     assert production.recalibrations == []
+    server = [r.getMessage() for r in caplog.records
+              if r.name.startswith(("gateway", "asyncua.server"))]
+    assert len(server) == 1 and "OPC-UA: secure channel from" in server[0], server
+    assert all(r.exc_info is None for r in caplog.records)
 
 
 @pytest.mark.parametrize("policy", [SecurityPolicyBasic128Rsa15, SecurityPolicyBasic256],

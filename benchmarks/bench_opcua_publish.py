@@ -13,7 +13,7 @@ Besides the wall time of each call, the CPU time of this whole process
 (``time.process_time``, so including asyncua's subscription and socket work
 between calls) is divided by the number of publishes.
 - ``verify_password``: one PBKDF2-SHA256 check at the default 100 000
-  iterations, which a username login costs inside the loop;
+  iterations, which a username login costs (in a worker thread);
 - ``server_start``: ``FlagServer.start()`` (asyncua loads its standard
   address space).
 

@@ -318,11 +318,12 @@ class _GuardedProcessor(UaProcessor):
         super().open_secure_channel(algohdr, seqhdr, body)
 
     def _offered(self, uri: str, mode: ua.MessageSecurityMode | None = None) -> bool:
-        # As asyncua's select_policy: a configured policy, or the connection's initial
-        # one (None: asyncua always opens it, clients use it for GetEndpoints).
-        initial = self._connection.security_policy
+        # As asyncua's select_policy: a configured policy, or the connection's current
+        # one (before the first OPN that is None, which asyncua always opens: clients
+        # use it for GetEndpoints).
+        current = self._connection.security_policy
         return any(factory.matches(uri, mode) for factory in self._connection._policies) or (
-            initial.URI == uri and (mode is None or initial.Mode == mode))
+            current.URI == uri and (mode is None or current.Mode == mode))
 
     def _peer(self) -> str:
         return str(self.name[0]) if isinstance(self.name, tuple) else str(self.name)

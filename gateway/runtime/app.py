@@ -23,12 +23,13 @@ import gc
 import logging
 import os
 import signal
-import sys
 from collections.abc import Callable
 
 from gateway.config import GatewayConfig, RobotConfig
 from gateway.detector._threads import limit_blas_threads_for_process
-from gateway.opcua_server import FlagServer, FlagServerError, RecalibrateRefused
+from gateway.logs import configure_logging
+from gateway.opcua_process import FlagServerProcess
+from gateway.opcua_server import FlagServerError, RecalibrateRefused
 from gateway.plc import robot_link
 from gateway.runtime.metrics import GatewayMetrics
 from gateway.runtime.pipeline import (
@@ -38,7 +39,7 @@ from gateway.runtime.pipeline import (
     fit_worker_pool,
     warm_up,
 )
-from gateway.runtime.robot import RobotRuntime, WriteObserver
+from gateway.runtime.robot import SLOW_WRITE_PERIODS, RobotRuntime, WriteObserver
 
 __all__ = ["GatewayFailed", "GatewayStartError", "configure_logging", "run_gateway", "scaled_robot"]
 
@@ -54,23 +55,6 @@ class GatewayStartError(RuntimeError):
 
 class GatewayFailed(RuntimeError):
     """A robot's task died of an unexpected error; raised after the shutdown writes."""
-
-
-def configure_logging(level: str) -> None:
-    """key=value log lines on stderr: ``time level logger event=... robot=...``."""
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(logging.Formatter(
-        "%(asctime)s.%(msecs)03d level=%(levelname)s logger=%(name)s %(message)s",
-        datefmt="%Y-%m-%dT%H:%M:%S"))
-    handler.set_name("cdpr-gateway")
-    root = logging.getLogger()
-    # Replace only our own handler (configure twice = one handler), keep anyone else's.
-    for old in [h for h in root.handlers if h.get_name() == "cdpr-gateway"]:
-        root.removeHandler(old)
-    root.addHandler(handler)
-    root.setLevel(level.upper())
-    # asyncua logs every session and subscription at INFO; keep its warnings only.
-    logging.getLogger("asyncua").setLevel(max(logging.WARNING, root.level))
 
 
 def scaled_robot(robot: RobotConfig, speed: float) -> RobotConfig:
@@ -131,14 +115,21 @@ async def run_gateway(
                          str(error))
             raise RecalibrateRefused(str(error)) from None
 
-    flags = FlagServer(config.opcua, [r.name for r in config.robots], on_recalibrate=recalibrate)
+    # In a child process: no OPC-UA client can hold this process's interpreter lock or
+    # event loop, so none can delay the ADS writes (docs/RUNTIME.md, "OPC-UA process").
+    # It says "not safe" itself a write period after our own watchdog would have.
+    flags = FlagServerProcess(
+        config.opcua, [r.name for r in config.robots], on_recalibrate=recalibrate,
+        stale_after_s={r.name: (SLOW_WRITE_PERIODS + 1) * scaled_robot(r, speed).write_interval_s
+                       for r in config.robots},
+        on_restart=metrics.opcua_restarts.inc)
     try:
         try:
             await flags.start()
         except (FlagServerError, OSError) as error:
             raise GatewayStartError(f"OPC-UA server {config.opcua.endpoint}: {error}") from error
-        _log.info("event=opcua_serving endpoint=%s insecure_read=%s", config.opcua.endpoint,
-                  config.opcua.allow_insecure_read)
+        _log.info("event=opcua_serving endpoint=%s insecure_read=%s pid=%s",
+                  config.opcua.endpoint, config.opcua.allow_insecure_read, flags.pid)
         for robot in config.robots:
             robot = scaled_robot(robot, speed)
             pipeline = RobotPipeline(robot.name, params, fit_pool, config.models.directory)
@@ -152,9 +143,9 @@ async def run_gateway(
                       "write_s=%g models_loaded=%s", robot.name, robot.source, robot.ip,
                       robot.ams_net_id, robot.ams_port, robot.poll_interval_s,
                       robot.write_interval_s, loaded or "none")
-        # Everything built so far (asyncua's address space: ~10^5 objects) lives as long as
-        # the process: keep it out of the garbage collector's scans, which would
-        # otherwise pause the loop for tens of milliseconds now and then.
+        # Everything built so far (detectors, the PLC links) lives as long as the process:
+        # keep it out of the garbage collector's scans, which would otherwise pause the
+        # loop now and then.
         gc.collect()
         gc.freeze()
         tasks = [asyncio.create_task(r.run(), name=f"robot-{r.name}") for r in robots]

@@ -10,6 +10,8 @@ Served over HTTP at ``[metrics] host:port`` (``/metrics``) by
   verdict when that change was written;
 - ``cdpr_model_fits_total`` (calibrations and refits), ``cdpr_reconnects_total``,
   ``cdpr_link_outages_total``, ``cdpr_plc_write_failures_total``;
+- ``cdpr_opcua_server_restarts_total``: the OPC-UA server process replaced
+  after it died or hung (no label);
 - gauges ``cdpr_safe_to_proceed``, ``cdpr_anomaly``, ``cdpr_detector_state``
   (E_DetectorState value), ``cdpr_relative_distance``, ``cdpr_stop_id``.
 
@@ -73,6 +75,9 @@ class GatewayMetrics:
             label, registry=r)
         self.stop_id = Gauge("cdpr_stop_id", "Stop the platform rests at (0: none)", label,
                              registry=r)
+        self.opcua_restarts = Counter(
+            "cdpr_opcua_server_restarts", "Times the OPC-UA server process died or hung and "
+            "was started again", registry=r)
         self._server: WSGIServer | None = None
         self._thread: threading.Thread | None = None
 

@@ -35,9 +35,10 @@ import math
 import threading
 import time
 from collections.abc import Callable
+from typing import Protocol
 
 from gateway.config import RobotConfig
-from gateway.opcua_server import FlagServer, FlagServerError
+from gateway.opcua_server import FlagServerError
 from gateway.plc import (
     AdsSource,
     LinkDown,
@@ -53,7 +54,7 @@ from gateway.runtime.metrics import GatewayMetrics
 from gateway.runtime.pipeline import PipelineOutput, RobotPipeline
 from gateway.status import DetectorState, RobotStatus
 
-__all__ = ["RobotRuntime", "WriteObserver"]
+__all__ = ["SLOW_WRITE_PERIODS", "FlagPublisher", "RobotRuntime", "WriteObserver"]
 
 _log = logging.getLogger("gateway.runtime")
 
@@ -62,7 +63,7 @@ _MAX_EVIDENCE_SAMPLES = 50
 
 #: No write finished for this many write periods outlasts FB_AnomalyGate's heartbeat
 #: timeout (tHeartbeatTimeout 300 ms = 3 writes of 100 ms): the gate holds; say so.
-_SLOW_WRITE_PERIODS = 3
+SLOW_WRITE_PERIODS = 3
 
 #: On shutdown, wait this long for the poll job's current step (an ADS request times
 #: out after 0.5 s; a connect makes several).
@@ -70,6 +71,12 @@ _JOB_END_WAIT_S = 2.0
 
 #: Called after every successful write with (robot, record written, status published).
 WriteObserver = Callable[[str, GatewayStatusRecord, RobotStatus], None]
+
+
+class FlagPublisher(Protocol):
+    """Where statuses go for OPC-UA: a FlagServer, or the FlagServerProcess that runs one."""
+
+    async def publish(self, robot_name: str, status: RobotStatus) -> None: ...
 
 
 class RobotRuntime:
@@ -86,7 +93,7 @@ class RobotRuntime:
         pipeline: RobotPipeline,
         link: RobotLink,
         metrics: GatewayMetrics,
-        flags: FlagServer | None = None,
+        flags: FlagPublisher | None = None,
         *,
         sample_period_s: float = 0.01,
         on_write: WriteObserver | None = None,
@@ -110,7 +117,7 @@ class RobotRuntime:
         self._write_failing = False
         self._stale_logged: PipelineOutput | None = None  # stale "safe" already logged
         self._write_slow = False  # set by the watchdog, cleared by the next prompt write
-        self._slow_write_limit_s = _SLOW_WRITE_PERIODS * config.write_interval_s
+        self._slow_write_limit_s = SLOW_WRITE_PERIODS * config.write_interval_s
         self._reconnects = 0
         # OPC-UA source only: the reader's queue and the judge's wake-up of the writer.
         self._queue: asyncio.Queue[SourceEvent] = asyncio.Queue()
@@ -397,7 +404,7 @@ class RobotRuntime:
 
     async def _watch_writes(self) -> None:
         """Publish "not safe" once per stall in which no write finished for
-        ``_SLOW_WRITE_PERIODS`` write periods (logged once until writes are prompt again)."""
+        ``SLOW_WRITE_PERIODS`` write periods (logged once until writes are prompt again)."""
         reported_s = None  # _write_ended_s of the stall already reported
         while True:
             ended_s = self._write_ended_s

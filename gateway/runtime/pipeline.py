@@ -28,7 +28,10 @@ a verdict may say "safe" (docs/RUNTIME.md has the whole story):
 - After lost samples (a gap of any kind) or after an arrival at a stop seen
   before, the detector's streaming state is reset but its model kept: it
   refills its history (CALIBRATING) before it judges again, which is longer
-  than a full moving-average window. After a link outage with no sample lost,
+  than a full moving-average window. After a PLC restart (``Gap.RESTART``: the
+  count ran backwards, to 0 or by any step, or our last sample changed) the
+  samples of that read are not judged either: the history refills from samples
+  written after it, a whole calibration window. After a link outage with no sample lost,
   the stream is continuous; the verdict stays not safe until ``S`` more
   samples (one moving-average window) have been judged.
 - A batch is safe only if every sample in it is safe, so a short unsafe
@@ -454,6 +457,15 @@ class RobotPipeline:
             self._emit_unjudged(DetectorState.CALIBRATING, batch)
             return
         stop = self.stops[stop_id]
+        if batch.gaps & Gap.RESTART:
+            # The PLC's history can no longer be trusted: its count ran backwards (a restart
+            # to 0, or a step back with the same time base whose ring may still hold records
+            # judged before) or our last sample changed under us. Judge nothing the ring held
+            # at this read; the stream restarts with the next batch, so a whole calibration
+            # window of samples written after it is judged before anything is safe.
+            self._stream_broken = True
+            self._emit_unjudged(DetectorState.CALIBRATING, batch)
+            return
         if self._stream_broken:
             self._fresh_stream(stop)
             self._stream_broken = False

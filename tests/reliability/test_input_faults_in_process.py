@@ -6,7 +6,9 @@ to a real :class:`RobotPipeline` with real model files, exactly as the ADS
 source does every poll. Faults injected into the ring or the file system:
 
 - **bad sequence numbers**: a slot holding a repeated nSeq, a slot holding a
-  sample from the future, the count going backwards (PLC restart);
+  sample from the future, the count going backwards (a PLC restart to 0 on a new
+  time base, or a step back on the same time base with the ring as it was: both
+  need a whole calibration window of fresh samples before "safe");
 - **bad torques**: NaN (the mock cannot replay one: recordings refuse NaN, so
   it is put in the ring directly);
 - **storage**: the model directory on a read-only filesystem, on a full one
@@ -60,6 +62,14 @@ class FakeRingPlc:
             slot["dc_time"] = self.dc_start + k * 100_000
             slot["torque_nm"] = self.torque_nm[k % len(self.torque_nm)]
             self.count += 1
+
+    def step_back(self, n: int) -> None:
+        """The count runs ``n`` back on the same time base, the ring as it was then (a PLC
+        whose memory came back from an older state): records already read look valid."""
+        self.count -= n
+        for k in range(self.count - RING_LENGTH, self.count):
+            self.ring[k % RING_LENGTH] = (k, self.dc_start + k * 100_000,
+                                          self.torque_nm[k % len(self.torque_nm)])
 
 
 class Loop:
@@ -155,20 +165,37 @@ def test_a_sample_from_the_future_is_a_gap_and_not_safe(make_loop, caplog) -> No
     assert "TORN" in caplog.text
 
 
-def test_the_count_going_backwards_is_a_restart_and_not_safe(make_loop, torques,
-                                                              caplog) -> None:
-    loop = make_loop()
-    caplog.set_level(logging.WARNING, logger="gateway.runtime")
+def restarted_at_zero(loop: Loop, torques: np.ndarray) -> None:
     restarted = FakeRingPlc(torques)
-    restarted.dc_start += 10**9
+    restarted.dc_start += 10**9  # another time base
     restarted.cycle(300)  # the PLC restarted; its new count (300) is below ours
     loop.plc = restarted
+
+
+@pytest.mark.parametrize("signature", ["restart to 0", "step back 1000", "step back 100"])
+def test_a_count_running_backwards_is_a_restart_and_needs_a_whole_fresh_window(
+        make_loop, torques, caplog, signature) -> None:
+    """Either way the PLC's history cannot be trusted: nothing is safe until a whole
+    calibration window of samples written after the read that saw it was judged."""
+    loop = make_loop()
+    caplog.set_level(logging.WARNING, logger="gateway.runtime")
+    if signature == "restart to 0":
+        restarted_at_zero(loop, torques)
+    else:
+        step = int(signature.rsplit(" ", 1)[1])
+        loop.run(max(0, step + RING_LENGTH + BATCH - loop.plc.count))  # a count to step back from
+        loop.plc.step_back(step)
+        loop.plc.cycle(BATCH)
     loop.poll()
     fault = len(loop.outputs) - 1
-    assert not loop.outputs[fault][1].status.safe_to_proceed
-    loop.run(1000)
-    unsafe_for_a_window_after(loop, fault)
-    assert "RESTART" in caplog.text
+    seen_at = loop.plc.count  # first sample written after the read that saw the restart
+    window = loop.pipeline.params.calibration_samples
+    assert "RESTART" in loop.outputs[fault][0].gaps.name
+    loop.run(window + 400)
+    safe = [batch for batch, output in loop.outputs[fault:] if output.status.safe_to_proceed]
+    assert safe, "never safe again after the restart"
+    assert int(safe[0].seq[-1]) >= seen_at + window - 1, (safe[0].seq, seen_at, window)
+    assert "event=gap" in caplog.text and "RESTART" in caplog.text
 
 
 def test_a_nan_torque_faults_the_detector_and_is_not_safe_for_a_window(make_loop, caplog) -> None:

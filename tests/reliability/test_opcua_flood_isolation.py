@@ -80,7 +80,8 @@ def test_an_opcua_flood_does_not_trip_the_plc_gate(calm, tmp_path) -> None:
 
     # The flood was served: the server had the work the attack is about.
     assert result["subscriptions_ok"] >= 1 and result["monitored_items"] >= 1, summary
-    assert result["browse_requests"] >= 1, summary
+    assert result["subscriptions_ok"] == FLOOD["subscriptions"], summary
+    assert result["browse_sent"] >= 1, summary
     assert views, "the independent client saw nothing"
     # The gate never latched a fault while the flood ran (nor in the timeout after it).
     faults = [v for v in views if v.reason >= FAULTS_FROM]

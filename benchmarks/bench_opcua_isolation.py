@@ -6,7 +6,7 @@ replaying the robot at rest with a +-0.02 N·m tension shift switched every
 2 s after 20 s, so the verdict flips about 20 times a run. From 18 s on, one
 read-only OPC-UA client (``tests/tools/opcua_load.py``: 20 subscriptions at a
 0.001 ms publishing interval on every detector variable, Browse requests of
-20,000 nodes back to back, nice 10 as a stand-in for a remote machine) floods
+20,000 nodes back to back, at normal priority on the same machine) floods
 the gateway's OPC-UA endpoint until the recording ends.
 
 Per run, from the gateway's log and an independent pyads client:
@@ -148,8 +148,7 @@ def _one_run(folder: Path, recording: Path, mode: str) -> dict:
 
             def flood() -> None:
                 done = subprocess.run([sys.executable, str(LOAD_SCRIPT), json.dumps(args)],
-                                      capture_output=True, text=True, timeout=600,
-                                      preexec_fn=lambda: os.nice(10))
+                                      capture_output=True, text=True, timeout=600)
                 lines = done.stdout.strip().splitlines()
                 flood_out.update(json.loads(lines[-1]) if lines else {"error": done.stderr[-500:]})
 
@@ -248,7 +247,7 @@ loopback, the verdict flipping every {SWITCH_PERIOD_S / 2:g} s; from {FLOOD_FROM
 {DURATION_S:g} s one read-only OPC-UA client holds {FLOOD['subscriptions']} subscriptions at a
 {FLOOD['publishing_interval_ms']:g} ms publishing interval on every detector variable and
 sends Browse requests of {FLOOD['browse_nodes']:,} nodes back to back
-(`tests/tools/opcua_load.py`, at nice 10). Figures only from the flood window; medians over
+(`tests/tools/opcua_load.py`, on the same machine). Figures only from the flood window; medians over
 runs, the two ways interleaved. Machine: {result['machine']}, {result['measured_on']}; 1-minute
 load average at the end {result['load_average']:.1f} (shared machine).
 

@@ -6,8 +6,8 @@ Data flows PLC -> source -> pipeline -> sinks:
   for a safe verdict (pure: no network, only model files);
 - :mod:`gateway.runtime.robot`: one robot's asyncio tasks (read, judge, write);
 - :mod:`gateway.runtime.metrics`: the Prometheus metrics;
-- :mod:`gateway.runtime.app`: the whole process (config, robots, OPC-UA
-  server, metrics endpoint, signals): :func:`run_gateway`.
+- :mod:`gateway.runtime.app`: the whole process (config, robots, the OPC-UA
+  server's process, metrics endpoint, signals): :func:`run_gateway`.
 """
 
 from gateway.runtime.app import GatewayStartError, configure_logging, run_gateway, scaled_robot

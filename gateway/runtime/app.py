@@ -5,10 +5,12 @@
 (loading the saved models of that robot) and a
 :class:`~gateway.runtime.robot.RobotRuntime`, all on one asyncio loop, with
 one fit worker process shared by every robot (calibrations and refits). It starts the Prometheus
-endpoint and the OPC-UA flag server first (a bad certificate setup or a
+endpoint and the OPC-UA flag server, in a process of its own
+(:class:`~gateway.opcua_process.FlagServerProcess`), first (a bad certificate setup or a
 port in use stops the start with :class:`GatewayStartError`), then runs the
 robots until ``stop`` is set: SIGTERM and SIGINT set it. On the way out every
-PLC gets a last not-safe verdict (OFFLINE), then the OPC-UA server stops.
+PLC gets a last not-safe verdict (OFFLINE), published to OPC-UA too, then the
+OPC-UA process stops.
 
 ``speed`` is for mock PLCs run with ``--speed X`` (demo, tests, benchmarks):
 poll and write intervals and the sample period are divided by it, so that in

@@ -17,7 +17,8 @@ the same: a reader iterating the source's events into a queue, a judge
 running the pipeline, and a writer doing the writes on the same schedule.
 
 Either way the event loop publishes every written status (with the heartbeat
-just written) to the OPC-UA flag server and the metrics, in write order, and a
+just written) to the metrics and the OPC-UA flag server (in its own process,
+:mod:`gateway.opcua_process`), in write order, and a
 watchdog there publishes "not safe" when no write has finished for three write
 periods (FB_AnomalyGate's heartbeat timeout: the PLC's gate holds by then), so
 HMIs never keep showing a "safe" the PLC no longer has.

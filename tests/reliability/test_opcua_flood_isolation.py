@@ -8,11 +8,13 @@ every detector variable and browses 20,000 nodes per request, back to back,
 for 15 s. With the flag server inside the gateway process this made
 FB_AnomalyGate latch HEARTBEAT_LOST within a second; with the flag server in
 its own process (gateway/opcua_process.py) the gate, read by an independent
-pyads client, must not latch any fault, and the gateway must not see a write
-stall. The flood client runs at a lower CPU priority: on a real site it is
-another machine, and what is under test is the server's work, not the
-client's. Write latencies under the flood are a benchmark
-(``python -m benchmarks opcua_isolation``), not pass/fail material.
+pyads client, must not latch any fault, the gateway must not see a write
+stall, and it must shut down cleanly (with the server in its process, the
+gate latched HEARTBEAT_LOST under this flood, and SIGTERM went unanswered:
+the event loop was busy browsing). The flood client runs on the same 2-core
+machine at normal priority, so it competes for the CPU too. Write latencies
+under the flood are a benchmark (``python -m benchmarks opcua_isolation``),
+not pass/fail material.
 """
 
 from __future__ import annotations
@@ -65,8 +67,7 @@ def test_an_opcua_flood_does_not_trip_the_plc_gate(calm, tmp_path) -> None:
             flood = subprocess.run(
                 [sys.executable, str(LOAD_SCRIPT),
                  json.dumps({**FLOOD, "endpoint": opcua_endpoint_of(config)})],
-                capture_output=True, text=True, timeout=400,
-                preexec_fn=lambda: os.nice(10))
+                capture_output=True, text=True, timeout=400)
             flood_ended_s = time.monotonic()
             server_cpu = cpu_s(server_pid) - server_cpu_before
             time.sleep(1.0)  # the gate's timeout after the flood ended

@@ -234,6 +234,9 @@ class FlagServerProcess:
             reply = await asyncio.wait_for(_read_frame(process.stdout), _START_TIMEOUT_S)
         except TimeoutError:
             reply = ("failed", f"the OPC-UA process did not start within {_START_TIMEOUT_S:g} s")
+        except asyncio.CancelledError:  # stopped while starting: leave no child behind
+            await self._end(child, graceful=False)
+            raise
         if not reply or reply[0] != "started":
             await self._end(child, graceful=False)
             raise FlagServerError(reply[1] if reply else

@@ -121,6 +121,9 @@ def _cpu_s(pid: int | None) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+_GATEWAY_LINE = re.compile(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3} level=")
+
+
 def _log_time(line: str) -> float:
     """Wall-clock seconds (time.time()) of a gateway log line."""
     stamp = line.split(" ", 1)[0]
@@ -164,7 +167,7 @@ def _one_run(folder: Path, recording: Path, mode: str) -> dict:
         if gateway.poll() is None:
             gateway.kill()
     window = [line for line in log_path.read_text().splitlines()
-              if re.match(r"\d{4}-", line) and wall0 <= _log_time(line) <= wall1]
+              if _GATEWAY_LINE.match(line) and wall0 <= _log_time(line) <= wall1]
     text = "\n".join(window)
     return {
         "mode": mode,

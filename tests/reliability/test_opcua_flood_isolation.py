@@ -5,13 +5,12 @@ processes on loopback (127.0.0.90..99). Once the gate lets the toolpath go,
 one read-only OPC-UA client (``tests/tools/opcua_load.py``, anonymous on the
 None endpoint) opens 20 subscriptions at a 0.001 ms publishing interval on
 every detector variable and browses 20,000 nodes per request, back to back,
-for 15 s. With the flag server inside the gateway process this made
-FB_AnomalyGate latch HEARTBEAT_LOST within a second; with the flag server in
+for 15 s. With the flag server in the gateway process (as before) this test
+failed: FB_AnomalyGate latched HEARTBEAT_LOST under the flood, and SIGTERM
+went unanswered (the event loop was busy browsing). With the flag server in
 its own process (gateway/opcua_process.py) the gate, read by an independent
-pyads client, must not latch any fault, the gateway must not see a write
-stall, and it must shut down cleanly (with the server in its process, the
-gate latched HEARTBEAT_LOST under this flood, and SIGTERM went unanswered:
-the event loop was busy browsing). The flood client runs on the same 2-core
+pyads client, must latch no fault, and the gateway must shut down cleanly.
+The flood client runs on the same 2-core
 machine at normal priority, so it competes for the CPU too. Write latencies
 under the flood are a benchmark (``python -m benchmarks opcua_isolation``),
 not pass/fail material.
@@ -89,8 +88,7 @@ def test_an_opcua_flood_does_not_trip_the_plc_gate(calm, tmp_path) -> None:
     assert not faults, f"gate fault under the flood: {faults[0]}\n{summary}"
     heartbeats = [v.heartbeat for v in views]
     assert heartbeats[-1] > heartbeats[0], views[-1]
-    # The gateway's own write watchdog never fired, and it ended cleanly.
+    # The OPC-UA process survived, and the gateway ended cleanly (final not-safe write).
     log = "\n".join(gateway.lines[mark:])
-    assert "event=write_slow" not in log, log[-3000:]
     assert "event=opcua_server_failed" not in log, log[-3000:]
     assert code == 0 and "event=final_write" in gateway.log

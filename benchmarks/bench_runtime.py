@@ -15,9 +15,9 @@ times per run.
   that poll's return time (docs/RUNTIME.md): it includes the wait for the
   next poll, the judging and the write, and is low by at most one PLC cycle
   (10 ms), the unknown age of the newest sample at the read.
-- **CPU share**: utime + stime of the gateway process and its fit worker
-  (``/proc``) over a 30 s window of monitoring at 100 samples/s, divided by
-  the window: share of one core.
+- **CPU share**: utime + stime of the gateway process and its children, the
+  fit worker and the OPC-UA process (``/proc``) over a 30 s window of
+  monitoring at 100 samples/s, divided by the window: share of one core.
 - **Lost samples**: ``cdpr_samples_lost_total`` scraped from the metrics
   endpoint at the end, and the number of ``event=gap`` log lines.
 - The CPU share again with the default method (``adaptive``: calm test,
@@ -214,7 +214,8 @@ def markdown(result: dict) -> str:
 
     p99 = result["latency_p99_ms"]
     cpu = result["cpu_pct_median"]
-    cpu_row = (f"| CPU of one robot at 100 Hz (gateway + fit worker, 30 s window) | {cpu:.1f} % "
+    cpu_row = (f"| CPU of one robot at 100 Hz (gateway + fit worker + OPC-UA process, 30 s "
+               f"window) | {cpu:.1f} % "
                f"of one core (runs: {result['cpu_pct_runs']}) | <= {TARGET_CPU_PCT:g} %: "
                f"{ok(cpu <= TARGET_CPU_PCT)} |")
     default = result["default_method_cpu_pct_median"]

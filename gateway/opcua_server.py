@@ -1,6 +1,7 @@
-"""The gateway's OPC-UA flag server: detector verdicts for HMIs and SCADA (INTERFACES.md §4).
+"""The gateway's OPC-UA flag server: detector verdicts for HMIs and SCADA (docs/INTERFACES.md §4).
 
-One asyncua server inside the gateway's asyncio loop. For each robot it
+One asyncua server; the runtime runs it in a process of its own
+(:mod:`gateway.opcua_process`), so no client can delay the PLC writes. For each robot it
 holds ``Objects/CDPR/<robot>/Detector/`` with the variables of
 :data:`VARIABLES` and a ``Recalibrate`` method, under namespace
 ``urn:cdpr-gateway`` with string node ids ``CDPR.<robot>.Detector.<Name>``.

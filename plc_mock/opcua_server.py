@@ -14,7 +14,7 @@ namespace URI ``NAMESPACE_URI`` (clients look it up by URI). Like TF6100:
 
 REAL is a Float variant, LREAL Double, BOOL Boolean, UINT UInt16, INT and
 enums Int16, UDINT UInt32, ULINT UInt64. Every node is read-only (the
-gateway writes over ADS, in one write, as INTERFACES.md asks).
+gateway writes over ADS, in one write, as docs/INTERFACES.md asks).
 
 Values are refreshed from PLC memory every ``refresh_s`` (20 ms) in the
 server's own thread: one short copy under the cycle lock, then only the
@@ -187,7 +187,7 @@ class MockOpcUaServer:
             except TimeoutError:
                 pass
             current = self._snapshot()  # one short hold of the cycle lock
-            # Symbols are written in declaration order, and INTERFACES.md declares
+            # Symbols are written in declaration order, and docs/INTERFACES.md declares
             # aTorqueBuffer before nSampleCount: a client never sees a count newer
             # than the ring slots it then reads (the same rule as the sampler's).
             for storage, members in by_storage.items():

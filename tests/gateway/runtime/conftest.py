@@ -72,7 +72,7 @@ def gust_recording(tmp_path_factory) -> Simulated:
 
 # --------------------------------------------------------------------------- processes
 
-GATEWAY_STATUS = struct.Struct("<IIBBhf")  # ST_GatewayStatus, INTERFACES.md section 3
+GATEWAY_STATUS = struct.Struct("<IIBBhf")  # ST_GatewayStatus, docs/INTERFACES.md section 3
 
 
 def write_config(folder: Path, ip: str, *, models: Path | None = None, opcua_port: int,

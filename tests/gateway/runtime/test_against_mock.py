@@ -1,6 +1,6 @@
 """The whole loop: mock PLC (ST program) in one process, ``cdpr-gateway run`` in another.
 
-An independent pyads client (the byte layout of INTERFACES.md section 3,
+An independent pyads client (the byte layout of docs/INTERFACES.md section 3,
 nothing of ``gateway.plc``) and an independent asyncua client watch what
 reaches the PLC and the gateway's OPC-UA server while a gust recording
 replays at 3x; the gateway runs with ``--speed 3`` so that in PLC time it

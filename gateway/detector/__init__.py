@@ -58,25 +58,53 @@ a new stream on it (the runtime does after a gap or a re-arrival at a
 known stop), and the model file saves and loads exactly that state.
 """
 
-from gateway.detector.engine import (
-    VERDICT_DTYPE,
-    Detector,
-    DetectorState,
-    FittedState,
-    RefitRequest,
-    Verdict,
-)
-from gateway.detector.errors import CalibrationError, DetectorError, ModelFileError
-from gateway.detector.model import GmmModel, NormModel, OnsetModel, RoughnessModel
-from gateway.detector.modelfile import FORMAT_VERSION, load_detector, save_detector
-from gateway.detector.params import (
-    DEFAULT_METHOD,
-    METHODS,
-    PARAMETERS,
-    DetectorParams,
-    params_for,
-    parse_assignment,
-)
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING
+
+# The names below load their module on first use (PEP 562): ``gateway.config`` needs only
+# the parameter table, and the OPC-UA process must start without scikit-learn.
+_MODULE_OF = {
+    **dict.fromkeys(("VERDICT_DTYPE", "Detector", "DetectorState", "FittedState",
+                     "RefitRequest", "Verdict"), "engine"),
+    **dict.fromkeys(("CalibrationError", "DetectorError", "ModelFileError"), "errors"),
+    **dict.fromkeys(("GmmModel", "NormModel", "OnsetModel", "RoughnessModel"), "model"),
+    **dict.fromkeys(("FORMAT_VERSION", "load_detector", "save_detector"), "modelfile"),
+    **dict.fromkeys(("DEFAULT_METHOD", "METHODS", "PARAMETERS", "DetectorParams",
+                     "params_for", "parse_assignment"), "params"),
+}
+
+
+def __getattr__(name: str) -> object:
+    module = _MODULE_OF.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+if TYPE_CHECKING:
+    from gateway.detector.engine import (
+        VERDICT_DTYPE,
+        Detector,
+        DetectorState,
+        FittedState,
+        RefitRequest,
+        Verdict,
+    )
+    from gateway.detector.errors import CalibrationError, DetectorError, ModelFileError
+    from gateway.detector.model import GmmModel, NormModel, OnsetModel, RoughnessModel
+    from gateway.detector.modelfile import FORMAT_VERSION, load_detector, save_detector
+    from gateway.detector.params import (
+        DEFAULT_METHOD,
+        METHODS,
+        PARAMETERS,
+        DetectorParams,
+        params_for,
+        parse_assignment,
+    )
 
 __all__ = [
     "CalibrationError",

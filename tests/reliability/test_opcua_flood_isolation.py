@@ -35,6 +35,7 @@ from rel_harness import (
     write_gateway_config,
 )
 
+from gateway.config import OpcUaConfig
 from plc_mock.process import start_mock
 
 pytestmark = pytest.mark.timeout(600)
@@ -80,7 +81,10 @@ def test_an_opcua_flood_does_not_trip_the_plc_gate(calm, tmp_path) -> None:
 
     # The flood was served: the server had the work the attack is about.
     assert result["subscriptions_ok"] >= 1 and result["monitored_items"] >= 1, summary
-    assert result["subscriptions_ok"] == FLOOD["subscriptions"], summary
+    # It asked for more subscriptions than one session may hold: the cap granted, the rest refused.
+    cap = OpcUaConfig.model_fields["max_subscriptions_per_session"].default
+    assert result["subscriptions_ok"] == min(cap, FLOOD["subscriptions"]), summary
+    assert set(result["subscription_errors"]) <= {"BadTooManySubscriptions"}, summary
     assert result["browse_sent"] >= 1, summary
     assert views, "the independent client saw nothing"
     # The gate never latched a fault while the flood ran (nor in the timeout after it).

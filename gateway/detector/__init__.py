@@ -58,10 +58,8 @@ a new stream on it (the runtime does after a gap or a re-arrival at a
 known stop), and the model file saves and loads exactly that state.
 """
 
-from __future__ import annotations
-
-import importlib
-from typing import TYPE_CHECKING
+import importlib as _importlib
+from typing import TYPE_CHECKING as _TYPE_CHECKING
 
 # The names below load their module on first use (PEP 562): ``gateway.config`` needs only
 # the parameter table, and the OPC-UA process must start without scikit-learn.
@@ -80,12 +78,12 @@ def __getattr__(name: str) -> object:
     module = _MODULE_OF.get(name)
     if module is None:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    value = getattr(_importlib.import_module(f"{__name__}.{module}"), name)
     globals()[name] = value
     return value
 
 
-if TYPE_CHECKING:
+if _TYPE_CHECKING:
     from gateway.detector.engine import (
         VERDICT_DTYPE,
         Detector,

@@ -188,7 +188,7 @@ async def test_each_stop_gets_its_model_and_a_restart_reloads_and_trusts_them(
     try:
         # stop 1 (calibrate, monitor), move, stop 2 (calibrate, monitor), move, stop 1 again
         plan = [(9.0, True, 1), (10.0, False, 0), (19.0, True, 2), (20.0, False, 0),
-                (60.0, True, 1)]
+                (600.0, True, 1)]  # rests at stop 1 through the restart, however long
         writes, robot, _ = await _run_for(config, plc, 27.0, timeout_s=60, plan=plan)
         at_one = _during(writes, 6.0, 9.0)
         assert at_one and at_one[-1].safe_to_proceed and at_one[-1].stop_id == 1

@@ -53,11 +53,6 @@ ADSCOMMAND_NOTIFICATION = 8
 AMS_STATE_NOTIFICATION = 0x0004   # an ADS command (request), not a response
 MAX_PENDING_SAMPLES = 10_000      # per connection (100 s of one 100 Hz value)
 MAX_REGISTRATIONS_PER_CONNECTION = 1024
-#: A registration sampled on events (the PLC state) sends its current value this long
-#: after the add answer, as TwinCAT does with its next cycle: a client such as AdsLib
-#: (pyads) files the handle only once the answer is in, so a value sent right behind
-#: the answer can be dropped, and an event registration has no next value to make up.
-EVENT_INITIAL_DELAY_S = 0.02
 _log = logging.getLogger(__name__)
 
 
@@ -226,21 +221,6 @@ class DeviceNotifications:
             stamp = self.clock()
             for registration in new:
                 registration.countdown = registration.every_cycles
-                if not registration.on_events:
-                    registration.armed = True
-                    registration.sample(stamp)
-        events = [r for r in new if r.on_events]
-        if events:
-            timer = threading.Timer(EVENT_INITIAL_DELAY_S, self._send_initial, (events,))
-            timer.daemon = True
-            timer.start()
-
-    def _send_initial(self, registrations: list[Registration]) -> None:
-        with self._lock:  # still registered (not deleted, connection not closed)?
-            live = [r for r in registrations if self._by_handle.get(r.handle) is r]
-        with self.cycle_lock:
-            stamp = self.clock()
-            for registration in live:
                 registration.armed = True
                 registration.sample(stamp)
 

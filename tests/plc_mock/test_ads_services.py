@@ -339,7 +339,11 @@ def test_write_control_stop_reset_run_and_the_state_notification(mock, mock_plc_
             time.sleep(0.05)
         return list(states)
 
-    assert wait_for(1) == [(pyads.ADSSTATE_RUN, 0)]              # the current state first
+    # The current state comes first, right behind the add answer; AdsLib (pyads) files the
+    # handle only once the answer is in and may drop that one value (the ads-client tests
+    # check it). The changes that follow must all arrive.
+    initial = wait_for(1)[:1]
+    assert initial in ([], [(pyads.ADSSTATE_RUN, 0)])
     plc.write_control(pyads.ADSSTATE_STOP, 0, 0, pyads.PLCTYPE_BYTE)
     assert plc.read_state() == (pyads.ADSSTATE_STOP, 0)
     stopped_at = plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT)
@@ -356,8 +360,8 @@ def test_write_control_stop_reset_run_and_the_state_notification(mock, mock_plc_
         system.close()
     plc.write_control(pyads.ADSSTATE_RUN, 0, 0, pyads.PLCTYPE_BYTE)
     assert plc.read_state() == (pyads.ADSSTATE_RUN, 0)
-    assert wait_for(3) == [(pyads.ADSSTATE_RUN, 0), (pyads.ADSSTATE_STOP, 0),
-                           (pyads.ADSSTATE_RUN, 0)]
+    assert wait_for(len(initial) + 2) == [*initial, (pyads.ADSSTATE_STOP, 0),
+                                          (pyads.ADSSTATE_RUN, 0)]
     deadline = time.monotonic() + 20
     while plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT) == stopped_at:
         assert time.monotonic() < deadline, "the task did not run again after RUN"

@@ -16,6 +16,19 @@ def project():
     return load_project(TWINCAT_ST)
 
 
+#: One POU file in TwinCAT's XML (for projects written by a test).
+XML_POU = """<?xml version="1.0" encoding="utf-8"?>
+<TcPlcObject Version="1.1.0.1" ProductVersion="3.1.4024.12">
+  <POU Name="{name}" Id="{{00000000-0000-0000-0000-000000000001}}" SpecialFunc="None">
+    <Declaration><![CDATA[{decl}]]></Declaration>
+    <Implementation>
+      <ST><![CDATA[{impl}]]></ST>
+    </Implementation>
+  </POU>
+</TcPlcObject>
+"""
+
+
 def write_plcproj(folder: Path, name: str = "P") -> Path:
     """A minimal .plcproj listing every source in ``folder`` (for projects written by a test)."""
     includes = ["\\".join(p.relative_to(folder).parts) for p in sorted(folder.rglob("*"))

@@ -18,18 +18,8 @@ from plc_mock.st import (
 from plc_mock.st.stdlib import SimAxis
 from plc_mock.st.types import f32
 
-from .conftest import write_plcproj
+from .conftest import XML_POU, write_plcproj
 
-XML_POU = """<?xml version="1.0" encoding="utf-8"?>
-<TcPlcObject Version="1.1.0.1" ProductVersion="3.1.4024.12">
-  <POU Name="{name}" Id="{{00000000-0000-0000-0000-000000000001}}" SpecialFunc="None">
-    <Declaration><![CDATA[{decl}]]></Declaration>
-    <Implementation>
-      <ST><![CDATA[{impl}]]></ST>
-    </Implementation>
-  </POU>
-</TcPlcObject>
-"""
 XML_DUT = """<?xml version="1.0" encoding="utf-8"?>
 <TcPlcObject Version="1.1.0.1" ProductVersion="3.1.4024.12">
   <DUT Name="{name}" Id="{{00000000-0000-0000-0000-000000000002}}">

@@ -18,18 +18,7 @@ from plc_mock.st.stdlib import (
     SimAxis,
 )
 
-from .conftest import write_plcproj
-
-XML_POU = """<?xml version="1.0" encoding="utf-8"?>
-<TcPlcObject Version="1.1.0.1" ProductVersion="3.1.4024.12">
-  <POU Name="{name}" Id="{{00000000-0000-0000-0000-000000000001}}" SpecialFunc="None">
-    <Declaration><![CDATA[{decl}]]></Declaration>
-    <Implementation>
-      <ST><![CDATA[{impl}]]></ST>
-    </Implementation>
-  </POU>
-</TcPlcObject>
-"""
+from .conftest import XML_POU, write_plcproj
 
 
 def program(tmp_path: Path, decl_vars: str, impl: str):

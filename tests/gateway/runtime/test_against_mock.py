@@ -225,8 +225,15 @@ def test_the_gate_holds_during_the_gust_and_releases_after_it(gust_run):
 def test_the_opcua_flags_equal_what_was_written_over_ads(gust_run):
     pairs = gust_run.opcua
     assert len(pairs) >= 20
+    unwritten = ("event=write_slow", "event=write_failed")
     for flags, view in pairs:
-        assert flags["SafeToProceed"] == view.safe
+        if flags["SafeToProceed"] != view.safe:
+            # The one allowed difference: a write that did not finish in time (a starved
+            # machine) makes OPC-UA say "not safe" under the last written heartbeat, while
+            # the PLC's own gate holds on its heartbeat timeout. Never the other way round.
+            assert view.safe and not flags["SafeToProceed"], (flags, view)
+            assert any(event in gust_run.log for event in unwritten), (flags, view)
+            continue
         assert flags["Anomaly"] == view.anomaly
         assert flags["State"] == STATE_NAMES[view.state]
         if view.state == MONITORING:  # StopId is not in ST_GatewayStatus; the PLC's own

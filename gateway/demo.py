@@ -4,7 +4,8 @@ Three processes, as in a plant:
 
 1. ``cdpr-plc-mock simulate`` writes a gust scenario (``gust-cycles`` over
    3 minutes: two gusts) and its true anomaly intervals (the ``.log``);
-2. ``cdpr-gateway run --config config/demo.toml --speed X`` is the gateway;
+2. ``cdpr-gateway run --config demo.toml --speed X`` is the gateway, on a copy of
+   ``config/demo.toml`` in the demo's folder that keeps the models there too;
 3. ``cdpr-plc-mock serve --recording ... --speed X`` is the mock CX5130
    running the project's Structured Text program (FB_AnomalyGate holds the
    toolpath at its stop unless the gateway's verdict is safe).
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import shutil
 import signal
 import struct
@@ -32,6 +34,7 @@ import tempfile
 import threading
 import time
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 
 import click
@@ -42,7 +45,7 @@ DEMO_SEED = 7
 #: 180 s of PLC time in 60 s. The gate's 300 ms heartbeat timeout is then 100 ms of
 #: wall time, which a busy 2-core machine still meets; at 6x and more it may not.
 DEMO_SPEED = 3.0
-DEMO_CONFIG = Path(__file__).resolve().parents[1] / "config" / "demo.toml"
+_MODELS_DIRECTORY = re.compile(r'^directory = ".*"$', re.MULTILINE)  # demo.toml's [models]
 _GATEWAY_STATUS = struct.Struct("<IIBBhf")  # ST_GatewayStatus, pack_mode 1
 _STOP_BEFORE_END_S = 8.0  # PLC seconds before the recording ends: stop the gateway then
 _LOOK_EVERY_S = 0.03  # wall time between two looks at the PLC
@@ -54,6 +57,28 @@ _REASONS = {0: "NONE", 1: "NOT_AT_STOP", 2: "GATEWAY_OFFLINE", 3: "GATEWAY_NOT_R
 
 class DemoError(click.ClickException):
     """The demo could not run; the message says which part failed and why."""
+
+
+def _shipped_demo_config() -> Path:
+    """``config/demo.toml``: in a wheel ``gateway/demo_config/demo.toml`` (pyproject.toml
+    maps it there), in a source checkout, editable install or not, the repo's file."""
+    installed = resources.files("gateway") / "demo_config" / "demo.toml"
+    if installed.is_file():
+        return Path(str(installed))
+    return Path(__file__).resolve().parents[1] / "config" / "demo.toml"
+
+
+def _write_demo_config(work: Path) -> Path:
+    """The shipped demo config, copied into ``work`` with its models kept in
+    ``work/models``: not beside the shipped file, which may sit in a read-only install."""
+    shipped = _shipped_demo_config()
+    text, count = _MODELS_DIRECTORY.subn('directory = "models"', shipped.read_text("utf-8"))
+    if count != 1:
+        raise DemoError(f"{shipped}: models.directory: expected one 'directory = ...' line, "
+                        f"found {count}")
+    path = work / "demo.toml"
+    path.write_text(text, encoding="utf-8")
+    return path
 
 
 def _mock_command() -> list[str]:
@@ -319,7 +344,8 @@ def demo_command(out_dir: Path | None, speed: float) -> None:
     _resets.clear()
     work = out_dir or Path(tempfile.mkdtemp(prefix="cdpr-demo-"))
     work.mkdir(parents=True, exist_ok=True)
-    config = load_config(DEMO_CONFIG)
+    config_path = _write_demo_config(work)
+    config = load_config(config_path)
     recording = work / f"{DEMO_SCENARIO}.csv"
     click.echo(click.style("cdpr-gateway demo", bold=True)
                + f": mock CX5130 + gateway, {speed:g}x faster than real time\n")
@@ -343,10 +369,10 @@ def demo_command(out_dir: Path | None, speed: float) -> None:
     stale = sorted(models.glob("stop-*.npz")) if models.is_dir() else []
     for path in stale:
         path.unlink()
-    click.echo(f"2. Starting the gateway: cdpr-gateway run --config {DEMO_CONFIG} --speed {speed:g}"
+    click.echo(f"2. Starting the gateway: cdpr-gateway run --config {config_path} --speed {speed:g}"
                + (f"  (removed {len(stale)} model(s) of an earlier demo run)" if stale else ""))
     gateway_log = work / "gateway.log"
-    gateway = subprocess.Popen([*_gateway_command(), "run", "--config", str(DEMO_CONFIG),
+    gateway = subprocess.Popen([*_gateway_command(), "run", "--config", str(config_path),
                                 "--speed", f"{speed:g}"], stdout=subprocess.DEVNULL,
                                stderr=gateway_log.open("w"))
     mock = None

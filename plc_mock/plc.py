@@ -26,6 +26,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 from typing import Protocol
 
@@ -52,9 +53,24 @@ __all__ = [
 ]
 
 CYCLE_S = 0.010  # the 10 ms PLC task (simulated time per cycle, always)
-DEFAULT_PROJECT_DIR = Path(__file__).resolve().parent.parent / "twincat_st"
 _DC_TICKS_PER_S = 10_000_000  # DC time: 100 ns units
 _DC_EPOCH = dt.datetime(1601, 1, 1, tzinfo=dt.UTC)
+
+
+def _bundled_project_dir() -> Path:
+    """The project's own ``twincat_st/``: the one place that knows where it is.
+
+    A wheel ships it as ``plc_mock/twincat_st`` (pyproject.toml maps it there);
+    in a source checkout, editable install or not, it is the repo-root folder
+    beside ``plc_mock/``.
+    """
+    installed = resources.files("plc_mock") / "twincat_st"
+    if installed.is_dir():
+        return Path(str(installed))  # installed from a wheel: a real folder
+    return Path(__file__).resolve().parent.parent / "twincat_st"
+
+
+DEFAULT_PROJECT_DIR = _bundled_project_dir()
 
 
 def dc_time_100ns(moment: dt.datetime) -> int:

@@ -55,3 +55,17 @@ def test_the_timeline_prints_causes_before_effects_and_counts_flips(capsys):
 def test_demo_help_names_the_speed_option():
     result = CliRunner().invoke(main, ["demo", "--help"])
     assert result.exit_code == 0 and "--speed" in result.output
+
+
+def test_the_demo_runs_a_copy_of_config_demo_toml_that_keeps_its_models_beside_it(tmp_path):
+    from gateway.config import load_config
+    from gateway.demo import _shipped_demo_config, _write_demo_config
+
+    shipped = load_config(_shipped_demo_config())
+    copy = load_config(_write_demo_config(tmp_path))
+    assert copy.models.directory == (tmp_path / "models").resolve()
+    assert shipped.models.directory != copy.models.directory
+    # Only file locations may differ; the demo serves no secure endpoint, so no keys are used.
+    where = {"models": True, "opcua": {"certificate", "private_key", "trusted_dir"}}
+    assert shipped.opcua.security_policies == copy.opcua.security_policies == ()
+    assert copy.model_dump(exclude=where) == shipped.model_dump(exclude=where)

@@ -49,8 +49,10 @@ bench: install
 soak: install
 	$(BIN)/python -m benchmarks.soak
 
+# ruff, then mypy on the two packages (settings in pyproject.toml [tool.mypy]).
 lint: install
 	$(BIN)/ruff check gateway plc_mock tests benchmarks
+	$(BIN)/mypy gateway plc_mock
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache $(NODE_DIR)/node_modules

@@ -22,6 +22,7 @@ cycle, after the programs ran; the actual position follows it after a dead time
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from typing import Any
 
 from .types import ELEMENTARY, EnumType
@@ -43,6 +44,18 @@ class _Fb:
 
     def __init__(self, rt: Any) -> None:
         self._rt = rt
+
+
+def _bound(axis: SimAxis | None) -> SimAxis:
+    """The AXIS_REF of a VAR_IN_OUT: None until the calling program binds it."""
+    if axis is None:
+        raise AttributeError("AXIS_REF is not bound")
+    return axis
+
+
+def _new_slots(base: type[_Fb], names: Iterable[str]) -> tuple[str, ...]:
+    """A subclass's own slots: ``names`` without the ones ``base`` already holds."""
+    return tuple(name for name in names if name not in base.__slots__)
 
 
 # --- timers and triggers --------------------------------------------------------------
@@ -416,7 +429,7 @@ class MC_Power(_Fb):
 
     def __init__(self, rt: Any) -> None:
         super().__init__(rt)
-        self.Axis = None
+        self.Axis: SimAxis | None = None
         self.Enable = self.Enable_Positive = self.Enable_Negative = False
         self.Override = 100.0
         self.BufferMode = 0
@@ -424,7 +437,7 @@ class MC_Power(_Fb):
         self.ErrorID = 0
 
     def __call__(self) -> None:
-        axis = self.Axis
+        axis = _bound(self.Axis)
         enable = bool(self.Enable)
         if not axis.linked:
             self.Status = self.Active = False
@@ -444,7 +457,11 @@ class MC_Power(_Fb):
 class _MotionCommand(_Fb):
     """Shared PLCopen handshake: rising Execute starts; outputs latch while Execute."""
 
-    __slots__ = ()
+    __slots__ = ("Axis", "Execute", "Done", "Busy", "Active", "CommandAborted", "Error",
+                 "ErrorID", "_last_execute")
+    Axis: SimAxis | None
+    Execute: bool
+    _last_execute: bool
 
     def _start(self) -> None:
         raise NotImplementedError
@@ -462,7 +479,7 @@ class _MotionCommand(_Fb):
         self.ErrorID = error_id
 
     def __call__(self) -> None:
-        axis = self.Axis
+        axis = _bound(self.Axis)
         execute = bool(self.Execute)
         if execute and not self._last_execute:
             self._reset_outputs()
@@ -505,7 +522,7 @@ class MC_MoveAbsolute(_MotionCommand):
                "Done": ("out", "BOOL"), "Busy": ("out", "BOOL"),
                "Active": ("out", "BOOL"), "CommandAborted": ("out", "BOOL"),
                "Error": ("out", "BOOL"), "ErrorID": ("out", "UDINT")}
-    __slots__ = (*ST_VARS, "_last_execute")
+    __slots__ = _new_slots(_MotionCommand, ST_VARS)
 
     def __init__(self, rt: Any) -> None:
         super().__init__(rt)
@@ -524,7 +541,7 @@ class MC_MoveAbsolute(_MotionCommand):
         if not all(math.isfinite(v) for v in values) or min(self.Velocity, acc, dec) <= 0:
             self._fail(ERR_BAD_PARAMETER)
             return
-        self.Axis.command(self, "move", self.Position, self.Velocity, acc, dec)
+        _bound(self.Axis).command(self, "move", self.Position, self.Velocity, acc, dec)
         self.Busy = self.Active = True
 
     def _finished(self, axis: SimAxis) -> bool:
@@ -540,7 +557,7 @@ class MC_Halt(_MotionCommand):
                "Done": ("out", "BOOL"), "Busy": ("out", "BOOL"), "Active": ("out", "BOOL"),
                "CommandAborted": ("out", "BOOL"), "Error": ("out", "BOOL"),
                "ErrorID": ("out", "UDINT")}
-    __slots__ = (*ST_VARS, "_last_execute")
+    __slots__ = _new_slots(_MotionCommand, ST_VARS)
 
     def __init__(self, rt: Any) -> None:
         super().__init__(rt)
@@ -556,7 +573,7 @@ class MC_Halt(_MotionCommand):
         if not (dec > 0 and math.isfinite(dec)):
             self._fail(ERR_BAD_PARAMETER)
             return
-        self.Axis.command(self, "halt", dec=dec)
+        _bound(self.Axis).command(self, "halt", dec=dec)
         self.Busy = self.Active = True
 
     def _finished(self, axis: SimAxis) -> bool:
@@ -575,7 +592,7 @@ class MC_Home(_MotionCommand):
                "Done": ("out", "BOOL"), "Busy": ("out", "BOOL"), "Active": ("out", "BOOL"),
                "CommandAborted": ("out", "BOOL"), "Error": ("out", "BOOL"),
                "ErrorID": ("out", "UDINT")}
-    __slots__ = (*ST_VARS, "_last_execute")
+    __slots__ = _new_slots(_MotionCommand, ST_VARS)
 
     def __init__(self, rt: Any) -> None:
         super().__init__(rt)
@@ -587,7 +604,7 @@ class MC_Home(_MotionCommand):
         self._last_execute = False
 
     def _start(self) -> None:
-        axis = self.Axis
+        axis = _bound(self.Axis)
         mode = self.HomingMode
         modes = MC_HOMING_MODE.members
         if mode == modes["MC_Direct"]:
@@ -618,18 +635,19 @@ class MC_Reset(_Fb):
 
     def __init__(self, rt: Any) -> None:
         super().__init__(rt)
-        self.Axis = None
+        self.Axis: SimAxis | None = None
         self.Execute = self.Done = self.Busy = self.Error = False
         self.ErrorID = 0
         self._last_execute = False
 
     def __call__(self) -> None:
         if self.Execute and not self._last_execute:
-            if not self.Axis.linked:
+            axis = _bound(self.Axis)
+            if not axis.linked:
                 self.Done, self.Error, self.ErrorID = False, True, ERR_NOT_LINKED
             else:
-                self.Axis.error_id = 0
-                self.Axis.owner = None
+                axis.error_id = 0
+                axis.owner = None
                 self.Done, self.Error, self.ErrorID = True, False, 0
         elif not self.Execute:
             self.Done = self.Error = False
@@ -640,11 +658,16 @@ class MC_Reset(_Fb):
 class _ReadValue(_Fb):
     """Shared by the MC_Read* blocks: outputs valid while Enable, on a linked axis."""
 
-    __slots__ = ()
+    __slots__ = ("Axis", "Enable", "Valid", "Busy", "Error", "ErrorID")
+    Axis: SimAxis | None
+    Enable: bool
+
+    def _read(self, valid: bool) -> None:
+        raise NotImplementedError
 
     def __call__(self) -> None:
         enable = bool(self.Enable)
-        linked = self.Axis.linked
+        linked = _bound(self.Axis).linked
         self.Busy = enable
         self.Valid = enable and linked
         self.Error = enable and not linked
@@ -656,7 +679,7 @@ class MC_ReadActualPosition(_ReadValue):
     ST_VARS = {"Axis": ("inout", "AXIS_REF"), "Enable": ("in", "BOOL"),
                "Valid": ("out", "BOOL"), "Busy": ("out", "BOOL"), "Error": ("out", "BOOL"),
                "ErrorID": ("out", "UDINT"), "Position": ("out", "LREAL")}
-    __slots__ = tuple(ST_VARS)
+    __slots__ = _new_slots(_ReadValue, ST_VARS)
 
     def __init__(self, rt: Any) -> None:
         super().__init__(rt)
@@ -666,14 +689,14 @@ class MC_ReadActualPosition(_ReadValue):
         self.Position = 0.0
 
     def _read(self, valid: bool) -> None:
-        self.Position = self.Axis.position if valid else 0.0
+        self.Position = _bound(self.Axis).position if valid else 0.0
 
 
 class MC_ReadAxisError(_ReadValue):
     ST_VARS = {"Axis": ("inout", "AXIS_REF"), "Enable": ("in", "BOOL"),
                "Valid": ("out", "BOOL"), "Busy": ("out", "BOOL"), "Error": ("out", "BOOL"),
                "ErrorID": ("out", "UDINT"), "AxisErrorID": ("out", "DWORD")}
-    __slots__ = tuple(ST_VARS)
+    __slots__ = _new_slots(_ReadValue, ST_VARS)
 
     def __init__(self, rt: Any) -> None:
         super().__init__(rt)
@@ -682,17 +705,24 @@ class MC_ReadAxisError(_ReadValue):
         self.ErrorID = self.AxisErrorID = 0
 
     def _read(self, valid: bool) -> None:
-        self.AxisErrorID = self.Axis.error_id if valid else 0
+        self.AxisErrorID = _bound(self.Axis).error_id if valid else 0
 
 
 class _ExtSetPointGen(_Fb):
     """Shared by MC_ExtSetPointGenEnable/Disable: act on a rising Execute; Enabled always
     shows whether the axis takes its set points from MC_ExtSetPointGenFeed."""
 
-    __slots__ = ()
+    __slots__ = ("Axis", "Execute", "Done", "Busy", "Error", "ErrorID", "Enabled",
+                 "_last_execute")
+    Axis: SimAxis | None
+    Execute: bool
+    _last_execute: bool
+
+    def _act(self, axis: SimAxis) -> None:
+        raise NotImplementedError
 
     def __call__(self) -> None:
-        axis = self.Axis
+        axis = _bound(self.Axis)
         execute = bool(self.Execute)
         if execute and not self._last_execute:
             refusal = _refusal(axis)
@@ -716,7 +746,7 @@ class MC_ExtSetPointGenEnable(_ExtSetPointGen):
                "Position": ("in", "LREAL"), "PositionType": ("in", "E_PositionType"),
                "Done": ("out", "BOOL"), "Busy": ("out", "BOOL"), "Error": ("out", "BOOL"),
                "ErrorID": ("out", "UDINT"), "Enabled": ("out", "BOOL")}
-    __slots__ = (*ST_VARS, "_last_execute")
+    __slots__ = _new_slots(_ExtSetPointGen, ST_VARS)
 
     def __init__(self, rt: Any) -> None:
         super().__init__(rt)
@@ -738,7 +768,7 @@ class MC_ExtSetPointGenDisable(_ExtSetPointGen):
     ST_VARS = {"Axis": ("inout", "AXIS_REF"), "Execute": ("in", "BOOL"),
                "Done": ("out", "BOOL"), "Busy": ("out", "BOOL"), "Error": ("out", "BOOL"),
                "ErrorID": ("out", "UDINT"), "Enabled": ("out", "BOOL")}
-    __slots__ = (*ST_VARS, "_last_execute")
+    __slots__ = _new_slots(_ExtSetPointGen, ST_VARS)
 
     def __init__(self, rt: Any) -> None:
         super().__init__(rt)

@@ -271,6 +271,7 @@ def emit_fb_class(c: Compiler, fb: FbType, impl: Any, where: Where,
 def emit_method(c: Compiler, fb: FbType, m: MethodInfo) -> None:
     out = c.out
     where = m.where
+    assert where is not None  # the project loader gives every POU its file and line
     locals_: dict[str, VarDecl] = {}
     for d in m.inputs:
         locals_[d.name.lower()] = d
@@ -303,6 +304,7 @@ def emit_method(c: Compiler, fb: FbType, m: MethodInfo) -> None:
 def emit_function(c: Compiler, fn: FunctionInfo) -> None:
     out = c.out
     where = fn.where
+    assert where is not None  # the project loader gives every POU its file and line
     locals_ = {d.name.lower(): d for d in fn.inputs + fn.temps}
     ret = VarDecl(fn.name, "ret", fn.return_type, None, where)
     locals_[fn.name.lower()] = ret

@@ -17,7 +17,7 @@ import math
 import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeGuard
 
 from blark import transform as tf
 
@@ -157,15 +157,15 @@ class X:
 _NUMERIC_KINDS = ("int", "real")
 
 
-def is_int(t: StType) -> bool:
+def is_int(t: StType) -> TypeGuard[ElementaryType]:
     return isinstance(t, ElementaryType) and t.kind == "int"
 
 
-def is_real(t: StType) -> bool:
+def is_real(t: StType) -> TypeGuard[ElementaryType]:
     return isinstance(t, ElementaryType) and t.kind == "real"
 
 
-def is_time(t: StType) -> bool:
+def is_time(t: StType) -> TypeGuard[ElementaryType]:
     return isinstance(t, ElementaryType) and t.kind == "time"
 
 
@@ -173,7 +173,7 @@ def is_bool(t: StType) -> bool:
     return t is BOOL
 
 
-def is_string(t: StType) -> bool:
+def is_string(t: StType) -> TypeGuard[ElementaryType]:
     return isinstance(t, ElementaryType) and t.kind == "string"
 
 
@@ -383,9 +383,10 @@ class Compiler:
             value = self.plain_init(elem, item, where, scope)
             out.extend([value] * count)
 
-    def new_value_code(self, stype: StType, init: Any, where: Where, scope: Scope | None,
+    def new_value_code(self, stype: StType, init: Any, where: Where | None, scope: Scope | None,
                        rt: str = "rt") -> str:
         """Python expression building a fresh variable of ``stype`` with its initial value."""
+        assert where is not None  # every declaration the project loader makes has its place
         if isinstance(stype, FbType):
             if init is not None:
                 raise UnsupportedConstruct(str(where), "FB initialiser")
@@ -568,8 +569,8 @@ class ExprCompiler:
                     raise self.error(f"{gname} has no variable {field_name}")
                 base = self._global(gname, decl)
                 elements.pop(0)
-            elif isinstance(self.c.types.get(low), EnumType) and not self._is_variable(low):
-                enum = self.c.types[low]
+            elif isinstance(enum := self.c.types.get(low), EnumType) \
+                    and not self._is_variable(low):
                 found = enum.by_lower.get(field_name.lower())
                 if found is None:
                     raise self.error(f"{enum.name} has no member {field_name}")
@@ -632,8 +633,8 @@ class ExprCompiler:
                 const = None if x.const is None else not x.const
                 return X(f"(not {x.code})", BOOL, const)
             if is_int(x.type) and x.type is not LIT_INT:
-                const = None if x.const is None else x.type.wrap(~x.const)
-                return X(wrap_code(f"~{x.code}", x.type), x.type, const)
+                inverted = None if x.const is None else x.type.wrap(~x.const)
+                return X(wrap_code(f"~{x.code}", x.type), x.type, inverted)
             raise self.error(f"NOT on {x.type.name}")
         if op == "-":
             if is_int(x.type) and x.type is not LIT_INT:
@@ -702,7 +703,7 @@ class ExprCompiler:
         return self._fold(f"({a.code} {py} {b.code})", BOOL, a, b, fn)
 
     @staticmethod
-    def _numeric(t: StType) -> bool:
+    def _numeric(t: StType) -> TypeGuard[ElementaryType]:
         return isinstance(t, ElementaryType) and t.kind in _NUMERIC_KINDS
 
     def _int_result(self, ta: ElementaryType, tb: ElementaryType) -> ElementaryType:
@@ -767,6 +768,7 @@ class ExprCompiler:
             if op in ("/", "MOD") and b.const == 0:
                 raise self.error("division by constant zero")
             return self._fold(f"({a.code} {op} {b.code})", LIT_INT, a, b, fn)
+        assert is_int(ta) and is_int(tb)  # the callers send integer operands only
         t = _arith_type(ta, tb)
         unsigned = _unsigned(a, tb) and _unsigned(b, ta)
         register = ULINT if unsigned else LINT
@@ -801,8 +803,8 @@ class ExprCompiler:
         t = ta if is_time(ta) else tb
         if op in ("+", "-") and is_time(ta) and is_time(tb) and ta is tb:
             fn = (lambda x, y: x + y) if op == "+" else (lambda x, y: x - y)
-            return self._fold(wrap_code(f"({a.code} {op} {b.code})", t), t, a, b, fn)
-        if op == "*" and (is_time(ta) and is_int(tb) or is_int(ta) and is_time(tb)):
+            return self._fold(wrap_code(f"({a.code} {op} {b.code})", ta), ta, a, b, fn)
+        if op == "*" and is_time(t) and (is_time(ta) and is_int(tb) or is_int(ta) and is_time(tb)):
             return self._fold(wrap_code(f"({a.code} * {b.code})", t), t, a, b,
                               lambda x, y: x * y)
         if op == "/" and is_time(ta) and is_int(tb):
@@ -924,7 +926,8 @@ class ExprCompiler:
         return X(f"{owner_code}.m_{method.name}({', '.join(args)})", rtype)
 
     def _fb_call(self, target: X, positional: list[X], named: dict, outputs: list) -> X:
-        fb: FbType = target.type
+        fb = target.type
+        assert isinstance(fb, FbType)  # the caller dispatches here on an FB instance only
         if positional:
             raise self.error(f"call of {fb.name} needs named inputs (IN := ...)")
         lines: list[str] = []
@@ -972,12 +975,13 @@ class ExprCompiler:
         value = positional[0]
         src = self.c.types.get(src_name.lower())
         dst = self.c.types.get(dst_name.lower())
-        if src is None or dst is None or not isinstance(dst, ElementaryType):
+        if not isinstance(src, ElementaryType) or not isinstance(dst, ElementaryType):
             raise self.error(f"unknown conversion {src_name}_TO_{dst_name}")
         vt = value.type.base if isinstance(value.type, EnumType) else value.type
         if not (vt is src or vt in (LIT_INT, LIT_REAL) or (vt.name == src.name)):
             raise self.error(f"{src_name}_TO_{dst_name} applied to {value.type.name}")
-        return convert(value, src if vt not in (LIT_INT, LIT_REAL) else vt, dst)
+        literal = vt if isinstance(vt, ElementaryType) and vt in (LIT_INT, LIT_REAL) else None
+        return convert(value, literal or src, dst)
 
     # --- assignment ---------------------------------------------------------------------
     @staticmethod
@@ -1067,6 +1071,7 @@ def _width(x: X) -> int:
     """Bits an integer operand may need: its type's, or a literal's own."""
     if x.type is LIT_INT:
         return 32 if x.const is not None and -(1 << 31) <= x.const < 1 << 32 else 64
+    assert is_int(x.type)  # integer operands only
     return x.type.bits
 
 
@@ -1084,6 +1089,7 @@ def _arith_type(ta: ElementaryType, tb: ElementaryType) -> ElementaryType:
 
 def _unsigned(x: X, other: StType) -> bool:
     """An operand counts as unsigned if its type is (a literal: if the other operand's is)."""
+    assert is_int(x.type) and is_int(other)  # integer operands only
     if x.type is LIT_INT:
         return other is not LIT_INT and not other.signed and (x.const is None or x.const >= 0)
     return not x.type.signed
@@ -1144,10 +1150,10 @@ def convert(value: X, src: ElementaryType, dst: ElementaryType) -> X:
     inner = f"float({code})"
     if dst.size == 4:
         inner = f"_f32({inner})"
-    result_const = None if const is None else float(const)
-    if result_const is not None and dst.size == 4:
-        result_const = _f32(result_const)
-    return X(inner, dst, result_const)
+    real_const = None if const is None else float(const)
+    if real_const is not None and dst.size == 4:
+        real_const = _f32(real_const)
+    return X(inner, dst, real_const)
 
 
 # --- standard functions -------------------------------------------------------------------
@@ -1197,7 +1203,7 @@ def _common(ex: ExprCompiler, fname: str, values: list[X]) -> StType:
         if any(is_real(t) for t in types):
             return LREAL if LREAL in types or all(t in (LIT_REAL, LIT_INT) for t in types) \
                 else REAL
-        typed = [t for t in types if t is not LIT_INT]
+        typed = [t for t in types if is_int(t) and t is not LIT_INT]  # no REAL: all integers
         result = typed[0] if typed else LIT_INT
         for t in typed[1:]:
             result = ex._int_result(result, t)
@@ -1253,9 +1259,9 @@ def _sizeof(ex: ExprCompiler, fname: str, positional: list[X], named: dict) -> X
     return X(repr(a.type.size), ELEMENTARY["UDINT"], a.type.size)
 
 
-def _adr_of(ex: ExprCompiler, node: Any, what: str) -> X:
-    """The variable inside ``ADR(variable)``: the executor has no pointers, so ADR exists
-    only as a MEMCPY argument."""
+def _adr_of(ex: ExprCompiler, node: Any, what: str) -> tuple[X, int]:
+    """The variable inside ``ADR(variable)`` and its size: the executor has no pointers,
+    so ADR exists only as a MEMCPY argument."""
     if not (isinstance(node, tf.FunctionCall) and isinstance(node.name, tf.SimpleVariable)
             and str(node.name.name).upper() == "ADR" and len(node.parameters) == 1
             and node.parameters[0].name is None):
@@ -1264,7 +1270,7 @@ def _adr_of(ex: ExprCompiler, node: Any, what: str) -> X:
     if not x.lvalue or x.type.size is None:
         raise ex.error(f"MEMCPY {what}: ADR of something that is not a variable with a "
                        "memory image")
-    return x
+    return x, x.type.size
 
 
 def _byte_exact_scalar(t: StType, n: int) -> bool:
@@ -1275,11 +1281,11 @@ def _byte_exact_scalar(t: StType, n: int) -> bool:
 def _memcpy(ex: ExprCompiler, fname: str, positional: list[X], named: dict) -> X:
     if positional or set(named) != {"destaddr", "srcaddr", "n"}:
         raise ex.error("MEMCPY needs destAddr := ADR(var), srcAddr := ADR(var), n := ...")
-    dst = _adr_of(ex, named["destaddr"][1], "destAddr")
-    src = _adr_of(ex, named["srcaddr"][1], "srcAddr")
+    dst, dst_size = _adr_of(ex, named["destaddr"][1], "destAddr")
+    src, src_size = _adr_of(ex, named["srcaddr"][1], "srcAddr")
     n = ex.expr(named["n"][1])
-    if not isinstance(n.const, int) or not 0 < n.const <= min(dst.type.size, src.type.size):
-        raise ex.error(f"MEMCPY n must be a constant of 1..{min(dst.type.size, src.type.size)} "
+    if not isinstance(n.const, int) or not 0 < n.const <= min(dst_size, src_size):
+        raise ex.error(f"MEMCPY n must be a constant of 1..{min(dst_size, src_size)} "
                        f"bytes (the smaller of destination and source)")
     if _byte_exact_scalar(dst.type, n.const) and _byte_exact_scalar(src.type, n.const):
         # Same-size integers, enums and BOOL bytes: the image of one is the value of the
@@ -1288,6 +1294,7 @@ def _memcpy(ex: ExprCompiler, fname: str, positional: list[X], named: dict) -> X
             value = f"{ex.c.tref(BOOL)}.from_flat(int({src.code}) & 0xFF)"
         else:
             base = dst.type.base if isinstance(dst.type, EnumType) else dst.type
+            assert isinstance(base, ElementaryType)  # _byte_exact_scalar: an integer or enum
             value = wrap_code(f"int({src.code})", base)
         return X(f"{dst.code} = {value}", ELEMENTARY["UDINT"])
     call = f"{ex.c.tref(dst.type)}.memcpy({dst.code}, {ex.c.tref(src.type)}, {src.code}, {n.const})"

@@ -147,6 +147,7 @@ class Memory:
                     raise SymbolError(f"symbol {path!r}: index {index} outside "
                                       f"[{stype.lo}..{stype.hi}] of {shown}")
                 steps.append((True, index - stype.lo))
+                assert stype.elem.size is not None  # an array with a memory image (size checked)
                 offset += (index - stype.lo) * stype.elem.size
                 stype = stype.elem
                 shown += f"[{index}]"
@@ -245,6 +246,7 @@ class Memory:
 
 
 def _info(path: str, stype: StType, group: int, offset: int, comment: str) -> SymbolInfo:
+    assert stype.size is not None  # symbols are only made of what has a memory image
     bounds = (stype.lo, stype.hi) if isinstance(stype, ArrayType) else None
     elem = stype.elem.name if isinstance(stype, ArrayType) else None
     fields = tuple(f.name for f in stype.layout_fields) if isinstance(stype, StructType) else ()

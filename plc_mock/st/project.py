@@ -169,6 +169,9 @@ class Project:
         spec = decl.init.spec
         base_name = str(spec.type_name or "INT")
         base = self.c.type_named(base_name, where)
+        if not isinstance(base, types.ElementaryType) or base.kind != "int":
+            raise StCompileError(f"{where}: enum {decl.name}: base type {base_name} is not an "
+                                 "integer type")
         members: dict[str, int] = {}
         value = -1
         for v in spec.values or []:
@@ -382,8 +385,8 @@ class Project:
         try:
             self.code = compile(self.source, GENERATED_FILENAME, "exec")
         except SyntaxError as exc:  # a compiler bug, not a user error: show where
-            where = self.origin[(exc.lineno or 1) - 1]
-            raise StCompileError(f"{where}: internal error, generated code does not compile: "
+            origin = self.origin[(exc.lineno or 1) - 1]
+            raise StCompileError(f"{origin}: internal error, generated code does not compile: "
                                  f"{exc.msg}: {exc.text!r}") from exc
         self.program_names = [fb.name for fb in c.programs.values()]
 

@@ -796,7 +796,7 @@ EXT_SET_POINT_GEN_FEED_VARS = (("Position", "LREAL"), ("Velocity", "LREAL"),
                                ("Axis", "AXIS_REF"))
 
 
-BUILTIN_FBS: dict[str, type] = {
+BUILTIN_FBS: dict[str, type[_Fb]] = {
     cls.__name__: cls
     for cls in (TON, TOF, TP, R_TRIG, F_TRIG, MC_Power, MC_MoveAbsolute, MC_Halt, MC_Home,
                 MC_Reset, MC_ReadActualPosition, MC_ReadAxisError, MC_ExtSetPointGenEnable,

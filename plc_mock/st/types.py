@@ -377,12 +377,14 @@ class StructType(StType):
             if f.offset > pos:
                 parts.append(f"{f.offset - pos}x")
             parts.append(f.type.flat_fmt)
+            assert f.type.size is not None  # layout_fields are the fields with a memory image
             pos = f.offset + f.type.size
         if self.size is not None and self.size > pos:
             parts.append(f"{self.size - pos}x")
         return "".join(parts)
 
     def default(self) -> Any:
+        assert self.cls is not None  # built when the struct's fields are complete
         return self.cls()
 
     @property
@@ -415,6 +417,7 @@ class StructType(StType):
 
         if not isinstance(value, dict):
             raise SymbolError(f"{where}: expected a dict of fields for {self.name}")
+        assert self.cls is not None  # built when the struct's fields are complete
         obj = self.cls()
         for key, item in value.items():
             f = self.by_lower.get(str(key).lower())

@@ -614,6 +614,8 @@ class MockAdsServer(AdsTestServer):
     (in use, not a local address).
     """
 
+    clients: list[AdsClientConnection]  # AdsTestServer's; pyads ships no type information
+
     def __init__(self, handler: PlcAdsHandler, ip_address: str, port: int = ADS_TCP_PORT) -> None:
         super().__init__(handler=handler, ip_address=ip_address, port=port, logging=False)
         self.name = f"ads-server-{ip_address}:{port}"

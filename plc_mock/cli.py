@@ -170,6 +170,7 @@ def serve(recording_path: Path | None, scenario_name: str | None, speed: float, 
     else:
         from plc_mock.scenarios import UnknownScenarioError
 
+        assert scenario_name is not None  # exactly one of the two sources (checked above)
         try:
             feed = TorqueFeed(chunks_of_scenario(scenario_name, seed, hours), loop=loop)
         except UnknownScenarioError as error:

@@ -54,6 +54,13 @@ _VARIANTS = {
 }
 
 
+def _node_id(identifier: int | str, namespace: int = 0) -> ua.NodeId:
+    """``ua.NodeId(identifier, namespace)``. asyncua annotates the fields with its wire
+    types (``ua.Int32``, ``ua.String``, ``ua.Int16``: int and str subclasses that pick the
+    encoding) and takes plain int and str, as its own examples do; mypy would refuse them."""
+    return ua.NodeId(identifier, namespace)  # type: ignore[arg-type]
+
+
 @dataclass(frozen=True)
 class UaObject:
     """A folder or struct node: ``path`` is its node id string, ``parent`` its parent's."""
@@ -147,20 +154,20 @@ class MockOpcUaServer:
         self.namespace_index = index
         snapshot = self._snapshot()
         # One bulk AddNodes call: node by node, 2000 nodes take seconds.
-        items = [_object_item(ua.NodeId("PLC1", index), ua.QualifiedName("PLC1", index),
+        items = [_object_item(_node_id("PLC1", index), ua.QualifiedName("PLC1", index),
                               server.nodes.objects.nodeid, folder=True)]
         root = items[0].RequestedNewNodeId
         for obj in self.objects:
-            parent = root if obj.parent is None else ua.NodeId(obj.parent, index)
-            items.append(_object_item(ua.NodeId(obj.path, index),
+            parent = root if obj.parent is None else _node_id(obj.parent, index)
+            items.append(_object_item(_node_id(obj.path, index),
                                       ua.QualifiedName(obj.browse_name, index), parent,
                                       folder=obj.parent is None))
         node_ids = []
         for leaf in self.leaves:
-            node_id = ua.NodeId(leaf.path, index)
+            node_id = _node_id(leaf.path, index)
             value = ua.Variant(leaf.decode(snapshot[leaf.storage]), leaf.variant_type)
             items.append(_variable_item(node_id, ua.QualifiedName(leaf.browse_name, index),
-                                        ua.NodeId(leaf.parent, index), value, leaf))
+                                        _node_id(leaf.parent, index), value, leaf))
             node_ids.append(node_id)
         for result in await server.iserver.isession.add_nodes(items):
             result.StatusCode.check()
@@ -172,6 +179,7 @@ class MockOpcUaServer:
             # Close the endpoint and its sessions only: the internal server's
             # full stop waits up to 1 s for its clock task, which asyncio.run
             # cancels anyway when this coroutine returns.
+            assert server.bserver is not None  # set by server.start()
             await server.bserver.stop()
 
     async def _refresh(self, server: Server, node_ids: list[ua.NodeId],
@@ -219,9 +227,9 @@ def _object_item(node_id: ua.NodeId, name: ua.QualifiedName, parent: ua.NodeId, 
     item.BrowseName = name
     item.NodeClass = ua.NodeClass.Object
     item.ParentNodeId = parent
-    item.ReferenceTypeId = ua.NodeId(ua.ObjectIds.Organizes if folder
+    item.ReferenceTypeId = _node_id(ua.ObjectIds.Organizes if folder
                                      else ua.ObjectIds.HasComponent)
-    item.TypeDefinition = ua.NodeId(ua.ObjectIds.FolderType if folder
+    item.TypeDefinition = _node_id(ua.ObjectIds.FolderType if folder
                                     else ua.ObjectIds.BaseObjectType)
     attributes = ua.ObjectAttributes()
     attributes.DisplayName = ua.LocalizedText(name.Name)
@@ -237,12 +245,12 @@ def _variable_item(node_id: ua.NodeId, name: ua.QualifiedName, parent: ua.NodeId
     item.BrowseName = name
     item.NodeClass = ua.NodeClass.Variable
     item.ParentNodeId = parent
-    item.ReferenceTypeId = ua.NodeId(ua.ObjectIds.HasComponent)
-    item.TypeDefinition = ua.NodeId(ua.ObjectIds.BaseDataVariableType)
+    item.ReferenceTypeId = _node_id(ua.ObjectIds.HasComponent)
+    item.TypeDefinition = _node_id(ua.ObjectIds.BaseDataVariableType)
     attributes = ua.VariableAttributes()
     attributes.DisplayName = ua.LocalizedText(name.Name)
     attributes.Description = ua.LocalizedText(name.Name)
-    attributes.DataType = ua.NodeId(_DATA_TYPES[leaf.variant_type])
+    attributes.DataType = _node_id(_DATA_TYPES[leaf.variant_type])
     attributes.Value = value
     if leaf.count > 1:
         attributes.ValueRank = ua.ValueRank.OneDimension

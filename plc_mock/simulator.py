@@ -742,7 +742,8 @@ def iter_chunks(
     amplitudes, omegas, phases = _drift_sinusoids(p, rng_drift)
     drift_start = np.sum(amplitudes * np.sin(phases), axis=1)
 
-    turbulence = _Filter(*signal.butter(2, p.turbulence_cutoff_hz, fs=fs), channels=2)
+    turbulence_b, turbulence_a = signal.butter(2, p.turbulence_cutoff_hz, fs=fs)
+    turbulence = _Filter(turbulence_b, turbulence_a, channels=2)
     turbulence_gain = turbulence.unit_variance_gain()
     sway_along = _Filter(*_sway_mode(p.sway_frequency_hz[0], p.sway_damping_ratio, fs))
     sway_cross = _Filter(*_sway_mode(p.sway_frequency_hz[1], p.sway_damping_ratio, fs))

@@ -92,7 +92,8 @@ def parse_header_line(path: Path, line: int, text: str) -> tuple[str, str | None
     if match is None:
         raise RecordingError(path, line, "not a header line ('Key: value') nor a record", text)
     key, value_text = match.group(1).strip(), match.group(2)
-    field = NUMERIC_HEADERS.get(header_key(text))
+    normalised = header_key(text)
+    field = NUMERIC_HEADERS.get(normalised) if normalised is not None else None
     if field is None:
         return key, None, None
     number = _HEADER_NUMBER.match(value_text)
@@ -115,7 +116,8 @@ def parse_record_line(path: Path, line: int, text: str) -> tuple[float, float, f
                         "'starttime: <seconds>s'")
     torque = _one_field(path, line, text, "Data", _DATA_KEY, _DATA,
                         "'Data: (t1, t2, t3, t4)' with 4 numbers")
-    values = (float(time_s[0]), *(float(v) for v in torque))
+    t1, t2, t3, t4 = (float(v) for v in torque)  # _DATA matched exactly 4 numbers
+    values = (float(time_s[0]), t1, t2, t3, t4)
     if not all(math.isfinite(v) for v in values):
         raise RecordingError(path, line, "a value is out of the float range", text)
     return values

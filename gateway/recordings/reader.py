@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import datetime as dt
 import hashlib
+import io
 import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO
 
 import numpy as np
 
@@ -159,7 +159,8 @@ def _grown(array: np.ndarray, used: int, shape: tuple[int, ...]) -> np.ndarray:
     return bigger
 
 
-def _read_header(path: Path, handle: BinaryIO, hasher) -> tuple[dict[str, float], bytes, int]:
+def _read_header(path: Path, handle: io.BufferedReader, hasher
+                 ) -> tuple[dict[str, float], bytes, int]:
     """Header values, the first record line (bytes) and its line number."""
     header: dict[str, float] = {}
     seen_on: dict[str, int] = {}
@@ -186,6 +187,7 @@ def _read_header(path: Path, handle: BinaryIO, hasher) -> tuple[dict[str, float]
                 path, line_number, f"header '{key}' given twice (first on line {seen_on[field]})",
                 text,
             )
+        assert value is not None  # a header that names a field always has its seconds
         header[field], seen_on[field] = value, line_number
     for field, key in (("duration_s", "Tiempo"), ("calibration_s", "Calibracion")):
         if field not in header:
@@ -208,7 +210,7 @@ class _Block:
         return self.buffer[line_start:line_end].tobytes()
 
 
-def _blocks(path: Path, handle: BinaryIO, first_record: bytes, line_number: int, hasher):
+def _blocks(path: Path, handle: io.BufferedReader, first_record: bytes, line_number: int, hasher):
     """Yield the records as ``_Block``s, from ``first_record`` (on line ``line_number``) on.
 
     One buffer is reused (read into, no copies of the text); a line longer
@@ -220,7 +222,7 @@ def _blocks(path: Path, handle: BinaryIO, first_record: bytes, line_number: int,
     filled = len(first_record)
     buffer[:filled] = np.frombuffer(first_record, dtype=np.uint8)
     while True:
-        view = memoryview(buffer)
+        view = buffer.data  # a memoryview of the array
         while filled < capacity:
             got = handle.readinto(view[filled:capacity])
             if not got:
@@ -245,6 +247,7 @@ def _blocks(path: Path, handle: BinaryIO, first_record: bytes, line_number: int,
             continue
         block = _Block(buffer, cut, line_number, False)
         yield block
+        assert block.line_end is not None  # the consumer parsed the block
         line_number += block.line_end.shape[0]
         buffer[: filled - cut] = buffer[cut:filled].copy()
         filled -= cut
@@ -270,7 +273,7 @@ def _parse_block(path: Path, block: _Block) -> tuple[np.ndarray, np.ndarray, np.
     time_s, torque = values.time_s, values.torque
     starts = np.concatenate(([0], values.line_end[:-1] + 1))
 
-    def raw_line(index: int) -> bytes:
+    def raw_line(index: int | np.integer) -> bytes:
         return block.line_bytes(starts[index], values.line_end[index])
 
     last_content = values.line_end.shape[0] - 1  # the file's last non-blank line, if final
@@ -318,6 +321,7 @@ def _check_increasing(
     )
     line = int(record_line[bad])
     index = line - block.first_line
+    assert block.line_end is not None  # parsed before its times are checked
     start = 0 if index == 0 else int(block.line_end[index - 1]) + 1
     text = _lines.decode(block.line_bytes(start, int(block.line_end[index])))
     raise RecordingError(

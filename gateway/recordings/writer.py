@@ -69,11 +69,11 @@ def write_recording(
     n = time_s.shape[0] if time_s.ndim == 1 else -1
     if n < 1:
         raise ValueError(f"time_s must be a non-empty 1-D array, got shape {time_s.shape}")
-    motion = {"Position": position, "Velocity": velocity}
-    for name, values in {"torque": torque, **motion}.items():
+    given = {"Position": position, "Velocity": velocity}
+    for name, values in {"torque": torque, **given}.items():
         if values is not None and np.shape(values) != (n, 4):
             raise ValueError(f"{name} must have shape ({n}, 4), got {np.shape(values)}")
-    motion = {k: np.asarray(v, dtype=np.float64) for k, v in motion.items() if v is not None}
+    motion = {k: np.asarray(v, dtype=np.float64) for k, v in given.items() if v is not None}
     for name, values in {"time_s": time_s, "torque": torque, **motion}.items():
         if not np.all(np.isfinite(values)):
             raise ValueError(f"{name} holds non-finite values (NaN or inf)")

@@ -100,7 +100,7 @@ class Verdict:
             safe=bool(row["safe"]),
             state=DetectorState(int(row["state"])),
             refits=int(row["refits"]),
-            motor_share=tuple(float(v) for v in row["motor_share"]),
+            motor_share=_four(row["motor_share"]),
         )
 
 
@@ -191,6 +191,12 @@ FITTED_ATTRIBUTES: dict[str, str] = {
 }
 
 
+def _four(values: np.ndarray) -> tuple[float, float, float, float]:
+    """One value per motor, as floats."""
+    a, b, c, d = (float(v) for v in values)
+    return a, b, c, d
+
+
 def _run_lengths(mask: np.ndarray, carry: int) -> np.ndarray:
     """Length of the run of True ending at each position (0 where False);
     ``carry`` is the run length before the first position."""
@@ -258,6 +264,8 @@ class Detector:
         self.model_: GmmModel | NormModel | None
         self.roughness_: RoughnessModel | None
         self.onset_: OnsetModel | None
+        self._clean_windows: np.ndarray
+        self.refits_: int
         self._install_fitted(FittedState.unfitted(p))
         # the stream: everything else, rebuilt from the samples
         self.state_ = DetectorState.CALIBRATING
@@ -486,19 +494,22 @@ class Detector:
         """Restart the moving average with the current model's relative
         distances of the last S-1 windows (they are in the past: causal)."""
         p = self.params
-        w = self.model_.window
+        model = self.model_
+        assert model is not None  # called once a model is fitted
+        w = model.window
         recent = self._tail[-(p.S - 1 + w - 1) :] if p.S > 1 else self._tail[:0]
         if p.S == 1:
             self._ma_history = np.zeros(0, dtype=np.int64)
             return
-        distance, _ = self.model_.distances(self.model_.standardise(recent), with_share=False)
-        self._ma_history = quantise(distance / self.model_.threshold)
+        distance, _ = model.distances(model.standardise(recent), with_share=False)
+        self._ma_history = quantise(distance / model.threshold)
 
     def _monitor(self, block: np.ndarray, out: np.ndarray) -> int:
         """Judge a chunk up to and including the first sample that triggers a
         refit; return how many samples were judged."""
         p = self.params
         model = self.model_
+        assert model is not None  # monitoring: a model is fitted
         n = block.shape[0]
         w = model.window
         extended = np.concatenate((self._tail, block))
@@ -626,8 +637,10 @@ class Detector:
         """The onset test's value (step / threshold) for each sample of the
         chunk; 0 until its whole span of history is there and free of bad
         samples (the fault state covers those)."""
-        span = self.onset_.span
-        steps = onset_steps(self.onset_, extended[max(0, extended.shape[0] - n - span + 1) :])
+        onset_model = self.onset_
+        assert onset_model is not None  # called when the onset test is on, once fitted
+        span = onset_model.span
+        steps = onset_steps(onset_model, extended[max(0, extended.shape[0] - n - span + 1) :])
         onset = np.zeros(n)
         onset[n - steps.shape[0] :] = steps
         return np.where(since_bad >= span, onset, 0.0)
@@ -639,11 +652,13 @@ class Detector:
         p = self.params
         length = p.samples(p.calm_window_s)
         average = p.samples(p.calm_average_s)
-        z = self.roughness_.standardise(extended[extended.shape[0] - n - length + 1 :])
-        power = roughness_power(high_pass(z, length), self.roughness_.precision_cholesky)
+        roughness = self.roughness_
+        assert roughness is not None  # the adaptive method, once fitted
+        z = roughness.standardise(extended[extended.shape[0] - n - length + 1 :])
+        power = roughness_power(high_pass(z, length), roughness.precision_cholesky)
         history = np.concatenate((self._rough_history, quantise(power)))
         rough = sliding_mean(history, average)
-        calm = (rough <= self.roughness_.threshold) & ~fault & np.isfinite(power)
+        calm = (rough <= roughness.threshold) & ~fault & np.isfinite(power)
         return _run_lengths(calm, self._calm_run), history
 
     def _keep_clean_windows(self, extended: np.ndarray, n: int, used: int,

@@ -211,7 +211,7 @@ def _gmm_fit(x: np.ndarray, k: int, max_iter: int, reg_covar: float, seed: int) 
     """A seeded fit, memoised on the exact data: evaluating several methods on
     one recording fits the same calibration once (the fit is deterministic,
     so the cache changes no result)."""
-    key = (hashlib.sha1(np.ascontiguousarray(x).view(np.uint8)).digest(), x.shape, k,
+    key = (hashlib.sha1(np.ascontiguousarray(x).view(np.uint8).data).digest(), x.shape, k,
            max_iter, reg_covar, seed)
     cached = _FIT_CACHE.get(key)
     if cached is not None:
@@ -285,6 +285,7 @@ def fit_gmm(
             best = gmm
         elif greedy:
             break
+    assert best is not None  # k = 1 always fits: n >= 5 * dim windows
     model = GmmModel(
         center=center,
         scale=scale,
@@ -488,9 +489,9 @@ def fit_roughness(torque: np.ndarray, calm_window: int, calm_average: int, facto
     # the roughness is a mean of ``calm_average`` powers: its variance with
     # the powers' autocorrelation included, at its upper confidence bound,
     # then a scaled chi-square with the same mean and variance (Satterthwaite)
-    variance, effective = filtered_noise_covariance(
+    covariance, effective = filtered_noise_covariance(
         power, np.full(calm_average, 1.0 / calm_average), min_lag=calm_average)
-    variance = float(variance[0, 0]) * variance_upper_bound_factor(effective)
+    variance = float(covariance[0, 0]) * variance_upper_bound_factor(effective)
     mean = float(power.mean())
     dof = 2.0 * mean * mean / max(variance, 1e-12 * mean * mean)
     # the whitening itself is estimated from the calibration: on fresh calm

@@ -38,7 +38,9 @@ import stat
 import typing
 import zipfile
 import zlib
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -84,9 +86,10 @@ class _Refused(Exception):
 def _part_classes() -> dict[str, dict[str, type]]:
     """For each FittedState field that holds a sub-model: the classes it may hold, by name."""
     hints = typing.get_type_hints(FittedState)
-    parts = {}
+    parts: dict[str, dict[str, type]] = {}
     for field in dataclasses.fields(FittedState):
-        classes = [c for c in typing.get_args(hints[field.name]) if dataclasses.is_dataclass(c)]
+        classes = [c for c in typing.get_args(hints[field.name])
+                   if isinstance(c, type) and dataclasses.is_dataclass(c)]
         if classes:
             parts[field.name] = {c.__name__: c for c in classes}
     return parts
@@ -130,7 +133,8 @@ def save_detector(detector: Detector, path: str | Path, *, own_directory: bool =
     arrays["stream.rough_history"] = detector._rough_history
     arrays["stream.counters"] = np.array([getattr(detector, n) for n in _COUNTERS], np.int64)
     with atomic_write(path, own_directory=own_directory) as handle:
-        np.savez(handle, **arrays)
+        # numpy's stub types **kwds as if a member could be named allow_pickle (none is)
+        np.savez(handle, **arrays)  # type: ignore[arg-type]
 
 
 # --------------------------------------------------------------------------- loading
@@ -294,7 +298,7 @@ def _load(members: _Members, wanted: DetectorParams | None, resume: bool, refit:
 
 def _fitted_state(members: _Members, parts: dict[str, dict[str, type]],
                   params: DetectorParams, limit: int) -> FittedState:
-    values: dict[str, object] = {}
+    values: dict[str, Any] = {}  # each one checked as it is read
     hints = typing.get_type_hints(FittedState)
     for field in dataclasses.fields(FittedState):
         name = field.name
@@ -452,8 +456,9 @@ def _check_onset(model: OnsetModel, p: DetectorParams, prefix: str) -> None:
                f"max(onset_threshold, sqrt({k}))")
 
 
-_CHECKS = {GmmModel: _check_gmm, NormModel: _check_norm, RoughnessModel: _check_roughness,
-           OnsetModel: _check_onset}
+_CHECKS: dict[type, Callable[[Any, DetectorParams, str], None]] = {
+    GmmModel: _check_gmm, NormModel: _check_norm, RoughnessModel: _check_roughness,
+    OnsetModel: _check_onset}
 
 
 def _check_clean_windows(windows: np.ndarray, p: DetectorParams) -> None:

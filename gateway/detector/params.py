@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 __all__ = [
     "METHODS",
@@ -170,7 +171,8 @@ class DetectorParams:
 
 
 _FIELDS = {f.name: f for f in dataclasses.fields(DetectorParams)}
-_KINDS: dict[str, type] = {name: {"int": int, "float": float, "str": str}[f.type]
+# f.type is the annotation's text (postponed annotations)
+_KINDS: dict[str, type] = {name: {"int": int, "float": float, "str": str}[str(f.type)]
                            for name, f in _FIELDS.items()}
 
 #: Per-method defaults that differ from the dataclass defaults. The adaptive
@@ -221,8 +223,8 @@ def params_for(method: str, **overrides: object) -> DetectorParams:
         raise ValueError(
             f"unknown detector parameter(s) {', '.join(unknown)}; known: {', '.join(PARAMETERS)}"
         )
-    values = {**_METHOD_DEFAULTS[method], **overrides, "method": method}
-    return DetectorParams(**values)
+    values: dict[str, Any] = {**_METHOD_DEFAULTS[method], **overrides, "method": method}
+    return DetectorParams(**values)  # checks every value (__post_init__)
 
 
 def parse_assignment(text: str) -> tuple[str, object]:

@@ -16,9 +16,14 @@ import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 import numpy as np
+
+if TYPE_CHECKING:  # imported where they are used, so --help stays fast
+    from gateway.detector.params import ParamValue
+    from gateway.scoring import Score
 
 __all__ = ["MethodResult", "evaluate_recording", "evaluation_json", "evaluate_command"]
 
@@ -35,7 +40,7 @@ class MethodResult:
     relative_distance: np.ndarray  # float, one per sample (NaN while calibrating)
     refit_indices: tuple[int, ...]  # samples whose verdict triggered a model update
     wall_s: float  # detector + scoring time
-    score: object | None  # gateway.scoring.Score, None without labels
+    score: Score | None  # None without labels
     intervals: tuple[tuple[float, float], ...]  # closed flagged intervals, s
     fault: str | None  # calibration error, if any
 
@@ -46,7 +51,7 @@ def evaluate_recording(
     calibration_s: float,
     labels: Sequence[tuple[float, float]] | None,
     methods: Sequence[str],
-    overrides: dict[str, object] | None = None,
+    overrides: dict[str, ParamValue] | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> list[MethodResult]:
     """Run each of ``methods`` over ``torque`` and score it against ``labels``.
@@ -142,7 +147,8 @@ def table(results: Sequence[MethodResult]) -> str:
         else:
             detected = [e for e in s.events if e.detected]
             events = f"{len(detected)}/{len(s.events)}"
-            latency = _fmt(max((e.latency_s for e in detected), default=None), 2)
+            latency = _fmt(max((e.latency_s for e in detected if e.latency_s is not None),
+                               default=None), 2)
             tp, tn, fa = _fmt(s.tp_pct, 2), _fmt(s.tn_pct, 2), _fmt(s.false_alarms_per_hour, 2)
         rows.append((r.method, tp, tn, events, latency, fa, str(len(r.refit_indices)),
                      f"{r.wall_s:.3f}"))
@@ -242,7 +248,7 @@ class _EvaluateCommand(click.Command):
 @click.option("--no-cache", is_flag=True, help="Parse the recording text even if a parsed copy "
               "is cached.")
 def evaluate_command(recording: Path, labels: Path | None, methods: tuple[str, ...],
-                     assignments: tuple[tuple[str, object], ...], json_out: str | None,
+                     assignments: tuple[tuple[str, ParamValue], ...], json_out: str | None,
                      plot_out: Path | None, no_cache: bool) -> None:
     """Run detector methods over a recording (REC.csv) and score them against
     the true anomaly intervals: TP %, TN %, events, latency, false alarms per

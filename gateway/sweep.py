@@ -30,11 +30,12 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import click
 
 if TYPE_CHECKING:  # the reader pulls in numpy: imported where a task runs, not for --help
+    from gateway.detector.params import ParamValue
     from gateway.recordings import Recording
 
 _Labels = list[tuple[float, float]]
@@ -78,8 +79,8 @@ class SweepResult:
     """
 
     recording: str
-    params: Mapping[str, object]
-    scores: Mapping[str, object]
+    params: Mapping[str, ParamValue]
+    scores: Mapping[str, Any]  # evaluate's JSON entry
     fault: str | None = None
 
     def as_json(self) -> dict:
@@ -89,8 +90,8 @@ class SweepResult:
         return row
 
 
-def parse_grid(specs: Sequence[str], fixed: Mapping[str, object] | None = None
-               ) -> list[dict[str, object]]:
+def parse_grid(specs: Sequence[str], fixed: Mapping[str, ParamValue] | None = None
+               ) -> list[dict[str, ParamValue]]:
     """The grid points of ``--param NAME=V1,V2,...`` specs, in order.
 
     The grid is the cartesian product of the lists, the last spec varying
@@ -104,7 +105,7 @@ def parse_grid(specs: Sequence[str], fixed: Mapping[str, object] | None = None
     from gateway.detector import parse_assignment
 
     fixed = dict(fixed or {})
-    axes: dict[str, list[object]] = {}
+    axes: dict[str, list[ParamValue]] = {}
     for spec in specs:
         name, sep, raw = spec.partition("=")
         name = name.strip()
@@ -130,7 +131,7 @@ def parse_grid(specs: Sequence[str], fixed: Mapping[str, object] | None = None
             for combo in itertools.product(*axes.values())]
 
 
-def slowest_first(grid: Sequence[Mapping[str, object]]) -> list[int]:
+def slowest_first(grid: Sequence[Mapping[str, ParamValue]]) -> list[int]:
     """Indices of ``grid``, the points expected to take longest first.
 
     The expectation is the window length ``M`` (the GMM's dimension is 4 M;
@@ -191,7 +192,7 @@ def _forget_last_read() -> None:
     _last_read = None
 
 
-def evaluate_points(recording: str, method: str, points: Sequence[Mapping[str, object]],
+def evaluate_points(recording: str, method: str, points: Sequence[Mapping[str, ParamValue]],
                     use_cache: bool = True) -> list[SweepResult]:
     """Evaluate ``method`` at each of ``points`` on one recording (a Dask task).
 
@@ -218,7 +219,7 @@ def evaluate_points(recording: str, method: str, points: Sequence[Mapping[str, o
     return results
 
 
-def sweep(client, recordings: Sequence[str], grid: Sequence[Mapping[str, object]],
+def sweep(client, recordings: Sequence[str], grid: Sequence[Mapping[str, ParamValue]],
           method: str, *, points_per_task: int = 1, use_cache: bool = True,
           on_done: Callable[[int], None] | None = None) -> list[SweepResult]:
     """Run every grid point on every recording as Dask tasks on ``client``.

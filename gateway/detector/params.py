@@ -170,6 +170,7 @@ class DetectorParams:
         return dataclasses.asdict(self)
 
 
+ParamValue = int | float | str  # a detector parameter's value, of its field's kind
 _FIELDS = {f.name: f for f in dataclasses.fields(DetectorParams)}
 # f.type is the annotation's text (postponed annotations)
 _KINDS: dict[str, type] = {name: {"int": int, "float": float, "str": str}[str(f.type)]
@@ -177,7 +178,7 @@ _KINDS: dict[str, type] = {name: {"int": int, "float": float, "str": str}[str(f.
 
 #: Per-method defaults that differ from the dataclass defaults. The adaptive
 #: values are justified in docs/DETECTOR.md.
-_METHOD_DEFAULTS: dict[str, dict[str, object]] = {
+_METHOD_DEFAULTS: dict[str, dict[str, ParamValue]] = {
     "adaptive": {"threshold_mode": "held-out", "fast_S": 25, "onset_threshold": 5.0},
     "paper": {},
     "no-update": {},
@@ -194,7 +195,8 @@ def _help_line(name: str) -> str:
 
 
 #: Every field's default (before a method's own defaults, :func:`params_for`).
-DEFAULTS: dict[str, object] = {name: spec.default for name, spec in _FIELDS.items()}
+# (a dataclass keeps each field's default as a class attribute)
+DEFAULTS: dict[str, ParamValue] = {name: getattr(DetectorParams, name) for name in _FIELDS}
 
 #: The tunable parameters (``--set`` / ``--param`` / ``[detector.params]`` names), each
 #: with one line of help, its default(s) and bounds, in declaration order.
@@ -227,7 +229,7 @@ def params_for(method: str, **overrides: object) -> DetectorParams:
     return DetectorParams(**values)  # checks every value (__post_init__)
 
 
-def parse_assignment(text: str) -> tuple[str, object]:
+def parse_assignment(text: str) -> tuple[str, ParamValue]:
     """Parse ``NAME=VALUE`` into a typed pair, checked against DetectorParams.
 
     Raises ValueError saying what is wrong (no '=', unknown name, bad type).
@@ -244,7 +246,7 @@ def parse_assignment(text: str) -> tuple[str, object]:
             number = float(raw)
             if not number.is_integer():
                 raise ValueError
-            value: object = int(number)
+            value: ParamValue = int(number)
         elif kind == "float":
             value = float(raw)
         else:

@@ -35,7 +35,7 @@ import stat
 import sys
 import tomllib
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
 from urllib.parse import urlparse
 
 from pydantic import (
@@ -49,8 +49,9 @@ from pydantic import (
     field_validator,
     model_validator,
 )
+from pydantic_core import ErrorDetails
 
-from gateway.detector.params import DEFAULT_METHOD, DEFAULTS, METHODS, check_value
+from gateway.detector.params import DEFAULT_METHOD, METHODS, DetectorParams, check_value
 
 __all__ = [
     "ConfigError",
@@ -71,7 +72,8 @@ __all__ = [
 
 #: OPC-UA security policies the gateway may offer, always with SignAndEncrypt.
 #: Basic128Rsa15 and Basic256 are deprecated by the OPC Foundation and refused.
-SECURITY_POLICIES = ("Basic256Sha256", "Aes256_Sha256_RsaPss", "Aes128_Sha256_RsaOaep")
+SecurityPolicy = Literal["Basic256Sha256", "Aes256_Sha256_RsaPss", "Aes128_Sha256_RsaOaep"]
+SECURITY_POLICIES: tuple[str, ...] = get_args(SecurityPolicy)
 
 _logger = logging.getLogger(__name__)
 
@@ -296,7 +298,7 @@ class OpcUaConfig(_Section):
     application_uri: Annotated[str, Field(pattern=r"^urn:\S+$")] = "urn:cdpr-gateway:server"
     #: true: also offer SecurityPolicy None with anonymous, read-only access (demo/tests only).
     allow_insecure_read: bool = False
-    security_policies: tuple[Literal[SECURITY_POLICIES], ...] = (
+    security_policies: tuple[SecurityPolicy, ...] = (
         "Basic256Sha256",
         "Aes256_Sha256_RsaPss",
     )
@@ -370,12 +372,12 @@ class DetectorConfig(_Section):
     (:class:`gateway.detector.DetectorParams`); this only says where they go in the file."""
 
     method: Literal[METHODS] = DEFAULT_METHOD  # type: ignore[valid-type]
-    M: int = DEFAULTS["M"]
-    S: int = DEFAULTS["S"]
-    gamma: FiniteFloat = DEFAULTS["gamma"]
-    K_max: int = DEFAULTS["K_max"]
+    M: int = DetectorParams.M
+    S: int = DetectorParams.S
+    gamma: FiniteFloat = DetectorParams.gamma
+    K_max: int = DetectorParams.K_max
     #: C of the paper, in seconds of anomaly-free data at a stop never seen before.
-    calibration_s: FiniteFloat = DEFAULTS["calibration_s"]
+    calibration_s: FiniteFloat = DetectorParams.calibration_s
     #: The other parameters of the chosen method (``[detector.params]``), each checked
     #: here against the detector's table: name, type and bounds.
     params: dict[Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")], ParamValue] = {}
@@ -383,6 +385,7 @@ class DetectorConfig(_Section):
     @field_validator("M", "S", "gamma", "K_max", "calibration_s")
     @classmethod
     def _in_bounds(cls, value: Any, info: ValidationInfo) -> Any:
+        assert info.field_name is not None  # set for a field validator
         check_value(info.field_name, value)
         return value
 
@@ -509,7 +512,7 @@ def _dotted(loc: tuple[int | str, ...]) -> str:
     return key
 
 
-def _reason(error: dict[str, Any]) -> str:
+def _reason(error: ErrorDetails) -> str:
     if error["type"] == "extra_forbidden":
         return "unknown key (see docs/CONFIG.md for the keys this section takes)"
     message = str(error["msg"])

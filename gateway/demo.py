@@ -36,8 +36,12 @@ import time
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
+
+if TYPE_CHECKING:  # numpy is imported where it is used, so --help stays fast
+    import numpy as np
 
 DEMO_SCENARIO = "gust-cycles"
 DEMO_HOURS = 0.05  # 180 s of PLC time: calibration, two gusts of ~28 s, calm after each
@@ -184,6 +188,7 @@ class _Timeline:
 
     def _print_verdict(self) -> None:
         v = self._pending
+        assert v is not None  # called with a verdict change pending
         text = self._verdict_text(v)
         if self._flips:
             text += f"  (after {self._flips} brief flip(s) at the threshold)"
@@ -259,6 +264,7 @@ def _start_mock(recording: Path, speed: float, log: Path) -> subprocess.Popen:
     lines: list[str] = []
 
     def pump() -> None:
+        assert mock.stdout is not None  # stdout=PIPE
         for line in mock.stdout:
             lines.append(line.rstrip())
             if line.startswith("READY"):
@@ -271,7 +277,7 @@ def _start_mock(recording: Path, speed: float, log: Path) -> subprocess.Popen:
     return mock
 
 
-def _flags_per_sample(views: list[_View], n: int) -> tuple[list, object]:
+def _flags_per_sample(views: list[_View], n: int) -> tuple[np.ndarray, int]:
     """The anomaly flag of every sample as the PLC saw it: each observed verdict covers
     the samples after the previous one observed up to its nEvaluatedSeq."""
     import numpy as np

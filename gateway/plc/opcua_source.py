@@ -30,6 +30,7 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import AsyncIterator
+from typing import Any
 
 import numpy as np
 from asyncua import Client, ua
@@ -64,7 +65,7 @@ class _LatestValues:
 
     def __init__(self, names: dict[ua.NodeId, str]) -> None:
         self._names = names
-        self.values: dict[str, object] = {}
+        self.values: dict[str, Any] = {}  # as the server sent them
         self.changed = asyncio.Event()
 
     def datachange_notification(self, node, value, _data) -> None:
@@ -117,7 +118,9 @@ class OpcUaSource:
         return max(0.0, self._retry_at_s - time.monotonic())
 
     def _node(self, path: str) -> ua.NodeId:
-        return ua.NodeId(path, self._namespace_index)
+        # asyncua annotates NodeId with its wire types (ua.String, ua.Int16: str and int
+        # subclasses that pick the encoding); it takes plain str and int
+        return ua.NodeId(path, self._namespace_index)  # type: ignore[arg-type]
 
     async def _connect(self) -> None:
         if self._client is not None:
@@ -139,7 +142,9 @@ class OpcUaSource:
             names = {self._node(name): name for name in (SAMPLE_COUNT, AT_STOP, STOP_ID)}
             latest = _LatestValues(names)
             subscription = await client.create_subscription(self.poll_interval_s * 1000, latest)
-            results = await subscription.subscribe_data_change(
+            # asyncua types sampling_interval as its wire type ua.Duration (a float
+            # subclass); it takes a plain float, as its own examples do
+            results = await subscription.subscribe_data_change(  # type: ignore[call-overload]
                 [client.get_node(node_id) for node_id in names],
                 sampling_interval=self.poll_interval_s * 1000 / 2,
             )
@@ -213,8 +218,8 @@ class OpcUaSource:
         """Ring slots of the samples the tracker will want, plus our last delivered one
         (the tracker compares its time stamp to notice a PLC restart)."""
         next_seq = self._tracker.next_seq
-        new = None if next_seq is None else (count - next_seq) % UDINT_MODULUS
-        if new is None or new >= _HALF_RANGE:  # first poll, or a restart
+        if next_seq is None or (new := (count - next_seq) % UDINT_MODULUS) >= _HALF_RANGE:
+            # first poll, or a restart
             first, n = count - min(count, RING_LENGTH), min(count, RING_LENGTH)
         elif new >= RING_LENGTH:  # overrun: the newest full ring
             first, n = count - RING_LENGTH, RING_LENGTH

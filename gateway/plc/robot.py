@@ -35,8 +35,10 @@ class RobotLink:
 
 def robot_link(robot: RobotConfig) -> RobotLink:
     """The source and sink of ``robot`` (nothing is connected until first used)."""
+    assert robot.ams_net_id is not None  # RobotConfig fills it in (ip.1.1)
     ads = AdsLink(robot.ams_net_id, robot.ip, robot.ams_port)
     if robot.source == "opcua":
+        assert robot.opcua_endpoint is not None  # RobotConfig requires it for source opcua
         source: AdsSource | OpcUaSource = OpcUaSource(robot.opcua_endpoint, robot.poll_interval_s)
     else:
         source = AdsSource(ads, robot.poll_interval_s)

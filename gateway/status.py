@@ -14,14 +14,21 @@ The default status is the safe one: OFFLINE, not safe to proceed.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 from enum import IntEnum
 
-__all__ = ["DetectorState", "RobotStatus"]
+__all__ = ["DetectorState", "RobotStatus", "per_motor"]
 
 _UINT16_MAX = 0xFFFF
 _UINT32_MAX = 0xFFFF_FFFF
 _UINT64_MAX = 0xFFFF_FFFF_FFFF_FFFF
+
+
+def per_motor(values: Iterable[float]) -> tuple[float, float, float, float]:
+    """One value per motor (four), as floats; ValueError for another count."""
+    first, second, third, fourth = (float(v) for v in values)
+    return first, second, third, fourth
 
 
 class DetectorState(IntEnum):

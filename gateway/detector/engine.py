@@ -50,7 +50,7 @@ from gateway.detector.model import (
     windows,
 )
 from gateway.detector.params import DetectorParams
-from gateway.status import DetectorState
+from gateway.status import DetectorState, per_motor
 
 __all__ = [
     "DetectorState",
@@ -100,7 +100,7 @@ class Verdict:
             safe=bool(row["safe"]),
             state=DetectorState(int(row["state"])),
             refits=int(row["refits"]),
-            motor_share=_four(row["motor_share"]),
+            motor_share=per_motor(row["motor_share"]),
         )
 
 
@@ -189,12 +189,6 @@ FITTED_ATTRIBUTES: dict[str, str] = {
     "clean_windows": "_clean_windows",
     "refits": "refits_",
 }
-
-
-def _four(values: np.ndarray) -> tuple[float, float, float, float]:
-    """One value per motor, as floats."""
-    a, b, c, d = (float(v) for v in values)
-    return a, b, c, d
 
 
 def _run_lengths(mask: np.ndarray, carry: int) -> np.ndarray:

@@ -77,7 +77,7 @@ from gateway.detector import (
 )
 from gateway.detector._threads import limit_blas_threads_for_process
 from gateway.plc.stream import Gap, LinkDown, LinkUp, SampleBatch, SourceEvent
-from gateway.status import DetectorState, RobotStatus
+from gateway.status import DetectorState, RobotStatus, per_motor
 
 __all__ = [
     "MEDIAN_RATIO_BAND",
@@ -518,6 +518,7 @@ class RobotPipeline:
         """A Recalibrate at this stop: fit once the current model has found the last C
         samples calm by every test (they are the calibration data), else count down."""
         job = stop.recalibration
+        assert job is not None  # called while a Recalibrate is under way
         if job.future is not None:
             job.waiting.append(judged)  # judged by the old model; the new one catches up
             return
@@ -556,6 +557,7 @@ class RobotPipeline:
     def _start_recalibrated_model(self, stop: _Stop) -> None:
         """The Recalibrate's fit is back: put the new model on probation, keep the old."""
         job, stop.recalibration = stop.recalibration, None
+        assert job is not None and job.future is not None  # called when its fit is done
         try:
             new = job.future.result()
         except Exception as error:  # a broken worker process: the old model stays
@@ -697,6 +699,7 @@ class RobotPipeline:
         except Exception as error:  # a broken worker process: fit here instead
             _log.error("event=calibration_worker_failed robot=%s stop=%d error=%r "
                        "action=fit_in_process", self.robot, stop.stop_id, repr(error))
+            assert stop.calibration_data is not None  # kept until the fit is installed
             stop.detector = calibrated_detector(self.params, stop.calibration_data)
         self.samples_processed += needed
         if stop.detector.model_ is not None and stop.detector.fault_ is None:
@@ -810,6 +813,7 @@ class RobotPipeline:
             if future is None or not future.done():
                 continue
             request, stop.refit_future, stop.refit_request = stop.refit_request, None, None
+            assert request is not None  # a refit future always has its request
             try:
                 model: GmmModel = future.result()
                 bound = (REFIT_THRESHOLD_BOUND * stop.reference_threshold
@@ -897,7 +901,7 @@ class RobotPipeline:
             relative_distance=float(last["relative_distance"]),
             state=state,
             stop_id=stop.stop_id,
-            motor_contribution=tuple(float(v) for v in last["motor_share"]),
+            motor_contribution=per_motor(last["motor_share"]),
             **self._counters(),
         )
         # The sample that changed the verdict: the first row that differs from it.

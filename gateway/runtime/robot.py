@@ -189,6 +189,7 @@ class RobotRuntime:
     def _poll_judge_write(self, stop: threading.Event) -> None:
         """Poll, judge and write on schedule until ``stop`` is set (the link's worker)."""
         source, ads = self.link.source, self.link.ads
+        assert isinstance(source, AdsSource)  # the ADS job runs for an ADS source only
         schedule = PollSchedule(self.config.poll_interval_s, ads.seconds_until_retry,
                                 lambda: ads.reconnects)
         while True:
@@ -367,6 +368,7 @@ class RobotRuntime:
 
     def _emit(self, status: RobotStatus, record: GatewayStatusRecord | None) -> None:
         """Hand ``status`` to the event loop's publisher (from any thread, in order)."""
+        assert self._loop is not None and self._outbox is not None  # set by run()
         self._loop.call_soon_threadsafe(self._outbox.put_nowait, (status, record))
 
     def _evidence_fresh(self, output: PipelineOutput) -> bool:
@@ -378,7 +380,8 @@ class RobotRuntime:
             self.sample_period_s
 
     def _observe_latency(self, output: PipelineOutput, written_s: float) -> None:
-        if output.newest_seq is not None and output is not self._observed:
+        if (output.newest_seq is not None and output.read_monotonic_s is not None
+                and output is not self._observed):
             self._observed = output
             self.metrics.sample_to_write.labels(self.name).observe(
                 written_s - output.read_monotonic_s)
@@ -386,7 +389,8 @@ class RobotRuntime:
         if change is None:
             return
         age_ms = "none"
-        if change.cause_seq is not None and change.read_monotonic_s is not None:
+        if (change.cause_seq is not None and change.newest_seq is not None
+                and change.read_monotonic_s is not None):
             age_s = ((change.newest_seq - change.cause_seq) % 2**32 * self.sample_period_s
                      + written_s - change.read_monotonic_s)
             self.metrics.verdict_change_latency.labels(self.name).observe(age_s)
@@ -400,6 +404,7 @@ class RobotRuntime:
     # ------------------------------------------------------------ the event loop
     async def _publisher(self) -> None:
         while True:
+            assert self._outbox is not None  # set by run()
             status, record = await self._outbox.get()
             await self._publish(status, record)
 

@@ -238,6 +238,7 @@ class FlagServerProcess:
         level = logging.getLevelName(logging.getLogger().getEffectiveLevel())
         child.send(_Setup(self.config, self.robot_names, self._stale_after_s, level))
         try:
+            assert process.stdout is not None  # stdout=PIPE
             reply = await asyncio.wait_for(_read_frame(process.stdout), _START_TIMEOUT_S)
         except TimeoutError:
             reply = ("failed", f"the OPC-UA process did not start within {_START_TIMEOUT_S:g} s")
@@ -255,7 +256,9 @@ class FlagServerProcess:
 
     async def _serve_calls(self, child: _Child) -> None:
         """Answer the child's Recalibrate calls and take its counts until its stdout closes."""
-        while (message := await _read_frame(child.process.stdout)) is not None:
+        stdout = child.process.stdout
+        assert stdout is not None  # stdout=PIPE
+        while (message := await _read_frame(stdout)) is not None:
             if message[0] == "count":
                 _, counter, labels = message
                 if self._metrics is not None and counter in _RELAYED_COUNTERS:
@@ -280,6 +283,7 @@ class FlagServerProcess:
         delay_s = _RESTART_DELAYS_S[0]
         while True:
             child = self._child
+            assert child is not None  # supervised while a child runs
             returncode = await child.process.wait()
             await self._end(child, graceful=False)
             self._child = None

@@ -69,6 +69,7 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.x509.oid import ExtendedKeyUsageOID
 
 from gateway.config import OpcUaConfig, exposed_secret, hash_password, verify_password
+from gateway.opcua import uatypes
 from gateway.opcua.limits import (
     LOGIN_ATTEMPT,
     GuardedBinaryServer,
@@ -134,7 +135,7 @@ def node_id_string(robot_name: str, name: str = "") -> str:
 
 
 def _request_ids(*object_ids: int) -> frozenset[ua.NodeId]:
-    return frozenset(ua.NodeId(i) for i in object_ids)
+    return frozenset(uatypes.node_id(i) for i in object_ids)
 
 
 _WRITE_AND_CALL = _request_ids(
@@ -143,7 +144,7 @@ _WRITE_AND_CALL = _request_ids(
     ua.ObjectIds.HistoryReadRequest_Encoding_DefaultBinary,
 )
 #: Session handling, read, browse and subscribe; asyncua's "user" set minus writes and calls.
-_VIEWER_REQUESTS = frozenset(ua.NodeId(i) for i in USER_TYPES) - _WRITE_AND_CALL
+_VIEWER_REQUESTS = frozenset(uatypes.node_id(i) for i in USER_TYPES) - _WRITE_AND_CALL
 _CALL_REQUEST = _request_ids(ua.ObjectIds.CallRequest_Encoding_DefaultBinary)
 _OPERATOR_REQUESTS = _VIEWER_REQUESTS | _CALL_REQUEST
 
@@ -370,12 +371,12 @@ def _ensure_server_certificate(config: OpcUaConfig) -> None:
         raise FlagServerError(f"opcua.private_key {key_path}: {exposed}")
     try:
         cert = x509.load_der_x509_certificate(cert_path.read_bytes())
-        key = serialization.load_pem_private_key(key_path.read_bytes(), password=None)
+        private_key = serialization.load_pem_private_key(key_path.read_bytes(), password=None)
     except (OSError, ValueError) as exc:
         raise FlagServerError(
             f"cannot load the server certificate or key ({cert_path}, {key_path}): {exc}"
         ) from exc
-    if cert.public_key().public_numbers() != key.public_key().public_numbers():  # type: ignore[union-attr]
+    if cert.public_key().public_numbers() != private_key.public_key().public_numbers():  # type: ignore[union-attr]
         raise FlagServerError(
             f"opcua.private_key {key_path} does not belong to opcua.certificate {cert_path}"
         )
@@ -463,7 +464,7 @@ async def _refuse_every_certificate(cert: x509.Certificate, app: ua.ApplicationD
 # --------------------------------------------------------------------------- server
 
 _RECALIBRATE_RESULT = ua.Argument(
-    Name="Result", DataType=ua.NodeId(ua.ObjectIds.String), ValueRank=-1,
+    Name="Result", DataType=uatypes.node_id(ua.ObjectIds.String), ValueRank=-1,
     Description=ua.LocalizedText("accepted: ..., deferred: ... (Good) or refused: ... (Bad)"))
 
 
@@ -581,7 +582,9 @@ class FlagServer:
         if config.allow_insecure_read:
             policies.append(ua.SecurityPolicyType.NoSecurity)
             tokens.append(ua.AnonymousIdentityToken)
-        server.set_security_policy(policies, permission_ruleset=_RoleRuleset(
+        # asyncua annotates permission_ruleset as its SimpleRoleRuleset; it takes any
+        # PermissionRuleset (the base class it calls)
+        server.set_security_policy(policies, permission_ruleset=_RoleRuleset(  # type: ignore[arg-type]
             read_only=False, max_items=config.max_nodes_per_request))
         server.set_identity_tokens(tokens)
         if secure:
@@ -635,19 +638,19 @@ class FlagServer:
     async def _build_address_space(self, server: Server) -> None:
         idx = self._namespace_index
         root = await server.nodes.objects.add_folder(
-            ua.NodeId("CDPR", idx), ua.QualifiedName("CDPR", idx)
+            uatypes.node_id("CDPR", idx), ua.QualifiedName("CDPR", idx)
         )
         for robot in self.robot_names:
             robot_node = await root.add_object(
-                ua.NodeId(f"CDPR.{robot}", idx), ua.QualifiedName(robot, idx)
+                uatypes.node_id(f"CDPR.{robot}", idx), ua.QualifiedName(robot, idx)
             )
             detector = await robot_node.add_object(
-                ua.NodeId(node_id_string(robot), idx), ua.QualifiedName("Detector", idx)
+                uatypes.node_id(node_id_string(robot), idx), ua.QualifiedName("Detector", idx)
             )
             writes = []
             initial = RobotStatus()
             for name, (field, vtype, length) in VARIABLES.items():
-                node_id = ua.NodeId(node_id_string(robot, name), idx)
+                node_id = uatypes.node_id(node_id_string(robot, name), idx)
                 await detector.add_variable(
                     node_id, ua.QualifiedName(name, idx), self._value(initial, field), vtype
                 )
@@ -663,7 +666,7 @@ class FlagServer:
                 writes.append((node_id, field, vtype))
             self._writes[robot] = writes
             await detector.add_method(
-                ua.NodeId(node_id_string(robot, "Recalibrate"), idx),
+                uatypes.node_id(node_id_string(robot, "Recalibrate"), idx),
                 ua.QualifiedName("Recalibrate", idx),
                 self._recalibrate_handler(robot),
                 [],
@@ -681,7 +684,7 @@ class FlagServer:
                 _logger.warning("OPC-UA: Recalibrate of %s by user %s refused: %s", robot, user,
                                 error)
                 return ua.CallMethodResult(
-                    StatusCode=ua.StatusCode(ua.StatusCodes.BadInvalidState),
+                    StatusCode=uatypes.status_code(ua.StatusCodes.BadInvalidState),
                     OutputArguments=[ua.Variant(f"refused: {error}", ua.VariantType.String)])
             _logger.warning("OPC-UA: Recalibrate of %s by user %s: %s", robot, user, text)
             return [ua.Variant(text, ua.VariantType.String)]
@@ -722,7 +725,9 @@ class FlagServer:
             value = self._value(status, field)
             if previous is not None and _same(value, self._value(previous, field)):
                 continue
-            data = ua.DataValue(ua.Variant(value, vtype), SourceTimestamp=now, ServerTimestamp=now)
+            # asyncua annotates the time stamps with its wire type ua.DateTime; it takes a datetime
+            data = ua.DataValue(ua.Variant(value, vtype),
+                                SourceTimestamp=now, ServerTimestamp=now)  # type: ignore[arg-type]
             result = await aspace.write_attribute_value(node_id, ua.AttributeIds.Value, data)
             if not result.is_good():  # a type slip here is a bug, not a runtime condition
                 raise FlagServerError(f"publishing {node_id.to_string()} failed: {result.name}")

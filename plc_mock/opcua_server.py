@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 from asyncua import Server, ua
 
+from gateway.opcua import uatypes
 from plc_mock.ads_server import PlcMemory
 
 __all__ = ["NAMESPACE_URI", "MockOpcUaServer", "UaLeaf", "UaObject", "nodes_from_memory"]
@@ -53,12 +54,6 @@ _VARIANTS = {
     "d": ua.VariantType.Double,
 }
 
-
-def _node_id(identifier: int | str, namespace: int = 0) -> ua.NodeId:
-    """``ua.NodeId(identifier, namespace)``. asyncua annotates the fields with its wire
-    types (``ua.Int32``, ``ua.String``, ``ua.Int16``: int and str subclasses that pick the
-    encoding) and takes plain int and str, as its own examples do; mypy would refuse them."""
-    return ua.NodeId(identifier, namespace)  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True)
@@ -154,20 +149,20 @@ class MockOpcUaServer:
         self.namespace_index = index
         snapshot = self._snapshot()
         # One bulk AddNodes call: node by node, 2000 nodes take seconds.
-        items = [_object_item(_node_id("PLC1", index), ua.QualifiedName("PLC1", index),
+        items = [_object_item(uatypes.node_id("PLC1", index), ua.QualifiedName("PLC1", index),
                               server.nodes.objects.nodeid, folder=True)]
         root = items[0].RequestedNewNodeId
         for obj in self.objects:
-            parent = root if obj.parent is None else _node_id(obj.parent, index)
-            items.append(_object_item(_node_id(obj.path, index),
+            parent = root if obj.parent is None else uatypes.node_id(obj.parent, index)
+            items.append(_object_item(uatypes.node_id(obj.path, index),
                                       ua.QualifiedName(obj.browse_name, index), parent,
                                       folder=obj.parent is None))
         node_ids = []
         for leaf in self.leaves:
-            node_id = _node_id(leaf.path, index)
+            node_id = uatypes.node_id(leaf.path, index)
             value = ua.Variant(leaf.decode(snapshot[leaf.storage]), leaf.variant_type)
             items.append(_variable_item(node_id, ua.QualifiedName(leaf.browse_name, index),
-                                        _node_id(leaf.parent, index), value, leaf))
+                                        uatypes.node_id(leaf.parent, index), value, leaf))
             node_ids.append(node_id)
         for result in await server.iserver.isession.add_nodes(items):
             result.StatusCode.check()
@@ -227,9 +222,9 @@ def _object_item(node_id: ua.NodeId, name: ua.QualifiedName, parent: ua.NodeId, 
     item.BrowseName = name
     item.NodeClass = ua.NodeClass.Object
     item.ParentNodeId = parent
-    item.ReferenceTypeId = _node_id(ua.ObjectIds.Organizes if folder
+    item.ReferenceTypeId = uatypes.node_id(ua.ObjectIds.Organizes if folder
                                      else ua.ObjectIds.HasComponent)
-    item.TypeDefinition = _node_id(ua.ObjectIds.FolderType if folder
+    item.TypeDefinition = uatypes.node_id(ua.ObjectIds.FolderType if folder
                                     else ua.ObjectIds.BaseObjectType)
     attributes = ua.ObjectAttributes()
     attributes.DisplayName = ua.LocalizedText(name.Name)
@@ -245,12 +240,12 @@ def _variable_item(node_id: ua.NodeId, name: ua.QualifiedName, parent: ua.NodeId
     item.BrowseName = name
     item.NodeClass = ua.NodeClass.Variable
     item.ParentNodeId = parent
-    item.ReferenceTypeId = _node_id(ua.ObjectIds.HasComponent)
-    item.TypeDefinition = _node_id(ua.ObjectIds.BaseDataVariableType)
+    item.ReferenceTypeId = uatypes.node_id(ua.ObjectIds.HasComponent)
+    item.TypeDefinition = uatypes.node_id(ua.ObjectIds.BaseDataVariableType)
     attributes = ua.VariableAttributes()
     attributes.DisplayName = ua.LocalizedText(name.Name)
     attributes.Description = ua.LocalizedText(name.Name)
-    attributes.DataType = _node_id(_DATA_TYPES[leaf.variant_type])
+    attributes.DataType = uatypes.node_id(_DATA_TYPES[leaf.variant_type])
     attributes.Value = value
     if leaf.count > 1:
         attributes.ValueRank = ua.ValueRank.OneDimension

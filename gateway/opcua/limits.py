@@ -43,6 +43,7 @@ from asyncua.server.uaprocessor import UaProcessor
 from asyncua.ua.ua_binary import Primitives, nodeid_from_binary, struct_from_binary, uatcp_to_binary
 
 from gateway.config import OpcUaConfig
+from gateway.opcua import uatypes
 
 __all__ = [
     "LOGIN_ATTEMPT",
@@ -172,7 +173,7 @@ class BoundedSubscriptionService(SubscriptionService):
         items = params.ItemsToCreate
         params.ItemsToCreate = items[:room]
         results = await super().create_monitored_items(params) if params.ItemsToCreate else []
-        refused = ua.StatusCode(ua.StatusCodes.BadTooManyMonitoredItems)
+        refused = uatypes.status_code(ua.StatusCodes.BadTooManyMonitoredItems)
         return results + [ua.MonitoredItemCreateResult(StatusCode=refused)
                           for _ in items[room:]]
 
@@ -200,7 +201,7 @@ class BoundedSubscriptionService(SubscriptionService):
             if owner is None or taker is None or not _same_user(owner, taker) or len(
                     self._of_session(session_id)) >= self._config.max_subscriptions_per_session:
                 results.append(ua.TransferResult(
-                    StatusCode=ua.StatusCode(ua.StatusCodes.BadUserAccessDenied
+                    StatusCode=uatypes.status_code(ua.StatusCodes.BadUserAccessDenied
                                              if subscription else
                                              ua.StatusCodes.BadSubscriptionIdInvalid)))
                 continue
@@ -294,9 +295,13 @@ class _GuardedProcessor(UaProcessor):
             return await super().process(header, body)
         except _ChannelRefused as refusal:
             _logger.warning("OPC-UA: secure channel from %s refused: %s (%s)", self._peer(),
-                            refusal.reason, ua.StatusCode(refusal.code).name)
-            error = ua.ErrorMessage(ua.StatusCode(refusal.code), refusal.reason)
-            self._transport.write(uatcp_to_binary(ua.MessageType.Error, error))
+                            refusal.reason, uatypes.status_code(refusal.code).name)
+            # asyncua annotates Reason with its wire type ua.String, and the message type
+            # with the class ua.MessageType whose members are bytes; it takes both as given
+            error = ua.ErrorMessage(uatypes.status_code(refusal.code),
+                                    refusal.reason)  # type: ignore[arg-type]
+            self._transport.write(
+                uatcp_to_binary(ua.MessageType.Error, error))  # type: ignore[arg-type]
             return False  # the protocol closes the connection
 
     def _check_policy(self, header: Any, body: Buffer) -> None:
@@ -347,7 +352,7 @@ class _GuardedProcessor(UaProcessor):
             _logger.warning("OPC-UA: %s from %s refused: subscription %d belongs to another "
                             "session", request.to_string(), self._peer(), foreign)
             response = ua.ServiceFault()
-            response.ResponseHeader.ServiceResult = ua.StatusCode(
+            response.ResponseHeader.ServiceResult = uatypes.status_code(
                 ua.StatusCodes.BadSubscriptionIdInvalid)
             self.send_response(header.RequestHandle, seqhdr, response)
             return True
@@ -402,6 +407,7 @@ class _GuardedProtocol(OPCUAProtocol):
     def connection_made(self, transport: Any) -> None:
         super().connection_made(transport)
         if self.processor is not None:  # None: refused at max_connections
+            assert isinstance(self.iserver, GuardedInternalServer)  # GuardedBinaryServer's
             self.processor = _GuardedProcessor(self.iserver, self.transport, self.limits,
                                                self._login)
             self.processor.set_policies(self.policies)

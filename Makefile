@@ -55,4 +55,4 @@ lint: install
 	$(BIN)/mypy gateway plc_mock
 
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache $(NODE_DIR)/node_modules
+	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache $(NODE_DIR)/node_modules

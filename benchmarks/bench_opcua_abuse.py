@@ -6,7 +6,7 @@ loopback with SecurityPolicy None and anonymous access:
 
 - ``asyncua``: a stock ``asyncua.Server`` with our ten variables (what the
   flag server was without its limits);
-- ``flag_server``: :class:`gateway.opcua_server.FlagServer` (demo security,
+- ``flag_server``: :class:`gateway.opcua.server.FlagServer` (demo security,
   shipped limits).
 
 Requests: a Read of 50 000 nodes, a Browse of 20 000, and a subscription
@@ -30,7 +30,7 @@ import time
 from asyncua import Server, ua
 
 from gateway.config import OpcUaConfig
-from gateway.opcua_server import FlagServer
+from gateway.opcua.server import FlagServer
 
 HOLD_S = 5.0
 TICK_S = 0.005

@@ -21,7 +21,7 @@ Per run, from the gateway's log and an independent pyads client:
 - CPU seconds of the OPC-UA process (``opcua_process``) over the flood.
 
 Two ways, interleaved: ``isolated`` (the gateway as shipped) and
-``in_process`` (the same code with :class:`~gateway.opcua_server.FlagServer`
+``in_process`` (the same code with :class:`~gateway.opcua.server.FlagServer`
 put back into the gateway process, for comparison).
 
 ``python -m benchmarks opcua_isolation`` (about 8 minutes: 3 isolated runs, 2
@@ -66,7 +66,7 @@ MODES = ("isolated", "in_process", "isolated", "in_process", "isolated")
 #: The gateway with the flag server back in its own process (comparison only).
 IN_PROCESS_MAIN = """
 import gateway.runtime.app as app
-from gateway.opcua_server import FlagServer
+from gateway.opcua.server import FlagServer
 
 class InProcess(FlagServer):
     def __init__(self, config, names, on_recalibrate=None, *, stale_after_s, on_restart=None):

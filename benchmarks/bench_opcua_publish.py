@@ -31,8 +31,9 @@ import time
 
 from asyncua import Client, ua
 
-from gateway.config import OpcUaConfig, hash_password, verify_password
-from gateway.opcua_server import VARIABLES, FlagServer, node_id_string
+from gateway.config import OpcUaConfig
+from gateway.opcua.passwords import hash_password, verify_password
+from gateway.opcua.server import VARIABLES, FlagServer, node_id_string
 from gateway.status import DetectorState, RobotStatus
 
 CALLS_PER_RUN = 2000

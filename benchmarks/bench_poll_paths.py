@@ -151,7 +151,7 @@ def _thread_link() -> float:
 def _thread_pipeline(config_path: Path) -> float:
     from gateway.config import load_config
     from gateway.detector._threads import limit_blas_threads_for_process
-    from gateway.opcua_server import FlagServer
+    from gateway.opcua.server import FlagServer
     from gateway.plc.layout import GATEWAY_STATUS
     from gateway.plc.stream import SequenceTracker
     from gateway.runtime.metrics import GatewayMetrics

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import click
 
+from gateway.config import config_command
 from gateway.demo import demo_command
 from gateway.evaluate import evaluate_command
 from gateway.run import run_command
@@ -22,6 +23,7 @@ def main() -> None:
     beside a TwinCAT 3 controller."""
 
 
+main.add_command(config_command)
 main.add_command(demo_command)
 main.add_command(evaluate_command)
 main.add_command(run_command)

@@ -13,31 +13,31 @@ resolve against the folder that holds the config file, so a config and its
 ``pki/`` folder can be moved together.
 
 OPC-UA user passwords are stored only as salted PBKDF2-SHA256 hashes,
-made with :func:`hash_password` (``python -m gateway.config hash-password``).
+made with :func:`gateway.opcua.passwords.hash_password`
+(``cdpr-gateway config hash-password``). ``cdpr-gateway config check FILE``
+(also ``python -m gateway.config check FILE``, which the systemd unit runs before
+start) validates a file as ``run`` would.
 
 Exceptions::
 
-    ValueError
+    GatewayError, ValueError
      └── ConfigError      (file, key, reason)
 """
 
 from __future__ import annotations
 
-import base64
-import hashlib
-import hmac
 import ipaddress
 import logging
 import math
 import os
 import re
 import stat
-import sys
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 from urllib.parse import urlparse
 
+import click
 from pydantic import (
     AfterValidator,
     BaseModel,
@@ -51,6 +51,8 @@ from pydantic import (
 )
 
 from gateway.detector.params import DEFAULT_METHOD, DEFAULTS, METHODS, check_value
+from gateway.errors import GatewayError
+from gateway.opcua.passwords import check_password_hash, hash_password
 
 __all__ = [
     "ConfigError",
@@ -63,10 +65,9 @@ __all__ = [
     "RobotConfig",
     "RuntimeConfig",
     "SECURITY_POLICIES",
+    "config_command",
     "exposed_secret",
-    "hash_password",
     "load_config",
-    "verify_password",
 ]
 
 #: OPC-UA security policies the gateway may offer, always with SignAndEncrypt.
@@ -75,17 +76,8 @@ SECURITY_POLICIES = ("Basic256Sha256", "Aes256_Sha256_RsaPss", "Aes128_Sha256_Rs
 
 _logger = logging.getLogger(__name__)
 
-_PASSWORD_SCHEME = "pbkdf2_sha256"
-#: 100 000 iterations cost ~25 ms on the CX-class target; the OPC-UA server runs the
-#: check in a worker thread, so the cost falls on the login, not on the event loop.
-_DEFAULT_PBKDF2_ITERATIONS = 100_000
-_MIN_PBKDF2_ITERATIONS = 10_000
-_PASSWORD_HASH_RE = re.compile(
-    rf"^{_PASSWORD_SCHEME}\$(?P<iterations>[0-9]+)\$(?P<salt>[A-Za-z0-9+/=]+)\$(?P<digest>[A-Za-z0-9+/=]+)$"
-)
 
-
-class ConfigError(ValueError):
+class ConfigError(GatewayError, ValueError):
     """A config file that cannot be used: names the file, the key and the reason."""
 
     def __init__(self, file: Path | str, key: str, reason: str) -> None:
@@ -94,57 +86,6 @@ class ConfigError(ValueError):
         self.reason = reason
         where = f"{self.file}: {key}" if key else f"{self.file}"
         super().__init__(f"{where}: {reason}")
-
-
-# --------------------------------------------------------------------------- passwords
-
-
-def hash_password(password: str, *, iterations: int = _DEFAULT_PBKDF2_ITERATIONS) -> str:
-    """Return ``pbkdf2_sha256$<iterations>$<salt>$<digest>`` for ``password`` (16-byte salt)."""
-    if not password:
-        raise ValueError("an empty password cannot be hashed")
-    if iterations < _MIN_PBKDF2_ITERATIONS:
-        raise ValueError(f"iterations must be at least {_MIN_PBKDF2_ITERATIONS}")
-    salt = os.urandom(16)
-    digest = hashlib.pbkdf2_hmac("sha256", password.encode("utf-8"), salt, iterations)
-    return "$".join(
-        (
-            _PASSWORD_SCHEME,
-            str(iterations),
-            base64.b64encode(salt).decode(),
-            base64.b64encode(digest).decode(),
-        )
-    )
-
-
-def verify_password(password: str, password_hash: str) -> bool:
-    """True when ``password`` matches a :func:`hash_password` hash (constant-time compare)."""
-    match = _PASSWORD_HASH_RE.match(password_hash)
-    if match is None:
-        return False
-    salt = base64.b64decode(match["salt"])
-    expected = base64.b64decode(match["digest"])
-    actual = hashlib.pbkdf2_hmac("sha256", password.encode("utf-8"), salt, int(match["iterations"]))
-    return hmac.compare_digest(actual, expected)
-
-
-def _check_password_hash(value: str) -> str:
-    match = _PASSWORD_HASH_RE.match(value)
-    if match is None:
-        raise ValueError(
-            f"expected '{_PASSWORD_SCHEME}$<iterations>$<salt>$<digest>' as made by "
-            "`python -m gateway.config hash-password` (plain-text passwords are not accepted)"
-        )
-    if int(match["iterations"]) < _MIN_PBKDF2_ITERATIONS:
-        raise ValueError(f"at least {_MIN_PBKDF2_ITERATIONS} PBKDF2 iterations are required")
-    try:
-        salt = base64.b64decode(match["salt"], validate=True)
-        digest = base64.b64decode(match["digest"], validate=True)
-    except ValueError as exc:
-        raise ValueError("salt or digest is not valid base64") from exc
-    if len(salt) < 8 or len(digest) != 32:
-        raise ValueError("salt must be at least 8 bytes and the SHA-256 digest 32 bytes")
-    return value
 
 
 # --------------------------------------------------------------------------- file modes
@@ -280,7 +221,7 @@ class OpcUaUser(_Section):
 
     name: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.@-]{1,64}$")]
     role: Literal["viewer", "operator"]
-    password_hash: Annotated[str, AfterValidator(_check_password_hash)]
+    password_hash: Annotated[str, AfterValidator(check_password_hash)]
 
     def __repr__(self) -> str:  # keep hashes out of logs
         return f"OpcUaUser(name={self.name!r}, role={self.role!r})"
@@ -557,28 +498,32 @@ def load_config(path: str | os.PathLike[str]) -> GatewayConfig:
     return config
 
 
-def _main(argv: list[str]) -> int:
-    """``python -m gateway.config hash-password`` | ``check FILE``."""
-    import getpass
+@click.group("config", context_settings={"help_option_names": ["-h", "--help"]})
+def config_command() -> None:
+    """Check a gateway config file, or make an OPC-UA password hash for one."""
 
-    if argv[:1] == ["hash-password"]:
-        password = getpass.getpass("password: ")
-        if password != getpass.getpass("again: "):
-            print("the two passwords differ", file=sys.stderr)
-            return 1
-        print(hash_password(password))
-        return 0
-    if len(argv) == 2 and argv[0] == "check":
-        try:
-            load_config(argv[1])
-        except ConfigError as exc:
-            print(exc, file=sys.stderr)
-            return 1
-        print(f"{argv[1]}: ok")
-        return 0
-    print("usage: python -m gateway.config hash-password | check FILE.toml", file=sys.stderr)
-    return 2
+
+@config_command.command("check")
+@click.argument("file", type=click.Path(dir_okay=False, path_type=Path))
+def check_command(file: Path) -> None:
+    """Validate FILE as `run` would load it; exit 1 with one line naming the key if not."""
+    try:
+        load_config(file)
+    except ConfigError as exc:
+        raise click.ClickException(str(exc)) from None
+    click.echo(f"{file}: ok")
+
+
+@config_command.command("hash-password")
+def hash_password_command() -> None:
+    """Ask for a password twice and print its hash line for [[opcua.users]] password_hash."""
+    password = click.prompt("password", hide_input=True, confirmation_prompt="again",
+                            err=True)
+    try:
+        click.echo(hash_password(password))
+    except ValueError as exc:
+        raise click.ClickException(str(exc)) from None
 
 
 if __name__ == "__main__":
-    raise SystemExit(_main(sys.argv[1:]))
+    config_command(prog_name="python -m gateway.config")

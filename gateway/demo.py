@@ -25,7 +25,6 @@ import math
 import os
 import shutil
 import signal
-import struct
 import subprocess
 import sys
 import tempfile
@@ -36,6 +35,8 @@ from pathlib import Path
 
 import click
 
+from gateway.errors import GatewayError
+
 DEMO_SCENARIO = "gust-cycles"
 DEMO_HOURS = 0.05  # 180 s of PLC time: calibration, two gusts of ~28 s, calm after each
 DEMO_SEED = 7
@@ -43,7 +44,6 @@ DEMO_SEED = 7
 #: wall time, which a busy 2-core machine still meets; at 6x and more it may not.
 DEMO_SPEED = 3.0
 DEMO_CONFIG = Path(__file__).resolve().parents[1] / "config" / "demo.toml"
-_GATEWAY_STATUS = struct.Struct("<IIBBhf")  # ST_GatewayStatus, pack_mode 1
 _STOP_BEFORE_END_S = 8.0  # PLC seconds before the recording ends: stop the gateway then
 _LOOK_EVERY_S = 0.03  # wall time between two looks at the PLC
 _STATES = ("OFFLINE", "CALIBRATING", "MONITORING", "UPDATING", "FAULT")
@@ -52,7 +52,7 @@ _REASONS = {0: "NONE", 1: "NOT_AT_STOP", 2: "GATEWAY_OFFLINE", 3: "GATEWAY_NOT_R
             12: "GATEWAY_FAULT", 13: "MAX_HOLD"}
 
 
-class DemoError(click.ClickException):
+class DemoError(GatewayError, click.ClickException):
     """The demo could not run; the message says which part failed and why."""
 
 
@@ -86,17 +86,21 @@ class _View:
 def _look(plc) -> _View:
     import pyads
 
-    raw = bytes(plc.read_by_name("GVL_CDPR.stGateway", pyads.PLCTYPE_BYTE * 16))
-    heartbeat, seq, anomaly, safe, state, distance = _GATEWAY_STATUS.unpack(raw)
-    count = plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT)
+    from gateway.plc import layout
+
+    status = layout.decode_gateway_status(bytes(plc.read_by_name(
+        layout.GATEWAY_STATUS, pyads.PLCTYPE_BYTE * layout.GATEWAY_STATUS_SIZE)))
+    count = plc.read_by_name(layout.SAMPLE_COUNT, pyads.PLCTYPE_UDINT)
     return _View(
         plc_s=count / 100.0,
-        at_stop=plc.read_by_name("GVL_CDPR.bAtStop", pyads.PLCTYPE_BOOL),
-        stop_id=plc.read_by_name("GVL_CDPR.nStopId", pyads.PLCTYPE_UINT),
+        at_stop=plc.read_by_name(layout.AT_STOP, pyads.PLCTYPE_BOOL),
+        stop_id=plc.read_by_name(layout.STOP_ID, pyads.PLCTYPE_UINT),
+        # the gate's own outputs: not part of the gateway's contract, read for the timeline
         may_proceed=plc.read_by_name("GVL_CDPR.bMayProceed", pyads.PLCTYPE_BOOL),
         reason=plc.read_by_name("GVL_CDPR.eGateReason", pyads.PLCTYPE_INT),
-        heartbeat=heartbeat, evaluated_seq=seq, anomaly=bool(anomaly), safe=bool(safe),
-        state=state, relative_distance=distance)
+        heartbeat=status.heartbeat, evaluated_seq=status.evaluated_seq, anomaly=status.anomaly,
+        safe=status.safe_to_proceed, state=status.state,
+        relative_distance=status.relative_distance)
 
 
 class _Timeline:
@@ -315,8 +319,7 @@ def demo_command(out_dir: Path | None, speed: float) -> None:
     from gateway.recordings import read_labels, read_recording
     from gateway.scoring import score_flags
 
-    _speed[0] = speed
-    _resets.clear()
+    operator = _Operator(speed)
     work = out_dir or Path(tempfile.mkdtemp(prefix="cdpr-demo-"))
     work.mkdir(parents=True, exist_ok=True)
     config = load_config(DEMO_CONFIG)
@@ -363,7 +366,6 @@ def demo_command(out_dir: Path | None, speed: float) -> None:
         plc = pyads.Connection("127.0.0.1.1.1", 851, "127.0.0.1")
         plc.open()
         timeline = _Timeline(labels)
-        fault_since_s: float | None = None
         os.nice(5)  # the observer yields to the gateway and the PLC (children keep their own)
         try:
             while mock.poll() is None:
@@ -373,7 +375,7 @@ def demo_command(out_dir: Path | None, speed: float) -> None:
                     break  # the mock finished its recording and closed
                 views.append(view)
                 timeline.update(view)
-                fault_since_s = _operator_reset(plc, view, fault_since_s)
+                operator.look(plc, view)
                 if view.plc_s >= rec.duration_s - _STOP_BEFORE_END_S:
                     break  # stop the gateway while the PLC still cycles and can react
                 time.sleep(_LOOK_EVERY_S)
@@ -416,45 +418,50 @@ def demo_command(out_dir: Path | None, speed: float) -> None:
     hold_s = _held_by_anomaly_s(views)
     click.echo(f"  the gate held the toolpath for ANOMALY during {hold_s:.0f} s of PLC time; "
                f"{covered} of {len(rec.time_s)} samples covered by verdicts")
-    if _resets:
-        click.echo(f"  the demo pressed Reset {len(_resets)} time(s) after latched gate faults "
-                   f"({', '.join(sorted(set(_resets)))}): late writes, not detector verdicts")
+    if operator.resets:
+        click.echo(f"  the demo pressed Reset {len(operator.resets)} time(s) after latched gate "
+                   f"faults ({', '.join(sorted(set(operator.resets)))}): late writes, not "
+                   "detector verdicts")
     plot = work / "demo.png"
     _plot(plot, views, labels, rec.calibration_s)
     click.echo(f"\nPlot: {plot}")
 
 
-_resets: list[str] = []  # faults the demo reset, in order
+class _Operator:
+    """Presses Reset (GVL_IO.bReset) as an operator would: a latched gate fault
+    (reason >= 10) after 1 s of PLC time once the gateway is monitoring again, and says so
+    (in full the first time). ``resets`` are the faults reset, in order."""
 
+    def __init__(self, speed: float) -> None:
+        self.speed = speed
+        self.resets: list[str] = []
+        self._fault_since_s: float | None = None
 
-def _operator_reset(plc, view: _View, fault_since_s: float | None) -> float | None:
-    """A latched gate fault (reason >= 10) needs an operator's Reset; press it after 1 s
-    of PLC time if the gateway is monitoring again, and say so (in full the first time)."""
-    import pyads
+    def look(self, plc, view: _View) -> None:
+        import pyads
 
-    if view.reason < 10:
-        return None
-    if fault_since_s is None:
-        return view.plc_s
-    if view.plc_s - fault_since_s >= 1.0 and view.state in (2, 3):
+        if view.reason < 10:
+            self._fault_since_s = None
+            return
+        if self._fault_since_s is None:
+            self._fault_since_s = view.plc_s
+            return
+        if view.plc_s - self._fault_since_s < 1.0 or view.state not in (2, 3):
+            return
         reason = _REASONS.get(view.reason, str(view.reason))
-        _resets.append(reason)
-        if len(_resets) == 1:
+        self.resets.append(reason)
+        if len(self.resets) == 1:
             click.echo(f"  [{view.plc_s:6.1f} s]  demo presses Reset (GVL_IO.bReset), as an "
                        f"operator would after a latched {reason} fault: a write came later "
-                       f"than the gate's 300 ms of PLC time allow (= {300 / _speed[0]:.0f} ms "
+                       f"than the gate's 300 ms of PLC time allow (= {300 / self.speed:.0f} ms "
                        "of wall time at this speed; this machine is busy)")
         else:
             click.echo(f"  [{view.plc_s:6.1f} s]  demo presses Reset again ({reason}, "
-                       f"#{len(_resets)})")
+                       f"#{len(self.resets)})")
         plc.write_by_name("GVL_IO.bReset", True, pyads.PLCTYPE_BOOL)
         time.sleep(0.02)
         plc.write_by_name("GVL_IO.bReset", False, pyads.PLCTYPE_BOOL)
-        return None
-    return fault_since_s
-
-
-_speed = [DEMO_SPEED]
+        self._fault_since_s = None
 
 
 def _held_by_anomaly_s(views: list[_View]) -> float:

@@ -1,6 +1,6 @@
 """The gateway's log format: ``key=value`` lines on stderr (docs/RUNTIME.md, "Logs").
 
-Light on imports: the OPC-UA child process (:mod:`gateway.opcua_process`) logs
+Light on imports: the OPC-UA child process (:mod:`gateway.opcua.process`) logs
 the same way as the gateway process without loading the detector.
 """
 

@@ -1,17 +1,20 @@
 """Errors of the detector.
 
-    DetectorError
-    ├── CalibrationError   calibration data unusable (non-finite, constant, too short)
-    └── ModelFileError     a saved model file is unreadable, of another version,
-                           or made with other parameters
+    GatewayError
+     └── DetectorError
+         ├── CalibrationError   calibration data unusable (non-finite, constant, too short)
+         └── ModelFileError     a saved model file is unreadable, of another version,
+                                or made with other parameters
 """
 
 from __future__ import annotations
 
+from gateway.errors import GatewayError
+
 __all__ = ["DetectorError", "CalibrationError", "ModelFileError"]
 
 
-class DetectorError(Exception):
+class DetectorError(GatewayError):
     """Base of every detector error."""
 
 

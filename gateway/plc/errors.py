@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import pyads
 
+from gateway.errors import GatewayError
+
 __all__ = [
     "PlcLinkError",
     "PlcNotRunning",
@@ -32,7 +34,7 @@ __all__ = [
 ]
 
 
-class PlcLinkError(Exception):
+class PlcLinkError(GatewayError):
     """Base of every error raised by ``gateway.plc``."""
 
 

@@ -2,7 +2,7 @@
 
 ::
 
-    ValueError
+    GatewayError, ValueError
      └── RecordingError      bad recording or label file (path, line, reason)
     UserWarning
      └── RecordingWarning    data dropped or ignored (truncated last line, bad cache entry)
@@ -12,10 +12,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from gateway.errors import GatewayError
+
 __all__ = ["RecordingError", "RecordingWarning"]
 
 
-class RecordingError(ValueError):
+class RecordingError(GatewayError, ValueError):
     """A recording or label file cannot be read.
 
     ``path`` is the file, ``line`` the 1-based line number (None when the

@@ -12,7 +12,8 @@ Data flows PLC -> source -> pipeline -> sinks:
 
 from gateway.runtime.app import GatewayStartError, configure_logging, run_gateway, scaled_robot
 from gateway.runtime.metrics import GatewayMetrics
-from gateway.runtime.pipeline import PipelineOutput, RobotPipeline, detector_params, model_path
+from gateway.runtime.models import model_path
+from gateway.runtime.pipeline import PipelineOutput, RobotPipeline, detector_params
 from gateway.runtime.robot import RobotRuntime
 
 __all__ = [

@@ -6,7 +6,7 @@
 :class:`~gateway.runtime.robot.RobotRuntime`, all on one asyncio loop, with
 one fit worker process shared by every robot (calibrations and refits). It starts the Prometheus
 endpoint and the OPC-UA flag server, in a process of its own
-(:class:`~gateway.opcua_process.FlagServerProcess`), first (a bad certificate setup or a
+(:class:`~gateway.opcua.process.FlagServerProcess`), first (a bad certificate setup or a
 port in use stops the start with :class:`GatewayStartError`), then runs the
 robots until ``stop`` is set: SIGTERM and SIGINT set it. On the way out every
 PLC gets a last not-safe verdict (OFFLINE), published to OPC-UA too, then the
@@ -29,13 +29,12 @@ from collections.abc import Callable
 
 from gateway.config import GatewayConfig, RobotConfig
 from gateway.detector._threads import limit_blas_threads_for_process
+from gateway.errors import FlagServerError, GatewayError, RecalibrationRefused
 from gateway.logs import configure_logging
-from gateway.opcua_process import FlagServerProcess
-from gateway.opcua_server import FlagServerError, RecalibrateRefused
+from gateway.opcua.process import FlagServerProcess
 from gateway.plc import robot_link
 from gateway.runtime.metrics import GatewayMetrics
 from gateway.runtime.pipeline import (
-    RecalibrationRefused,
     RobotPipeline,
     detector_params,
     fit_worker_pool,
@@ -51,11 +50,11 @@ PLC_SAMPLE_PERIOD_S = 0.01
 LOCAL_AMS_NET_ID_ENV = "CDPR_GATEWAY_AMS_NET_ID"
 
 
-class GatewayStartError(RuntimeError):
+class GatewayStartError(GatewayError, RuntimeError):
     """The gateway cannot start (OPC-UA server or metrics endpoint setup); says why."""
 
 
-class GatewayFailed(RuntimeError):
+class GatewayFailed(GatewayError, RuntimeError):
     """A robot's task died of an unexpected error; raised after the shutdown writes."""
 
 
@@ -115,7 +114,7 @@ async def run_gateway(
         except RecalibrationRefused as error:
             _log.warning("event=recalibration_refused robot=%s user=%s reason=%r", name, user,
                          str(error))
-            raise RecalibrateRefused(str(error)) from None
+            raise
 
     # In a child process: no OPC-UA client can hold this process's interpreter lock or
     # event loop, so none can delay the ADS writes (docs/RUNTIME.md, "OPC-UA process").

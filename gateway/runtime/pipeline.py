@@ -54,7 +54,6 @@ from __future__ import annotations
 import logging
 import math
 import multiprocessing
-import re
 import threading
 from concurrent.futures import BrokenExecutor, Executor, Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -69,14 +68,13 @@ from gateway.detector import (
     DetectorError,
     DetectorParams,
     GmmModel,
-    ModelFileError,
     RefitRequest,
-    load_detector,
     params_for,
-    save_detector,
 )
 from gateway.detector._threads import limit_blas_threads_for_process
+from gateway.errors import RecalibrationRefused
 from gateway.plc.stream import Gap, LinkDown, LinkUp, SampleBatch, SourceEvent
+from gateway.runtime.models import ModelStore
 from gateway.status import DetectorState, RobotStatus
 
 __all__ = [
@@ -84,19 +82,16 @@ __all__ = [
     "PipelineOutput",
     "RECALIBRATE_TIMEOUT_S",
     "REFIT_THRESHOLD_BOUND",
-    "RecalibrationRefused",
     "RobotPipeline",
     "THRESHOLD_OVER_HIGH_MAX",
     "calibrated_detector",
     "detector_params",
     "fit_worker_pool",
     "model_check",
-    "model_path",
     "warm_up",
 ]
 
 _log = logging.getLogger("gateway.runtime")
-_MODEL_FILE = re.compile(r"^stop-(\d{1,5})\.npz$")
 _NAN4 = (math.nan, math.nan, math.nan, math.nan)
 
 # The numbers below are measured in docs/RUNTIME.md ("Which models are kept"):
@@ -117,10 +112,6 @@ THRESHOLD_OVER_HIGH_MAX = 1.75
 RECALIBRATE_TIMEOUT_S = 120.0
 #: New models a Recalibrate fits, at most, when one is flagging on its first seconds.
 RECALIBRATE_ATTEMPTS = 3
-
-
-class RecalibrationRefused(Exception):
-    """Recalibrate cannot be done at all (no stop visited yet); the message says why."""
 
 
 def model_check(model: GmmModel | object, torque: np.ndarray,
@@ -185,11 +176,6 @@ def warm_up() -> bool:
     import sklearn.mixture  # noqa: F401
 
     return True
-
-
-def model_path(models_dir: Path, robot: str, stop_id: int) -> Path:
-    """Where the model of ``robot`` at ``stop_id`` is kept."""
-    return models_dir / robot / f"stop-{stop_id}.npz"
 
 
 @dataclass(frozen=True)
@@ -291,7 +277,7 @@ class RobotPipeline:
         self.params = params
         self.fit_pool = fit_pool
         self._own_pool: ProcessPoolExecutor | None = None  # made if fit_pool's worker died
-        self.models_dir = models_dir
+        self.models = ModelStore(models_dir, robot)
         self.probation_samples = params.samples(probation_s)
         self.recalibrate_timeout_s = recalibrate_timeout_s
         self.stops: dict[int, _Stop] = {}
@@ -352,31 +338,12 @@ class RobotPipeline:
 
     def load_models(self) -> list[int]:
         """Load the saved models of this robot (put on probation); returns their stops.
-
-        A file that cannot be used (other parameters, corrupt, old format) is
-        logged and ignored: that stop calibrates afresh and overwrites it.
-        """
-        if self.models_dir is None:
-            return []
-        folder = self.models_dir / self.robot
-        loaded = []
-        for path in sorted(folder.glob("stop-*.npz")) if folder.is_dir() else ():
-            match = _MODEL_FILE.match(path.name)
-            if match is None:
-                continue
-            stop_id = int(match[1])
-            try:
-                detector = load_detector(path, self.params, resume=False, refit="async")
-            except ModelFileError as error:
-                _log.warning("event=model_refused robot=%s stop=%d file=%s reason=%r "
-                             "action=recalibrate", self.robot, stop_id, path, str(error))
-                continue
+        A file that cannot be used is logged and ignored (:meth:`ModelStore.load_all`)."""
+        loaded = self.models.load_all(self.params)
+        for stop_id, detector in loaded.items():
             self.stops[stop_id] = _Stop(stop_id, detector, on_probation=True,
                                         probation_left=self.probation_samples, saved=True)
-            loaded.append(stop_id)
-            _log.info("event=model_loaded robot=%s stop=%d file=%s trust=after_check",
-                      self.robot, stop_id, path)
-        return loaded
+        return list(loaded)
 
     def handle(self, events: list[SourceEvent]) -> PipelineOutput:
         """Apply source events in order; return the verdict after the last one."""
@@ -852,22 +819,10 @@ class RobotPipeline:
 
     # ------------------------------------------------------------ model files
     def _save(self, stop: _Stop) -> None:
-        if self.models_dir is None:
-            stop.saved = True
-            return
-        path = model_path(self.models_dir, self.robot, stop.stop_id)
-        try:
-            # atomic and durable; the robot's folder is the gateway's own, so a symbolic
-            # link there (or at the file) is refused rather than written through
-            save_detector(stop.detector, path, own_directory=True)
-        except (OSError, ModelFileError) as error:
-            _log.error("event=model_save_failed robot=%s stop=%d file=%s reason=%r",
-                       self.robot, stop.stop_id, path, str(error))
-            stop.saved = True  # tried once for this change; the next change tries again
-            return
+        # Tried once for this change, written or not; the next change tries again.
         stop.saved = True
-        self.saves += 1
-        _log.info("event=model_saved robot=%s stop=%d file=%s", self.robot, stop.stop_id, path)
+        if self.models.save(stop.stop_id, stop.detector):
+            self.saves += 1
 
     # ----------------------------------------------------------------- outputs
     def _counters(self) -> dict:

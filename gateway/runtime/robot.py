@@ -18,7 +18,7 @@ running the pipeline, and a writer doing the writes on the same schedule.
 
 Either way the event loop publishes every written status (with the heartbeat
 just written) to the metrics and the OPC-UA flag server (in its own process,
-:mod:`gateway.opcua_process`), in write order, and a
+:mod:`gateway.opcua.process`), in write order, and a
 watchdog there publishes "not safe" when no write has finished for three write
 periods (FB_AnomalyGate's heartbeat timeout: the PLC's gate holds by then), so
 HMIs never keep showing a "safe" the PLC no longer has.
@@ -39,7 +39,7 @@ from collections.abc import Callable
 from typing import Protocol
 
 from gateway.config import RobotConfig
-from gateway.opcua_server import FlagServerError
+from gateway.errors import FlagServerError
 from gateway.plc import (
     AdsSource,
     LinkDown,

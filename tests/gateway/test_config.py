@@ -7,13 +7,8 @@ from pathlib import Path
 import pytest
 
 import gateway.config as config_module
-from gateway.config import (
-    ConfigError,
-    GatewayConfig,
-    hash_password,
-    load_config,
-    verify_password,
-)
+from gateway.config import ConfigError, GatewayConfig, load_config
+from gateway.opcua.passwords import hash_password, verify_password
 
 REPO = Path(__file__).resolve().parents[2]
 

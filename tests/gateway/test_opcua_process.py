@@ -1,6 +1,6 @@
 """FlagServerProcess: the flag server in a child process, seen by real asyncua clients.
 
-Real child processes (``python -m gateway.opcua_process``), real OPC-UA on
+Real child processes (``python -m gateway.opcua.process``), real OPC-UA on
 loopback (127.0.0.80..89), real signals: statuses arrive in write order, the
 child says "not safe" by itself when the gateway's statuses stop, a killed
 child is restarted with the newest status, a Recalibrate is relayed to the
@@ -35,8 +35,9 @@ from opcua_pki import (  # noqa: E402
 )
 
 from gateway.config import OpcUaConfig, load_config  # noqa: E402
-from gateway.opcua_process import FlagServerProcess  # noqa: E402
-from gateway.opcua_server import FlagServerError, RecalibrateRefused, node_id_string  # noqa: E402
+from gateway.errors import FlagServerError, RecalibrationRefused  # noqa: E402
+from gateway.opcua.process import FlagServerProcess  # noqa: E402
+from gateway.opcua.server import node_id_string  # noqa: E402
 from gateway.status import DetectorState, RobotStatus  # noqa: E402
 
 pytestmark = pytest.mark.timeout(180)
@@ -188,7 +189,7 @@ async def test_recalibrate_is_relayed_with_the_user_and_the_answer(tmp_path: Pat
     def on_recalibrate(robot: str, user: str) -> str:
         calls.append((robot, user))
         if len(calls) > 1:
-            raise RecalibrateRefused("no stop visited yet")
+            raise RecalibrationRefused("no stop visited yet")
         return "deferred: stop 1 is not calm"
 
     flags = FlagServerProcess(config, ["cdpr1"], on_recalibrate=on_recalibrate,
@@ -213,7 +214,7 @@ def test_the_child_exits_when_its_gateway_is_killed() -> None:
     script = textwrap.dedent(f"""
         import asyncio, sys
         from gateway.config import OpcUaConfig
-        from gateway.opcua_process import FlagServerProcess
+        from gateway.opcua.process import FlagServerProcess
 
         async def main():
             config = OpcUaConfig(endpoint={endpoint!r}, allow_insecure_read=True,

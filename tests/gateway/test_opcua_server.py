@@ -31,14 +31,15 @@ from cryptography import x509
 from cryptography.hazmat.primitives.serialization import Encoding
 from cryptography.x509.oid import ExtendedKeyUsageOID
 
-import gateway.opcua_server as opcua_server_module
-from gateway.config import OpcUaConfig, OpcUaUser, hash_password
-from gateway.opcua_server import (
+import gateway.opcua.server as opcua_server_module
+from gateway.config import OpcUaConfig, OpcUaUser
+from gateway.errors import FlagServerError, RecalibrationRefused
+from gateway.opcua.passwords import hash_password
+from gateway.opcua.pki import ensure_server_certificate
+from gateway.opcua.server import (
     NAMESPACE_URI,
     VARIABLES,
     FlagServer,
-    FlagServerError,
-    RecalibrateRefused,
     node_id_string,
 )
 from gateway.status import DetectorState, RobotStatus
@@ -144,7 +145,7 @@ def recorder(calls: list[str], refusing: list[str]):
     def on_recalibrate(robot: str, user: str) -> str:
         calls.append(f"{robot} by {user}")
         if refusing:
-            raise RecalibrateRefused(refusing[0])
+            raise RecalibrationRefused(refusing[0])
         return f"deferred: stop 1 of {robot} is not calm"
 
     return on_recalibrate
@@ -608,26 +609,26 @@ async def test_none_channel_stays_read_only_even_with_a_borrowed_certificate(
 
 async def test_existing_certificate_is_reused(pki: Pki, tmp_path: Path) -> None:
     config = secure_config(pki, certificate=tmp_path / "c.der", private_key=tmp_path / "k.pem")
-    opcua_server_module._ensure_server_certificate(config)
+    ensure_server_certificate(config)
     first = config.certificate.read_bytes(), config.private_key.read_bytes()
-    opcua_server_module._ensure_server_certificate(config)
+    ensure_server_certificate(config)
     assert (config.certificate.read_bytes(), config.private_key.read_bytes()) == first
 
 
 async def test_half_a_key_pair_is_refused(pki: Pki, tmp_path: Path) -> None:
     config = secure_config(pki, certificate=tmp_path / "c.der", private_key=tmp_path / "k.pem")
-    opcua_server_module._ensure_server_certificate(config)
+    ensure_server_certificate(config)
     config.private_key.unlink()
     with pytest.raises(FlagServerError, match="opcua.private_key .* is missing"):
-        opcua_server_module._ensure_server_certificate(config)
+        ensure_server_certificate(config)
 
 
 async def test_foreign_key_is_refused(pki: Pki, tmp_path: Path) -> None:
     config = secure_config(pki, certificate=tmp_path / "c.der", private_key=tmp_path / "k.pem")
-    opcua_server_module._ensure_server_certificate(config)
+    ensure_server_certificate(config)
     config.private_key.write_bytes(pki.stranger.private_key.read_bytes())
     with pytest.raises(FlagServerError, match="does not belong"):
-        opcua_server_module._ensure_server_certificate(config)
+        ensure_server_certificate(config)
 
 
 async def test_empty_trust_store_refuses_to_start(pki: Pki, tmp_path: Path) -> None:
@@ -660,7 +661,7 @@ async def test_insecure_read_with_an_empty_trust_store_refuses_every_certificate
 
 async def test_certificate_for_another_application_uri_is_refused(pki: Pki, tmp_path: Path) -> None:
     config = secure_config(pki, certificate=tmp_path / "c.der", private_key=tmp_path / "k.pem")
-    opcua_server_module._ensure_server_certificate(config)
+    ensure_server_certificate(config)
     moved = secure_config(
         pki,
         certificate=tmp_path / "c.der",
@@ -668,13 +669,13 @@ async def test_certificate_for_another_application_uri_is_refused(pki: Pki, tmp_
         application_uri="urn:cdpr-gateway:other",
     )
     with pytest.raises(FlagServerError, match="is not made for"):
-        opcua_server_module._ensure_server_certificate(moved)
+        ensure_server_certificate(moved)
 
 
 async def test_certificate_hosts_go_into_a_new_certificate(pki: Pki, tmp_path: Path) -> None:
     config = secure_config(pki, certificate=tmp_path / "c.der", private_key=tmp_path / "k.pem",
                            certificate_hosts=("gw.plant.test", "192.0.2.7", "2001:db8::7"))
-    opcua_server_module._ensure_server_certificate(config)
+    ensure_server_certificate(config)
     cert = x509.load_der_x509_certificate(config.certificate.read_bytes())
     san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
     assert "gw.plant.test" in san.get_values_for_type(x509.DNSName)
@@ -686,12 +687,12 @@ async def test_certificate_hosts_go_into_a_new_certificate(pki: Pki, tmp_path: P
 async def test_a_certificate_without_a_configured_host_is_refused(pki: Pki,
                                                                   tmp_path: Path) -> None:
     config = secure_config(pki, certificate=tmp_path / "c.der", private_key=tmp_path / "k.pem")
-    opcua_server_module._ensure_server_certificate(config)
+    ensure_server_certificate(config)
     moved = secure_config(pki, certificate=tmp_path / "c.der", private_key=tmp_path / "k.pem",
                           certificate_hosts=("gw.plant.test",))
     with pytest.raises(FlagServerError, match=r"does not name gw\.plant\.test of "
                                               r"opcua\.certificate_hosts"):
-        opcua_server_module._ensure_server_certificate(moved)
+        ensure_server_certificate(moved)
 
 
 async def test_operators_see_recalibrate_executable_viewers_do_not(secure: Running,
@@ -710,8 +711,10 @@ async def test_a_taken_port_is_a_clear_error(insecure: Running) -> None:
 
 
 async def test_public_surface() -> None:
+    import gateway.opcua.pki as pki_module
+    import gateway.opcua.security as security_module
     import gateway.status as status_module
 
-    for module in (opcua_server_module, status_module):
+    for module in (opcua_server_module, security_module, pki_module, status_module):
         for name in module.__all__:
             assert hasattr(module, name), f"{module.__name__}.{name}"

@@ -8,7 +8,7 @@ every detector variable and browses 20,000 nodes per request, back to back,
 for 15 s. With the flag server in the gateway process (as before) this test
 failed: FB_AnomalyGate latched HEARTBEAT_LOST under the flood, and SIGTERM
 went unanswered (the event loop was busy browsing). With the flag server in
-its own process (gateway/opcua_process.py) the gate, read by an independent
+its own process (gateway/opcua/process.py) the gate, read by an independent
 pyads client, must latch no fault, and the gateway must shut down cleanly.
 The flood client runs on the same 2-core
 machine at normal priority, so it competes for the CPU too. Write latencies

@@ -26,7 +26,7 @@ from opcua_pki import (  # noqa: E402
 )
 
 from gateway.config import load_config  # noqa: E402
-from gateway.opcua_server import FlagServer  # noqa: E402
+from gateway.opcua.server import FlagServer  # noqa: E402
 
 
 @pytest.fixture(scope="session")

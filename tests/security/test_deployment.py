@@ -19,9 +19,9 @@ from pathlib import Path
 
 import pytest
 
-import gateway.opcua_server as opcua_server_module
 from gateway.config import OpcUaConfig, load_config
-from gateway.opcua_server import FlagServerError
+from gateway.errors import FlagServerError
+from gateway.opcua.pki import ensure_server_certificate
 
 REPO = Path(__file__).resolve().parents[2]
 UNIT = REPO / "config" / "systemd" / "cdpr-gateway.service"
@@ -116,7 +116,7 @@ def test_systemd_analyze_verifies_the_unit(tmp_path: Path) -> None:
 def key_pair(tmp_path: Path) -> OpcUaConfig:
     config = OpcUaConfig(certificate=tmp_path / "pki" / "c.der",
                          private_key=tmp_path / "pki" / "k.pem")
-    opcua_server_module._ensure_server_certificate(config)  # made: key 0600
+    ensure_server_certificate(config)  # made: key 0600
     return config
 
 
@@ -125,7 +125,7 @@ def test_a_private_key_only_its_owner_and_group_can_read_is_used(tmp_path: Path,
                                                                  mode: int) -> None:
     config = key_pair(tmp_path)
     config.private_key.chmod(mode)
-    opcua_server_module._ensure_server_certificate(config)
+    ensure_server_certificate(config)
 
 
 @pytest.mark.parametrize("mode", [0o644, 0o604, 0o660, 0o666])
@@ -133,7 +133,7 @@ def test_a_private_key_others_can_read_or_change_is_refused(tmp_path: Path, mode
     config = key_pair(tmp_path)
     config.private_key.chmod(mode)
     with pytest.raises(FlagServerError, match=rf"opcua\.private_key .*k\.pem: mode 0{mode:o}"):
-        opcua_server_module._ensure_server_certificate(config)
+        ensure_server_certificate(config)
 
 
 def test_a_generated_key_is_owner_only(tmp_path: Path) -> None:

@@ -38,10 +38,10 @@ from opcua_pki import (
 )
 from prometheus_client import generate_latest
 
-import gateway.opcua_server as opcua_server_module
+import gateway.opcua.security as opcua_security
 from gateway.config import load_config
 from gateway.opcua.logins import BACKOFF_FIRST_S
-from gateway.opcua_server import FlagServer
+from gateway.opcua.server import FlagServer
 from gateway.runtime.metrics import GatewayMetrics
 from gateway.status import DetectorState, RobotStatus
 
@@ -248,13 +248,13 @@ async def test_a_session_cannot_reach_another_sessions_subscriptions(tight: Tigh
 async def test_the_password_is_checked_outside_the_event_loop(tight: Tight,
                                                               monkeypatch) -> None:
     threads: list[str] = []
-    check = opcua_server_module.verify_password
+    check = opcua_security.verify_password
 
     def spy(password: str, password_hash: str) -> bool:
         threads.append(threading.current_thread().name)
         return check(password, password_hash)
 
-    monkeypatch.setattr(opcua_server_module, "verify_password", spy)
+    monkeypatch.setattr(opcua_security, "verify_password", spy)
     async with viewer(tight) as client:
         assert await namespace(client) > 0
     assert threads and threading.main_thread().name not in threads, threads

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 from opcua_pki import VIEWER_PASSWORD, Production, connected, detector_node, namespace
 
-from gateway.opcua_server import node_id_string
+from gateway.opcua.server import node_id_string
 from gateway.status import DetectorState, RobotStatus
 
 pytestmark = [pytest.mark.asyncio(loop_scope="module"), pytest.mark.timeout(90)]

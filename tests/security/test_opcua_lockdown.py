@@ -32,7 +32,7 @@ from opcua_pki import (
 )
 
 from gateway.config import ConfigError, load_config
-from gateway.opcua_server import VARIABLES
+from gateway.opcua.server import VARIABLES
 from gateway.status import DetectorState, RobotStatus
 
 pytestmark = [pytest.mark.asyncio(loop_scope="module"), pytest.mark.timeout(60)]

@@ -35,7 +35,7 @@ from opcua_pki import (
 from rel_harness import GatewayProcess
 
 from gateway.config import load_config
-from gateway.opcua_server import VARIABLES
+from gateway.opcua.server import VARIABLES
 
 pytestmark = pytest.mark.timeout(300)
 

@@ -27,8 +27,9 @@ from cryptography.hazmat.primitives import hashes
 from cryptography.hazmat.primitives.serialization import Encoding
 from cryptography.x509.oid import ExtendedKeyUsageOID
 
-from gateway.config import GatewayConfig, hash_password
-from gateway.opcua_server import NAMESPACE_URI, FlagServer, node_id_string
+from gateway.config import GatewayConfig
+from gateway.opcua.passwords import hash_password
+from gateway.opcua.server import NAMESPACE_URI, FlagServer, node_id_string
 
 REPO = Path(__file__).resolve().parents[2]
 PRODUCTION_CONFIG = REPO / "config" / "gateway.toml"

@@ -18,7 +18,8 @@ import pytest
 from gateway.detector import FittedState, load_detector, params_for
 from gateway.plc.errors import PlcUnreachable
 from gateway.plc.stream import Gap, LinkDown, LinkUp, SampleBatch
-from gateway.runtime.pipeline import RobotPipeline, model_path
+from gateway.runtime.models import model_path
+from gateway.runtime.pipeline import RobotPipeline
 from gateway.status import DetectorState
 
 PARAMS = params_for("adaptive", calibration_s=4.0)  # 400 samples: short tests

@@ -31,7 +31,7 @@ from cryptography.hazmat.primitives.serialization import Encoding
 from cryptography.x509.oid import ExtendedKeyUsageOID
 from rel_harness import GatewayProcess, PlcView, PlcWatcher
 
-from gateway.config import hash_password
+from gateway.opcua.passwords import hash_password
 from gateway.recordings import write_labels, write_recording
 from plc_mock.process import start_mock
 from plc_mock.simulator import FanInterval, simulate_schedule

@@ -5,8 +5,8 @@ Browse or Read requests of tens of thousands of nodes). Inside the gateway
 process that work holds the interpreter lock and the event loop, and it
 delayed the ADS writes of ST_GatewayStatus until FB_AnomalyGate latched
 HEARTBEAT_LOST. :class:`FlagServerProcess` runs the
-:class:`~gateway.opcua_server.FlagServer` in a child process of its own
-(``python -m gateway.opcua_process``, at a lower CPU priority) with the same
+:class:`~gateway.opcua.server.FlagServer` in a child process of its own
+(``python -m gateway.opcua.process``, at a lower CPU priority) with the same
 ``start``/``publish``/``stop`` API; the gateway process runs no OPC-UA code.
 
 Pipes (frames: a 4-byte big-endian length, then a pickle; private to the two
@@ -53,7 +53,8 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 from gateway.config import OpcUaConfig
-from gateway.opcua_server import FlagServer, FlagServerError, RecalibrateRefused
+from gateway.errors import FlagServerError, RecalibrationRefused
+from gateway.opcua.server import FlagServer
 from gateway.status import RobotStatus
 
 if TYPE_CHECKING:  # the child process must not import the runtime (scikit-learn)
@@ -134,7 +135,7 @@ class _Child:
 
 
 class FlagServerProcess:
-    """:class:`~gateway.opcua_server.FlagServer` run in a child process (module docstring).
+    """:class:`~gateway.opcua.server.FlagServer` run in a child process (module docstring).
 
     ``on_recalibrate(robot, user)`` is called in this process's event loop, as
     FlagServer calls it. ``stale_after_s[robot]``: the child publishes "not
@@ -226,7 +227,7 @@ class FlagServerProcess:
         os.set_blocking(answers_write, False)  # an answer nobody reads is dropped, not waited on
         try:
             process = await asyncio.create_subprocess_exec(
-                sys.executable, "-m", "gateway.opcua_process", str(answers_read),
+                sys.executable, "-m", "gateway.opcua.process", str(answers_read),
                 stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE,
                 pass_fds=(answers_read,))
         except OSError as error:
@@ -267,7 +268,7 @@ class FlagServerProcess:
                 text = (self._on_recalibrate(robot, user) if self._on_recalibrate else None) \
                     or "accepted"
                 answer = (call_id, False, text)
-            except RecalibrateRefused as error:
+            except RecalibrationRefused as error:
                 answer = (call_id, True, str(error))
             except Exception as error:  # a bug must not leave the operator without an answer
                 _log.exception("event=recalibrate_relay_failed robot=%s user=%s", robot, user)
@@ -377,9 +378,9 @@ class _RecalibrateRelay:
             if call_id != self._call_id:
                 continue  # the late answer of a call that timed out
             if refused:
-                raise RecalibrateRefused(text)
+                raise RecalibrationRefused(text)
             return text
-        raise RecalibrateRefused(f"the gateway did not answer within {_ANSWER_TIMEOUT_S:g} s")
+        raise RecalibrationRefused(f"the gateway did not answer within {_ANSWER_TIMEOUT_S:g} s")
 
     def _read_answer(self) -> tuple[int, bool, str] | None:
         header = self._read_exactly(4)
@@ -481,7 +482,7 @@ async def _serve_child(out_fd: int, answers_fd: int) -> int:
 
 
 def main(argv: Sequence[str]) -> int:
-    """The child: ``python -m gateway.opcua_process ANSWERS_FD`` (started by FlagServerProcess)."""
+    """The child: ``python -m gateway.opcua.process ANSWERS_FD`` (started by FlagServerProcess)."""
     answers_fd = int(argv[1])
     out_fd = os.dup(1)  # frames only: stray prints go to stderr
     os.dup2(2, 1)

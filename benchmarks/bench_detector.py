@@ -93,7 +93,7 @@ def _one(hours: float, workdir: Path) -> dict:
 
         def detect(params=params):
             model._FIT_CACHE.clear()  # time the calibration fit on every run
-            detector = Detector(params, motor_share=False)
+            detector = Detector(params, motor_contribution=False)
             return detector, detector.process(rec.torque)
 
         fastest: list[float] = []
@@ -111,7 +111,7 @@ def _one(hours: float, workdir: Path) -> dict:
     def live_adaptive():
         model._FIT_CACHE.clear()
         params = params_for("adaptive", calibration_s=rec.calibration_s)
-        return Detector(params, motor_share=True).process(rec.torque)
+        return Detector(params, motor_contribution=True).process(rec.torque)
 
     share_s, _ = _timed(live_adaptive)
     cold = [_evaluate_process(path, ["--no-cache"], env) for _ in range(RUNS)]

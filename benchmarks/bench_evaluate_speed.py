@@ -157,7 +157,7 @@ def measure(hours: float, authors_script: Path | None, authors_python: str,
 
             def one(params=params):
                 model._FIT_CACHE.clear()  # every run fits its calibration
-                detector = Detector(params, motor_share=False)
+                detector = Detector(params, motor_contribution=False)
                 anomaly = detector.process(rec.torque)["anomaly"]
                 score_flags(rec.time_s, anomaly, labels, params.calibration_s)
                 flag_intervals(rec.time_s, anomaly)

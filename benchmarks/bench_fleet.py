@@ -475,8 +475,8 @@ def measure(n_robots: int, *, window_s: float = WINDOW_S, speed: float = 1.0,
         "processed_min_share": min(processed.values()) / expected,
         "processed_total": sum(processed.values()),
         "lost_total": sum(lost.values()),
-        "model_fits": sum(after.counter("cdpr_model_fits", r) - before.counter("cdpr_model_fits", r)
-                          for r in fleet.robots),
+        "model_updates": sum(after.counter("cdpr_model_updates", r)
+                             - before.counter("cdpr_model_updates", r) for r in fleet.robots),
         "log_path": str(fleet.log_path), "log_window_from_line": log_lines,
         "sample_to_write_s": {q: bucket_quantile(s2w, v) for q, v in
                               (("p50", 0.5), ("p99", 0.99), ("p999", 0.999), ("max", 1.0))},

@@ -135,7 +135,7 @@ def run() -> dict:
                           detector_extra=extra, models_dir=WORK_DIR / "refit-models")
             row["log_refit_s"] = _log_refit_times(row["log_path"], row["log_window_from_line"])
             live[label].append(row)
-            print(f"refit live {label} run {run_index}: fits {row['model_fits']:.0f}, "
+            print(f"refit live {label} run {run_index}: fits {row['model_updates']:.0f}, "
                   f"s2w {row['sample_to_write_s']}, age {row['watcher_age_ms']}, "
                   f"changes {row['verdict_change_s']}, worker {row['fit_worker_core_share']:.2f}, "
                   f"load {row['load_average_1min']}", flush=True)
@@ -159,7 +159,7 @@ def markdown(result: dict) -> str:
             took = r.get("log_refit_s") or []
             took_txt = (f"{_ms(statistics.median(took))} / {_ms(max(took))}" if took else "-")
             rows.append(
-                f"| {label} (run {i + 1}) | {r['model_fits']:.0f} | {took_txt} | "
+                f"| {label} (run {i + 1}) | {r['model_updates']:.0f} | {took_txt} | "
                 f"{100 * r['fit_worker_core_share']:.1f} % | "
                 f"{100 * r['gateway_core_share']:.1f} % | "
                 f"{_ms(s2w['p50'])} / {_ms(s2w['p99'])} / {_ms(s2w['p999'])} / "

@@ -70,7 +70,7 @@ def evaluate_recording(
     for method in methods:
         params = params_for(method, **overrides)
         started = time.perf_counter()
-        detector = Detector(params, motor_share=False)
+        detector = Detector(params, motor_contribution=False)
         if progress is None:
             verdicts = detector.process(torque)
         else:

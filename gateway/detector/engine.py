@@ -74,7 +74,7 @@ VERDICT_DTYPE = np.dtype(
         ("safe", np.bool_),
         ("state", np.int8),  # DetectorState
         ("refits", np.int32),  # model updates so far
-        ("motor_share", np.float32, (N_MOTORS,)),  # share of the squared distance
+        ("motor_contribution", np.float32, (N_MOTORS,)),  # share of the squared distance
     ]
 )
 
@@ -89,7 +89,7 @@ class Verdict:
     safe: bool
     state: DetectorState
     refits: int
-    motor_share: tuple[float, float, float, float]
+    motor_contribution: tuple[float, float, float, float]
 
     @classmethod
     def from_row(cls, row: np.void) -> Verdict:
@@ -100,7 +100,7 @@ class Verdict:
             safe=bool(row["safe"]),
             state=DetectorState(int(row["state"])),
             refits=int(row["refits"]),
-            motor_share=tuple(float(v) for v in row["motor_share"]),
+            motor_contribution=tuple(float(v) for v in row["motor_contribution"]),
         )
 
 
@@ -210,23 +210,23 @@ class Detector:
     ``params`` (see :func:`gateway.detector.params_for`) chooses the method.
     ``refit`` is "sync" (offline: refits installed at a deterministic
     sample) or "async" (live: see :attr:`pending_refit`, :meth:`install`).
-    ``motor_share=False`` skips the per-motor shares (NaN) for speed.
+    ``motor_contribution=False`` skips the per-motor shares (NaN) for speed.
     """
 
     def __init__(
-        self, params: DetectorParams, refit: str = "sync", motor_share: bool = True
+        self, params: DetectorParams, refit: str = "sync", motor_contribution: bool = True
     ) -> None:
         if refit not in ("sync", "async"):
             raise ValueError(f"refit must be 'sync' or 'async', got {refit!r}")
         self.params = params
         self.refit = refit
-        self.motor_share = motor_share
+        self.motor_contribution = motor_contribution
         self.reset()
 
     # ------------------------------------------------------------- public API
     @classmethod
     def from_fitted(cls, params: DetectorParams, state: FittedState, refit: str = "sync",
-                    motor_share: bool = True) -> Detector:
+                    motor_contribution: bool = True) -> Detector:
         """A detector with the fitted parts of ``state`` and a fresh stream: it
         refills its history from the next samples (CALIBRATING, not safe),
         then monitors with those parts, no new calibration.
@@ -237,7 +237,7 @@ class Detector:
         problems = state.problems(params)
         if problems:
             raise DetectorError("fitted state does not fit the parameters: " + "; ".join(problems))
-        detector = cls(params, refit=refit, motor_share=motor_share)
+        detector = cls(params, refit=refit, motor_contribution=motor_contribution)
         detector._install_fitted(state)
         return detector
 
@@ -396,7 +396,7 @@ class Detector:
         out["safe"] = False
         out["state"] = DetectorState.FAULT
         out["refits"] = self.refits_
-        out["motor_share"] = np.nan
+        out["motor_contribution"] = np.nan
         self.n_seen_ += n
         self._quiet_run = self._unflagged_run = self._wind_calm_run = 0
         return n
@@ -416,7 +416,7 @@ class Detector:
         out["relative_distance"] = np.nan
         out["state"] = DetectorState.CALIBRATING
         out["refits"] = self.refits_
-        out["motor_share"] = np.nan
+        out["motor_contribution"] = np.nan
         self.n_seen_ += take
         if take == needed:
             data = np.concatenate(self._calibration)
@@ -504,7 +504,7 @@ class Detector:
         extended = np.concatenate((self._tail, block))
         # --- distances and the moving average
         z = model.standardise(extended[extended.shape[0] - n - w + 1 :])
-        distance, share = model.distances(z, with_share=self.motor_share)
+        distance, share = model.distances(z, with_share=self.motor_contribution)
         relative = distance / model.threshold
         q = quantise(relative)
         moving = sliding_mean(np.concatenate((self._ma_history, q)), p.S)
@@ -595,7 +595,7 @@ class Detector:
         out["safe"] = (state == DetectorState.MONITORING) & ~anomaly[:used]
         out["state"] = state
         out["refits"] = self.refits_
-        out["motor_share"] = share[:used] if self.motor_share else np.nan
+        out["motor_contribution"] = share[:used] if self.motor_contribution else np.nan
         # --- carry the state to the next chunk
         if p.method == "paper":
             self._keep_clean_windows(extended, n, used, anomaly)

@@ -139,7 +139,7 @@ def load_detector(
     params: DetectorParams | None = None,
     resume: bool = True,
     refit: str = "sync",
-    motor_share: bool = True,
+    motor_contribution: bool = True,
 ) -> Detector:
     """Read a detector saved by :func:`save_detector`.
 
@@ -151,7 +151,7 @@ def load_detector(
     path = Path(path)
     try:
         with _open_regular(path) as handle, zipfile.ZipFile(handle) as archive:
-            return _load(_Members(archive), params, resume, refit, motor_share)
+            return _load(_Members(archive), params, resume, refit, motor_contribution)
     except ModelFileError as error:
         raise ModelFileError(f"{path}: {error}") from None
     except _Refused as refusal:
@@ -250,7 +250,7 @@ class _Members:
 
 
 def _load(members: _Members, wanted: DetectorParams | None, resume: bool, refit: str,
-          motor_share: bool) -> Detector:
+          motor_contribution: bool) -> Detector:
     if str(members.read("format", "U", _TEXT_BYTES)) != FORMAT:
         raise ModelFileError("not a cdpr-gateway detector model file")
     version = members.read("format_version", "i", _TEXT_BYTES)
@@ -284,7 +284,8 @@ def _load(members: _Members, wanted: DetectorParams | None, resume: bool, refit:
     members.check_sizes(limit)
     state = _fitted_state(members, parts, params, limit)
     try:
-        detector = Detector.from_fitted(params, state, refit=refit, motor_share=motor_share)
+        detector = Detector.from_fitted(params, state, refit=refit,
+                                        motor_contribution=motor_contribution)
     except DetectorError as error:
         raise ModelFileError(f"{error}; recalibrate") from None
     if resume:

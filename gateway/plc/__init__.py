@@ -8,7 +8,7 @@ Data flows PLC -> source -> detector -> sinks. Modules:
 - :mod:`gateway.plc.ads_link`: ADS via pyads (AdsLink, AdsSource, AdsSink).
 - :mod:`gateway.plc.opcua_source`: the same batches from TF6100-style OPC-UA nodes.
 - :mod:`gateway.plc.polling`: the poll loop shared by the sources.
-- :mod:`gateway.plc.robot`: one robot's source and sink from its config.
+- :mod:`gateway.plc.wiring`: one robot's source and sink from its config.
 - :mod:`gateway.plc.errors`: the exception tree.
 
 See docs/PLC_LINK.md.
@@ -24,7 +24,7 @@ from gateway.plc.errors import (
 )
 from gateway.plc.layout import GatewayStatusRecord
 from gateway.plc.opcua_source import OpcUaSource
-from gateway.plc.robot import RobotLink, robot_link
+from gateway.plc.wiring import RobotLink, robot_link
 from gateway.plc.stream import Gap, LinkDown, LinkUp, SampleBatch, SourceEvent
 
 __all__ = [

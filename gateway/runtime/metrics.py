@@ -8,7 +8,7 @@ Served over HTTP at ``[metrics] host:port`` (``/metrics``) by
   verdict was written to the PLC (every write after new samples);
 - ``cdpr_verdict_change_latency_seconds``: age of the sample that changed the
   verdict when that change was written;
-- ``cdpr_model_fits_total`` (calibrations and refits), ``cdpr_reconnects_total``,
+- ``cdpr_model_updates_total`` (calibrations and refits), ``cdpr_reconnects_total``,
   ``cdpr_link_outages_total``, ``cdpr_plc_write_failures_total``;
 - ``cdpr_opcua_server_restarts_total``: the OPC-UA server process replaced
   after it died or hung (no label);
@@ -57,8 +57,8 @@ class GatewayMetrics:
             "cdpr_verdict_change_latency_seconds", "Estimated age of the sample that changed "
             "the verdict when the change was written to the PLC", label,
             buckets=LATENCY_BUCKETS_S, registry=r)
-        self.model_fits = Counter(
-            "cdpr_model_fits", "Detector calibrations and installed refits", label, registry=r)
+        self.model_updates = Counter(
+            "cdpr_model_updates", "Detector calibrations and installed refits", label, registry=r)
         self.reconnects = Counter(
             "cdpr_reconnects", "Reconnects of the PLC link after an outage", label, registry=r)
         self.link_outages = Counter(

@@ -283,7 +283,7 @@ class RobotPipeline:
         self.stops: dict[int, _Stop] = {}
         self.samples_processed = 0
         self.samples_lost = 0
-        self.model_fits = 0  # calibrations and installed refits since start
+        self.model_updates = 0  # calibrations and installed refits since start
         self.saves = 0
         # samples of a stop's stream kept for the checks on fresh calm data
         self._evidence_length = max(params.calibration_samples, self.probation_samples)
@@ -461,7 +461,7 @@ class RobotPipeline:
             return
         # The same hand-over as load_detector(resume=False): every fitted part.
         stop.detector = Detector.from_fitted(self.params, old.fitted_state(), refit="async",
-                                             motor_share=old.motor_share)
+                                             motor_contribution=old.motor_contribution)
 
     def _recalibrate_now(self, stop_id: int | None, user: str) -> None:
         target = stop_id if stop_id is not None else self._last_stop_id
@@ -536,7 +536,7 @@ class RobotPipeline:
         if job.waiting:
             new.process(np.concatenate(job.waiting))  # catch up on what the old model judged
         self._cancel_refit(stop)
-        self.model_fits += 1
+        self.model_updates += 1
         if job.wind_only:  # the refused model goes; the new one is a first calibration
             stop.detector, stop.refused = new, False
             stop.saved, stop.unconfirmed_logged, stop.evidence = False, False, []
@@ -667,7 +667,7 @@ class RobotPipeline:
             stop.detector = calibrated_detector(self.params, stop.calibration_data)
         self.samples_processed += needed
         if stop.detector.model_ is not None and stop.detector.fault_ is None:
-            self.model_fits += 1
+            self.model_updates += 1
             stop.reference_threshold = stop.detector.threshold_
             _log.info("event=calibrated robot=%s stop=%d threshold=%.4g (saved once confirmed "
                       "on calm data)", self.robot, stop.stop_id, stop.detector.threshold_)
@@ -796,7 +796,7 @@ class RobotPipeline:
                 _log.warning("event=refit_failed robot=%s stop=%d reason=%r", self.robot,
                              stop.stop_id, str(error))
                 continue
-            self.model_fits += 1
+            self.model_updates += 1
             _log.info("event=refit_installed robot=%s stop=%d kind=%s refits=%d threshold=%.4g "
                       "(saved once confirmed on calm data)", self.robot, stop.stop_id,
                       request.kind, stop.detector.refits_, model.threshold)
@@ -827,7 +827,7 @@ class RobotPipeline:
     # ----------------------------------------------------------------- outputs
     def _counters(self) -> dict:
         return {
-            "model_updates": min(self.model_fits, 0xFFFF_FFFF),
+            "model_updates": min(self.model_updates, 0xFFFF_FFFF),
             "samples_processed": self.samples_processed,
             "samples_lost": self.samples_lost,
         }
@@ -852,7 +852,7 @@ class RobotPipeline:
             relative_distance=float(last["relative_distance"]),
             state=state,
             stop_id=stop.stop_id,
-            motor_contribution=tuple(float(v) for v in last["motor_share"]),
+            motor_contribution=tuple(float(v) for v in last["motor_contribution"]),
             **self._counters(),
         )
         # The sample that changed the verdict: the first row that differs from it.

@@ -123,7 +123,7 @@ class RobotRuntime:
         # OPC-UA source only: the reader's queue and the judge's wake-up of the writer.
         self._queue: asyncio.Queue[SourceEvent] = asyncio.Queue()
         self._write_now = asyncio.Event()
-        for counter in (metrics.samples_processed, metrics.samples_lost, metrics.model_fits,
+        for counter in (metrics.samples_processed, metrics.samples_lost, metrics.model_updates,
                         metrics.reconnects, metrics.link_outages, metrics.write_failures):
             counter.labels(self.name)  # scraped as 0 before the first event, not missing
 
@@ -303,7 +303,7 @@ class RobotRuntime:
             self.metrics.samples_processed.labels(self.name).inc(processed)
         fits = output.status.model_updates - before.status.model_updates
         if fits > 0:
-            self.metrics.model_fits.labels(self.name).inc(fits)
+            self.metrics.model_updates.labels(self.name).inc(fits)
         if output.verdict == before.verdict:
             return False
         self._change = output  # logged, with its latency, when it is written

@@ -37,7 +37,8 @@ from gateway.config import DetectorConfig
 from gateway.plc.layout import RING_LENGTH, SAMPLE_DTYPE
 from gateway.plc.stream import SequenceTracker
 from gateway.recordings import read_recording
-from gateway.runtime.pipeline import RobotPipeline, detector_params, model_path
+from gateway.runtime.models import model_path
+from gateway.runtime.pipeline import RobotPipeline, detector_params
 from gateway.status import DetectorState
 
 pytestmark = pytest.mark.timeout(120)

@@ -38,8 +38,8 @@ def assert_same(a: np.ndarray, b: np.ndarray) -> None:
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
     np.testing.assert_allclose(a["relative_distance"], b["relative_distance"], rtol=1e-12,
                                equal_nan=True)
-    np.testing.assert_allclose(a["motor_share"], b["motor_share"], rtol=1e-5, atol=1e-6,
-                               equal_nan=True)
+    np.testing.assert_allclose(a["motor_contribution"], b["motor_contribution"], rtol=1e-5,
+                               atol=1e-6, equal_nan=True)
 
 
 @pytest.fixture(scope="module")
@@ -196,7 +196,7 @@ def test_verdict_detail(method, batch_verdicts):
     v = batch_verdicts[method]
     np.testing.assert_array_equal(v["index"], np.arange(SIGNAL.shape[0]))
     monitoring = v["state"] == DetectorState.MONITORING
-    share = v["motor_share"][monitoring]
+    share = v["motor_contribution"][monitoring]
     np.testing.assert_allclose(share.sum(axis=1), 1.0, rtol=1e-5)
     assert (share >= 0).all()
     # safe exactly when monitoring and not anomalous

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import gateway.plc
 from gateway.config import RobotConfig
+from gateway.errors import GatewayError
 from gateway.plc import AdsSource, OpcUaSource, robot_link
 
 
 def test_exported_members_are_exactly_all():
     public = {name for name in dir(gateway.plc) if not name.startswith("_")}
-    modules = {"ads_link", "errors", "layout", "opcua_source", "polling", "robot", "stream"}
+    modules = {"ads_link", "errors", "layout", "opcua_source", "polling", "stream", "wiring"}
     assert public - modules == set(gateway.plc.__all__)
     for name in set(gateway.plc.__all__) - {"SourceEvent"}:  # a type alias (a union)
         assert getattr(gateway.plc, name).__module__.startswith("gateway.plc")
@@ -18,6 +19,7 @@ def test_exported_members_are_exactly_all():
 def test_exceptions_form_one_tree():
     for name in ("PlcUnreachable", "PlcNotRunning", "PlcProtocolError", "WriteNotAllowed"):
         assert issubclass(getattr(gateway.plc, name), gateway.plc.PlcLinkError)
+    assert issubclass(gateway.plc.PlcLinkError, GatewayError)
 
 
 def test_robot_link_follows_the_config():

@@ -276,4 +276,4 @@ def test_the_metrics_endpoint_counts_samples_and_latency(gust_run):
     assert metric(text, "cdpr_samples_lost_total") == 0
     assert metric(text, "cdpr_sample_to_write_seconds_count") > 100
     assert metric(text, "cdpr_verdict_change_latency_seconds_count") >= 2  # safe, anomaly, ...
-    assert metric(text, "cdpr_model_fits_total") >= 1
+    assert metric(text, "cdpr_model_updates_total") >= 1

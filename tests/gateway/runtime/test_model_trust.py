@@ -19,11 +19,9 @@ import pytest
 
 from gateway.detector import RefitRequest, load_detector, save_detector
 from gateway.detector.model import windows
-from gateway.runtime.pipeline import (
-    RecalibrationRefused,
-    RobotPipeline,
-    model_path,
-)
+from gateway.errors import RecalibrationRefused
+from gateway.runtime.models import model_path
+from gateway.runtime.pipeline import RobotPipeline
 from gateway.status import DetectorState
 from plc_mock.simulator import FanInterval, simulate_schedule
 
@@ -130,7 +128,7 @@ def test_a_model_whose_threshold_is_too_high_fails_probation(make, tmp_path, cap
     assert not any(o.status.safe_to_proceed for o in outputs)
     # The refused model's wind tests find the stop calm: it calibrates afresh after guard_s.
     later = run.until(60.0)
-    assert restarted.model_fits == 1
+    assert restarted.model_updates == 1
     assert later[-1].status.safe_to_proceed
     assert restarted.stops[1].detector.threshold_ < 2.0 * detector.model_.threshold / factor
 
@@ -169,7 +167,7 @@ def test_a_correct_model_passes_probation_on_fresh_calm_data(make, tmp_path, cap
     run.position_s = 60.0  # fresh data, long after the calibration
     outputs = run.until(80.0)
     assert "event=model_trusted robot=cdpr1 stop=1" in caplog.text, caplog.text
-    assert restarted.model_fits == 0
+    assert restarted.model_updates == 0
     assert outputs[-1].status.safe_to_proceed
 
 
@@ -336,7 +334,7 @@ def test_a_model_refused_in_a_gust_is_checked_again_once_calm_not_replaced_by_wi
     assert "action=recalibrate_when_calm_or_check_again" in caplog.text
     assert "event=model_check_again robot=cdpr1 stop=1" in caplog.text
     assert "event=model_trusted robot=cdpr1 stop=1" in caplog.text
-    assert restarted.model_fits == 0  # nothing was fitted on the gust
+    assert restarted.model_updates == 0  # nothing was fitted on the gust
     for gust in (EARLY_GUST, LATE_GUST):
         assert not any(o.status.safe_to_proceed
                        for o in run.outputs_between(gust.start_s + 2.0, gust.end_s))

@@ -200,7 +200,7 @@ async def test_each_stop_gets_its_model_and_a_restart_reloads_and_trusts_them(
         assert at_two[-1].safe_to_proceed and at_two[-1].stop_id == 2
         back = _during(writes, 20.3, 27.0)
         assert not back[0].safe_to_proceed and back[-1].safe_to_proceed  # refill, then safe
-        assert robot.pipeline.model_fits == 2  # one calibration per stop, none on return
+        assert robot.pipeline.model_updates == 2  # one calibration per stop, none on return
         for stop_id in (1, 2):
             assert model_path(models, "cdpr1", stop_id).is_file()
 
@@ -208,7 +208,7 @@ async def test_each_stop_gets_its_model_and_a_restart_reloads_and_trusts_them(
         assert sorted(robot.pipeline.stops) == [1, 2]
         assert not robot.pipeline.stops[1].on_probation  # checked at stop 1, trusted
         assert robot.pipeline.stops[2].on_probation  # not visited since: not trusted yet
-        assert robot.pipeline.model_fits == 0
+        assert robot.pipeline.model_updates == 0
         first_safe = next(t for t, s in writes if s.safe_to_proceed)
         assert first_safe - started >= CALIBRATION_S  # refill + probation before "safe"
     finally:

@@ -98,7 +98,7 @@ def test_a_new_stop_calibrates_not_safe_then_monitors_safe_and_saves_its_model(
     assert monitoring[-1].evaluated_seq == feeder.seq - 1
     assert monitoring[-1].status.stop_id == 1
     assert model_path(tmp_path / "models", "cdpr1", 1).is_file()
-    assert pipeline.model_fits == 1
+    assert pipeline.model_updates == 1
 
 
 def test_moving_is_offline_and_each_stop_gets_its_own_model(make_pipeline, calm_torques,
@@ -115,7 +115,7 @@ def test_moving_is_offline_and_each_stop_gets_its_own_model(make_pipeline, calm_
     # model is saved only then)
     at_two = feeder.feed(seconds(t, 7.0, 10.0), stop_id=2)
     assert at_two[-1].status.safe_to_proceed and at_two[-1].status.stop_id == 2
-    assert pipeline.model_fits == 2
+    assert pipeline.model_updates == 2
     feeder.feed(seconds(t, 17.0, 1.0), at_stop=False, stop_id=0)
     # Back at stop 1: the model is kept (no new fit), but its history is refilled
     # before it judges again: never safe on the arrival batch or during the refill.
@@ -124,7 +124,7 @@ def test_moving_is_offline_and_each_stop_gets_its_own_model(make_pipeline, calm_
     assert len(refill) * BATCH >= PARAMS.S
     assert not any(o.status.safe_to_proceed for o in back[: len(refill)])
     assert back[-1].status.safe_to_proceed
-    assert pipeline.model_fits == 2
+    assert pipeline.model_updates == 2
     for stop_id in (1, 2):
         assert model_path(tmp_path / "models", "cdpr1", stop_id).is_file()
 
@@ -148,7 +148,7 @@ def test_saved_models_are_checked_on_fresh_data_before_they_are_trusted(
     assert first_safe * BATCH >= restarted.probation_samples
     assert states(checked[:first_safe]) == {DetectorState.CALIBRATING}
     assert "event=model_trusted robot=cdpr1 stop=1" in caplog.text
-    assert restarted.model_fits == 0  # trusted: no recalibration
+    assert restarted.model_updates == 0  # trusted: no recalibration
 
     # Stop 2's model meets data it was not made for (tension moved between cables).
     # The refused model's wind tests (an offset does not raise them) find the stop calm:
@@ -157,7 +157,7 @@ def test_saved_models_are_checked_on_fresh_data_before_they_are_trusted(
     feeder.feed(seconds(t, 30.0, 0.5), at_stop=False, stop_id=0)
     refused = feeder.feed(shifted, stop_id=2)
     assert "event=model_check_failed robot=cdpr1 stop=2" in caplog.text
-    assert restarted.model_fits == 1  # recalibrated on the new data
+    assert restarted.model_updates == 1  # recalibrated on the new data
     first_safe = next(i for i, o in enumerate(refused) if o.status.safe_to_proceed)
     assert first_safe * BATCH >= PARAMS.calibration_samples
 
@@ -174,7 +174,7 @@ def test_lost_samples_reset_the_stream_not_safe_until_the_history_is_refilled(
     assert unsafe * BATCH >= PARAMS.S  # at least a full moving average judged after the gap
     assert states(after[:unsafe]) == {DetectorState.CALIBRATING}
     assert after[-1].status.safe_to_proceed
-    assert pipeline.model_fits == 1  # the model was kept
+    assert pipeline.model_updates == 1  # the model was kept
 
 
 def test_a_link_outage_is_offline_then_one_moving_average_before_safe(make_pipeline,
@@ -300,7 +300,7 @@ def test_every_sub_test_is_active_after_a_re_arrival_a_gap_and_a_restart(
     assert flagged_s is not None, "the step was not flagged: a sub-test was left out"
     assert STEP_AT_S - 1.0 <= flagged_s <= STEP_AT_S - 1.0 + PARAMS.onset_s
     assert not any(o.status.safe_to_proceed for o in outputs if o.status.anomaly)
-    assert pipeline.model_fits == (1 if path != "restart" else 0)  # the model was kept
+    assert pipeline.model_updates == (1 if path != "restart" else 0)  # the model was kept
 
 
 def test_the_step_of_the_sub_test_check_is_seen_by_the_onset_test_only(pool, tmp_path,
@@ -384,7 +384,7 @@ def test_a_damaged_model_file_is_refused_and_the_stop_calibrates_afresh(
     outputs = Feeder(restarted).feed(seconds(t, 10.0, 9.0))
     first_safe = next(i for i, o in enumerate(outputs) if o.status.safe_to_proceed)
     assert first_safe * BATCH >= PARAMS.calibration_samples  # a whole new calibration
-    assert restarted.model_fits == 1
+    assert restarted.model_updates == 1
     assert load_detector(path, PARAMS).model_ is not None  # the file is good again
 
 

@@ -6,12 +6,13 @@ travels its stops, each move gated by FB_AnomalyGate, which is fed by
 
 The gateway starts calibrating stop 1 when its link comes up, somewhere in the
 first ~2 s of wall time after the mock is up (its reconnect backoff), which is
-up to ~6 s of PLC time at --speed 3. So the gust starts at 19 s, after the
-latest calibration (10 s) has ended, and the mock runs a copy of the ST with
-GVL_Config.tMinSafeTime raised to 12 s, so that even the earliest calibration
-cannot have released the toolpath before the gust: it must wait at stop 1 until
-the gust and the platform's sway after it are over and the verdict has been
-safe for 12 s.
+up to ~6 s of PLC time at --speed 3; on a busy machine later. So the gust starts
+at 26 s: after the latest calibration (10 s) and the calm stretch that confirms
+its model before it is saved (2 s), with room to spare. The mock runs a copy of
+the ST with GVL_Config.tMinSafeTime raised to 20 s, so that even the earliest
+calibration cannot have released the toolpath before the gust: it must wait at
+stop 1 until the gust and the platform's sway after it are over and the verdict
+has been safe for 20 s.
 """
 
 from __future__ import annotations
@@ -29,9 +30,9 @@ from plc_mock.process import start_mock
 from plc_mock.simulator import FanInterval, simulate_schedule
 
 SPEED = 3
-GUST = FanInterval(start_s=19.0, end_s=30.0, level=3)
-DURATION_S = 95.0
-MIN_SAFE_TIME = "T#12S"
+GUST = FanInterval(start_s=26.0, end_s=37.0, level=3)
+DURATION_S = 110.0
+MIN_SAFE_TIME = "T#20S"
 GATEWAY_STATUS = struct.Struct("<IIBBhf")
 HEARTBEAT_LOST, STALE_VERDICT = 10, 11
 

@@ -128,10 +128,11 @@ def serve(recording_path: Path | None, scenario_name: str | None, speed: float, 
     import sys
     import threading
 
-    from plc_mock.plc import DEFAULT_PROJECT_DIR, BindError, ServeConfig, dc_time_100ns
+    from plc_mock.plc import DEFAULT_PROJECT_DIR, BindError, ServeConfig
     from plc_mock.plc import serve as serve_mock
     from plc_mock.replay import TorqueFeed, TorqueSourceError, chunks_of_scenario
     from plc_mock.st import StError
+    from plc_mock.task import dc_time_100ns
 
     if (recording_path is None) == (scenario_name is None):
         raise click.UsageError("give exactly one of --recording REC.csv or --scenario NAME")

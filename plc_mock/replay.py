@@ -1,6 +1,6 @@
 """What one mock-PLC cycle does with the next sample of a recording or scenario.
 
-Owns the sample feed and the cycle body that ``plc.PlcTask`` calls:
+Owns the sample feed and the cycle body that ``plc_mock.task.PlcTask`` calls:
 
 * ``TorqueFeed`` hands out the torque rows in order, from a recording (one
   array) or a scenario simulated on the fly (chunks computed ahead in a

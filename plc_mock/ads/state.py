@@ -2,7 +2,7 @@
 
 TwinCAT's PLC runtime is RUN or STOP; WriteControl RUN starts its task, STOP
 halts it (the variables keep their values), RESET halts it too and leaves it
-in STOP until a RUN. The mock's task (``plc_mock.plc.PlcTask``) waits while
+in STOP until a RUN. The mock's task (``plc_mock.task.PlcTask``) waits while
 the state is not RUN; listeners (the 0xF100 state notifications) hear every
 change.
 """

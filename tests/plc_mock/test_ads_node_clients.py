@@ -19,7 +19,8 @@ from pathlib import Path
 import pyads
 import pytest
 
-from plc_mock.plc import DEFAULT_PROJECT_DIR, dc_time_100ns
+from plc_mock.plc import DEFAULT_PROJECT_DIR
+from plc_mock.task import dc_time_100ns
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 import addresses  # noqa: E402

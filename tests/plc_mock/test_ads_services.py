@@ -20,8 +20,9 @@ from pathlib import Path
 import pyads
 import pytest
 
-from plc_mock.plc import DEFAULT_PROJECT_DIR, dc_time_100ns, load_runtime
+from plc_mock.plc import DEFAULT_PROJECT_DIR, load_runtime
 from plc_mock.replay import DC_TICKS_PER_CYCLE
+from plc_mock.task import dc_time_100ns
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 import addresses  # noqa: E402

@@ -13,7 +13,7 @@ import numpy as np
 import pyads
 import pytest
 
-from plc_mock.plc import dc_time_100ns
+from plc_mock.task import dc_time_100ns
 
 from .conftest import TORQUE_ATOL_NM
 

@@ -18,7 +18,7 @@ running the pipeline, and a writer doing the writes on the same schedule.
 
 Either way the event loop publishes every written status (with the heartbeat
 just written) to the metrics and the OPC-UA flag server (in its own process,
-:mod:`gateway.opcua_process`), in write order, and a
+:mod:`gateway.opcua.process`), in write order, and a
 watchdog there publishes "not safe" when no write has finished for three write
 periods (FB_AnomalyGate's heartbeat timeout: the PLC's gate holds by then), so
 HMIs never keep showing a "safe" the PLC no longer has.
@@ -39,7 +39,7 @@ from collections.abc import Callable
 from typing import Protocol
 
 from gateway.config import RobotConfig
-from gateway.opcua_server import FlagServerError
+from gateway.errors import FlagServerError
 from gateway.plc import (
     AdsSource,
     LinkDown,
@@ -123,7 +123,7 @@ class RobotRuntime:
         # OPC-UA source only: the reader's queue and the judge's wake-up of the writer.
         self._queue: asyncio.Queue[SourceEvent] = asyncio.Queue()
         self._write_now = asyncio.Event()
-        for counter in (metrics.samples_processed, metrics.samples_lost, metrics.model_fits,
+        for counter in (metrics.samples_processed, metrics.samples_lost, metrics.model_updates,
                         metrics.reconnects, metrics.link_outages, metrics.write_failures):
             counter.labels(self.name)  # scraped as 0 before the first event, not missing
 
@@ -304,7 +304,7 @@ class RobotRuntime:
             self.metrics.samples_processed.labels(self.name).inc(processed)
         fits = output.status.model_updates - before.status.model_updates
         if fits > 0:
-            self.metrics.model_fits.labels(self.name).inc(fits)
+            self.metrics.model_updates.labels(self.name).inc(fits)
         if output.verdict == before.verdict:
             return False
         self._change = output  # logged, with its latency, when it is written

@@ -27,9 +27,14 @@ API (what the ADS/OPC-UA servers and the tests use)::
     plc.call_function("F_CableLength", 0.0, 0.0, 0.7, 1)   # an ST FUNCTION, from Python
     project.instantiate(programs=["PRG_TEST"]).run_tcunit()  # TcUnit results
 
-Modules: ``types`` (values, layout, codec), ``memory`` (symbols, bytes),
-``compiler``/``codegen`` (blark dataclasses -> Python), ``stdlib`` (TON..F_TRIG,
-MC_* on ``SimAxis``), ``tcunit``, ``runtime`` (one PLC), ``project`` (loading).
+Modules, by stage: ``plcproj`` (the .plcproj and its task), ``project`` (loading:
+parse, compile, link), ``types`` (ST types, layout, codec), ``declarations``
+(variables, FBs, methods, functions, scopes), ``compiler`` (a project's types and POU
+signatures), ``values`` (typed code, TwinCAT's arithmetic and conversion rules),
+``expressions``, ``builtins`` (standard functions), ``statements`` (POU bodies ->
+Python), ``tcunit_asserts`` (TcUnit's asserts checked at compile time); at run time
+``memory`` (symbols, bytes), ``stdlib`` (TON..F_TRIG, MC_* on ``SimAxis``), ``tcunit``
+(FB_TestSuite and the runner), ``runtime`` (one PLC).
 
 Memory model: globals are Python values (see ``types``); bytes are produced and
 consumed on demand in the declared layout (pack_mode honoured, little-endian:

@@ -29,23 +29,15 @@ from blark import transform as tf
 from gateway._atomic import atomic_write
 
 from . import stdlib, types
-from .codegen import emit_fb_class, emit_function, emit_gvl_factory
-from .compiler import (
-    Compiler,
-    FbType,
-    FunctionInfo,
-    MethodInfo,
-    VarDecl,
-    Where,
-    _idiv_py,
-    _imod_py,
-    _round_half_away,
-)
+from .compiler import Compiler
+from .declarations import FbType, FunctionInfo, MethodInfo, Scope, VarDecl, Where
 from .errors import StCompileError, UnsupportedConstruct
 from .memory import INDEX_GROUP_INPUTS, INDEX_GROUP_MEMORY, INDEX_GROUP_OUTPUTS
 from .plcproj import SOURCE_SUFFIXES, PlcTask, find_plcproj, read_plcproj
 from .runtime import GENERATED_FILENAME, Runtime
+from .statements import emit_fb_class, emit_function, emit_gvl_factory
 from .tcunit import FB_TestSuite, _FbBase
+from .values import _idiv_py, _imod_py, _round_half_away
 
 __all__ = ["load_project", "Project", "SOURCE_SUFFIXES"]
 
@@ -210,8 +202,6 @@ class Project:
 
     def _var_blocks(self, blocks: list, where: Where, scope_fb: FbType | None
                     ) -> list[VarDecl]:
-        from .compiler import Scope
-
         scope = Scope(self.c, scope_fb, {})
         out: list[VarDecl] = []
         kinds = {

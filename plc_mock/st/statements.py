@@ -13,22 +13,12 @@ from typing import Any
 
 from blark import transform as tf
 
-from .compiler import (
-    Compiler,
-    ExprCompiler,
-    FbType,
-    FunctionInfo,
-    MethodInfo,
-    Scope,
-    VarDecl,
-    Where,
-    X,
-    is_bool,
-    is_int,
-    where_of,
-)
+from .compiler import Compiler
+from .declarations import FbType, FunctionInfo, MethodInfo, Scope, VarDecl, Where, where_of
 from .errors import StCompileError, UnsupportedConstruct
+from .expressions import ExprCompiler
 from .types import EnumType
+from .values import X, is_bool, is_int
 
 __all__ = ["emit_fb_class", "emit_function", "emit_gvl_factory"]
 

@@ -46,11 +46,9 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.bench_runtime import GATEWAY_MAIN, SHIFT_NM, start_gateway
-
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tests" / "tools"))
-
-from rel_harness import PlcWatcher, free_port  # noqa: E402
+from tools import REPO
+from tools.addresses import free_port
+from tools.plc_watcher import PlcWatcher
 
 IP = "127.0.0.98"
 DURATION_S = 70.0
@@ -59,7 +57,7 @@ SWITCH_PERIOD_S = 4.0
 FLOOD_FROM_S = 18.0
 FLOOD = {"subscriptions": 20, "publishing_interval_ms": 0.001, "browse_nodes": 20_000,
          "robot": "cdpr1"}
-LOAD_SCRIPT = REPO / "tests" / "tools" / "opcua_load.py"
+LOAD_SCRIPT = REPO / "tools" / "opcua_load.py"
 TARGET_P99_MS = 75.0
 MODES = ("isolated", "in_process", "isolated", "in_process", "isolated")
 

@@ -21,7 +21,6 @@ import argparse
 import json
 import os
 import signal
-import sys
 import tempfile
 import time
 from dataclasses import asdict, dataclass
@@ -29,22 +28,13 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tests" / "tools"))
-
-from rel_harness import (  # noqa: E402
-    FlagPoller,
-    GatewayProcess,
-    PlcWatcher,
-    calm_recording,
-    lag_samples,
-    opcua_endpoint_of,
-    proceed_after_reset,
-    rss_kib,
-    write_gateway_config,
-)
-
-from plc_mock.process import start_mock  # noqa: E402
+from plc_mock.process import start_mock
+from tools import REPO
+from tools.gateway_process import GatewayProcess, opcua_endpoint_of, write_gateway_config
+from tools.opcua_flags import FlagPoller
+from tools.plc_watcher import PlcWatcher, lag_samples, proceed_after_reset
+from tools.process_usage import rss_kib
+from tools.recordings import calm_recording
 
 __all__ = ["Interval", "markdown", "run"]
 

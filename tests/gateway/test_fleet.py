@@ -17,16 +17,12 @@ the same fleet at 1..30 robots).
 from __future__ import annotations
 
 import struct
-import sys
 import time
-from pathlib import Path
 
 import pyads
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the benchmarks package
-
-from benchmarks.bench_fleet import Fleet  # noqa: E402
+from benchmarks.bench_fleet import Fleet
 
 GATEWAY_IP = "127.0.0.170"
 MOCK_IPS = ("127.0.0.171", "127.0.0.172", "127.0.0.173", "127.0.0.174")

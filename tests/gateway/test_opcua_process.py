@@ -25,19 +25,18 @@ import pytest
 import pytest_asyncio
 from asyncua import Client, ua
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-import addresses  # noqa: E402
-from opcua_pki import (  # noqa: E402
+from gateway.config import OpcUaConfig, load_config
+from gateway.opcua_process import FlagServerProcess
+from gateway.opcua_server import FlagServerError, RecalibrateRefused, node_id_string
+from gateway.status import DetectorState, RobotStatus
+from tools import addresses
+from tools.addresses import free_port
+from tools.opcua_pki import (
     OPERATOR_PASSWORD,
     connected,
     make_client_identity,
     production_config_file,
 )
-
-from gateway.config import OpcUaConfig, load_config  # noqa: E402
-from gateway.opcua_process import FlagServerProcess  # noqa: E402
-from gateway.opcua_server import FlagServerError, RecalibrateRefused, node_id_string  # noqa: E402
-from gateway.status import DetectorState, RobotStatus  # noqa: E402
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -45,14 +44,6 @@ _ADDRESSES = addresses.cycle(80, 89)
 STALE_S = 0.6
 SAFE = RobotStatus(state=DetectorState.MONITORING, safe_to_proceed=True, stop_id=1,
                    relative_distance=0.4)
-
-
-def free_port(ip: str) -> int:
-    import socket
-
-    with socket.socket() as probe:
-        probe.bind((ip, 0))
-        return probe.getsockname()[1]
 
 
 def insecure_config() -> OpcUaConfig:

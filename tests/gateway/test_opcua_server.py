@@ -42,6 +42,7 @@ from gateway.opcua_server import (
     node_id_string,
 )
 from gateway.status import DetectorState, RobotStatus
+from tools.addresses import free_port
 
 pytestmark = [pytest.mark.asyncio(loop_scope="module"), pytest.mark.timeout(60)]
 
@@ -61,12 +62,6 @@ MONITORING = RobotStatus(
     stop_id=12,
     motor_contribution=(0.125, 0.25, 0.5, 0.125),
 )
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 @dataclass(frozen=True)

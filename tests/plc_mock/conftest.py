@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import datetime as dt
 import random
-import sys
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,10 +14,7 @@ import pytest
 
 from gateway.recordings import write_recording
 from plc_mock.process import MockProcess, MockStartError, start_mock
-
-# tests/tools on sys.path, as the other suites do (--import-mode=importlib)
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-import addresses  # noqa: E402
+from tools import addresses
 
 START = dt.datetime(2025, 3, 14, 8, 0, 0)
 

@@ -13,17 +13,12 @@ Addresses 127.0.0.170..184.
 from __future__ import annotations
 
 import struct
-import sys
-from pathlib import Path
 
 import pyads
 import pytest
 
 from plc_mock.plc import DEFAULT_PROJECT_DIR, dc_time_100ns
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-import addresses  # noqa: E402
-import node_clients  # noqa: E402
+from tools import addresses, node_clients
 
 pytestmark = pytest.mark.timeout(300)
 

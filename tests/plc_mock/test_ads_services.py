@@ -12,19 +12,15 @@ from __future__ import annotations
 
 import socket
 import struct
-import sys
 import threading
 import time
-from pathlib import Path
 
 import pyads
 import pytest
 
 from plc_mock.plc import DEFAULT_PROJECT_DIR, dc_time_100ns, load_runtime
 from plc_mock.replay import DC_TICKS_PER_CYCLE
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-import addresses  # noqa: E402
+from tools import addresses
 
 pytestmark = pytest.mark.timeout(120)
 

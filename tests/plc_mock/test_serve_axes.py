@@ -9,16 +9,13 @@ checks that the four lengths it reads always belong to one platform pose.
 from __future__ import annotations
 
 import struct
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pyads
 from scipy.optimize import least_squares
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-import addresses  # noqa: E402
+from tools import addresses
 
 STATUS = struct.Struct("<IIBBhf")  # ST_GatewayStatus
 MONITORING = 2

@@ -7,15 +7,12 @@ Helpers live in ``tests/tools`` (``rel_harness.py``, ``fault_proxy.py``), put on
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-
-import addresses  # noqa: E402
-from rel_harness import calm_recording  # noqa: E402
+from tools import addresses
+from tools.recordings import calm_recording
 
 _ADDRESSES = addresses.cycle(140, 165)
 

@@ -17,15 +17,11 @@ gate holding; the log names the anomaly.
 from __future__ import annotations
 
 import pytest
-from rel_harness import (
-    FAULT,
-    GatewayProcess,
-    PlcWatcher,
-    calm_recording,
-    write_gateway_config,
-)
 
 from plc_mock.process import start_mock
+from tools.gateway_process import GatewayProcess, write_gateway_config
+from tools.plc_watcher import FAULT, PlcWatcher
+from tools.recordings import calm_recording
 
 pytestmark = pytest.mark.timeout(150)
 SPEED = 2

@@ -14,16 +14,11 @@ import os
 import signal
 
 import pytest
-from rel_harness import (
-    CALIBRATING,
-    GatewayProcess,
-    PlcWatcher,
-    proceed_after_reset,
-    wait_until,
-    write_gateway_config,
-)
 
 from plc_mock.process import start_mock
+from tools.gateway_process import GatewayProcess, write_gateway_config
+from tools.plc_watcher import CALIBRATING, PlcWatcher, proceed_after_reset
+from tools.waiting import wait_until
 
 pytestmark = pytest.mark.timeout(150)
 

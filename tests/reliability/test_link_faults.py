@@ -24,18 +24,12 @@ import time
 from dataclasses import dataclass, field
 
 import pytest
-from fault_proxy import FaultProxy
-from rel_harness import (
-    FlagPoller,
-    GatewayProcess,
-    PlcWatcher,
-    opcua_endpoint_of,
-    press_reset,
-    proceed_after_reset,
-    write_gateway_config,
-)
 
 from plc_mock.process import start_mock
+from tools.fault_proxy import FaultProxy
+from tools.gateway_process import GatewayProcess, opcua_endpoint_of, write_gateway_config
+from tools.opcua_flags import FlagPoller
+from tools.plc_watcher import PlcWatcher, press_reset, proceed_after_reset
 
 pytestmark = pytest.mark.timeout(240)
 FAULT_S = 2.0

@@ -19,37 +19,26 @@ not pass/fail material.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import time
-from pathlib import Path
 
-import addresses
 import pytest
-from rel_harness import (
-    GatewayProcess,
-    PlcWatcher,
-    opcua_endpoint_of,
-    proceed_after_reset,
-    write_gateway_config,
-)
 
 from gateway.config import OpcUaConfig
 from plc_mock.process import start_mock
+from tools import REPO, addresses
+from tools.gateway_process import GatewayProcess, opcua_endpoint_of, write_gateway_config
+from tools.plc_watcher import PlcWatcher, proceed_after_reset
+from tools.process_usage import cpu_s
 
 pytestmark = pytest.mark.timeout(600)
 
-LOAD_SCRIPT = Path(__file__).resolve().parents[1] / "tools" / "opcua_load.py"
+LOAD_SCRIPT = REPO / "tools" / "opcua_load.py"
 FAULTS_FROM = 10  # E_GateReason: HEARTBEAT_LOST 10, STALE_VERDICT 11, GATEWAY_FAULT 12, MAX_HOLD 13
 FLOOD = {"subscriptions": 20, "publishing_interval_ms": 0.001, "browse_nodes": 20_000,
          "hold_s": 15.0, "robot": "cdpr1"}
 _ADDRESSES = addresses.cycle(90, 99)
-
-
-def cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def test_an_opcua_flood_does_not_trip_the_plc_gate(calm, tmp_path) -> None:

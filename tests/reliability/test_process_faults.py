@@ -28,19 +28,11 @@ import time
 from dataclasses import dataclass, field
 
 import pytest
-from rel_harness import (
-    CALIBRATING,
-    FlagPoller,
-    GatewayProcess,
-    PlcView,
-    PlcWatcher,
-    opcua_endpoint_of,
-    press_reset,
-    proceed_after_reset,
-    write_gateway_config,
-)
 
 from plc_mock.process import start_mock
+from tools.gateway_process import GatewayProcess, opcua_endpoint_of, write_gateway_config
+from tools.opcua_flags import FlagPoller
+from tools.plc_watcher import CALIBRATING, PlcView, PlcWatcher, press_reset, proceed_after_reset
 
 pytestmark = pytest.mark.timeout(180)
 HEARTBEAT_LOST = 10

@@ -8,14 +8,9 @@ the order of the ring per poll, ~14 KiB x 20/s, would be ~30 MiB a minute).
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-
-from benchmarks.soak import markdown, run  # noqa: E402
+from benchmarks.soak import markdown, run
 
 pytestmark = pytest.mark.timeout(300)
 

@@ -8,25 +8,21 @@ this fixture, 127.0.0.185..194 for the servers and gateway processes of
 
 from __future__ import annotations
 
-import sys
 from collections.abc import AsyncIterator
 from pathlib import Path
 
 import pytest
 import pytest_asyncio
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-
-from opcua_pki import (  # noqa: E402
+from gateway.config import load_config
+from gateway.opcua_server import FlagServer
+from tools.addresses import free_port
+from tools.opcua_pki import (
     Production,
-    free_port,
     make_client_identity,
     next_address,
     production_config_file,
 )
-
-from gateway.config import load_config  # noqa: E402
-from gateway.opcua_server import FlagServer  # noqa: E402
 
 
 @pytest.fixture(scope="session")

@@ -19,23 +19,10 @@ import threading
 from collections.abc import AsyncIterator
 from pathlib import Path
 
-import addresses
 import pytest
 import pytest_asyncio
 from asyncua import Client, ua
 from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
-from opcua_pki import (
-    OPERATOR_PASSWORD,
-    VIEWER_PASSWORD,
-    ClientIdentity,
-    Production,
-    connected,
-    detector_node,
-    free_port,
-    make_client_identity,
-    namespace,
-    production_config_file,
-)
 from prometheus_client import generate_latest
 
 import gateway.opcua_server as opcua_server_module
@@ -44,6 +31,19 @@ from gateway.opcua.logins import BACKOFF_FIRST_S
 from gateway.opcua_server import FlagServer
 from gateway.runtime.metrics import GatewayMetrics
 from gateway.status import DetectorState, RobotStatus
+from tools import addresses
+from tools.addresses import free_port
+from tools.opcua_pki import (
+    OPERATOR_PASSWORD,
+    VIEWER_PASSWORD,
+    ClientIdentity,
+    Production,
+    connected,
+    detector_node,
+    make_client_identity,
+    namespace,
+    production_config_file,
+)
 
 pytestmark = [pytest.mark.asyncio(loop_scope="module"), pytest.mark.timeout(120)]
 

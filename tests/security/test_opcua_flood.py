@@ -16,18 +16,18 @@ import dataclasses
 import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-from opcua_pki import VIEWER_PASSWORD, Production, connected, detector_node, namespace
 
 from gateway.opcua_server import node_id_string
 from gateway.status import DetectorState, RobotStatus
+from tools import REPO
+from tools.opcua_pki import VIEWER_PASSWORD, Production, connected, detector_node, namespace
 
 pytestmark = [pytest.mark.asyncio(loop_scope="module"), pytest.mark.timeout(90)]
 
-FLOOD_SCRIPT = Path(__file__).resolve().parents[1] / "tools" / "opcua_flood.py"
+FLOOD_SCRIPT = REPO / "tools" / "opcua_flood.py"
 PERIOD_S = 0.01
 HOLD_S = 3.0
 

@@ -21,7 +21,11 @@ from asyncua.crypto.security_policies import (
     SecurityPolicyBasic256,
     SecurityPolicyBasic256Sha256,
 )
-from opcua_pki import (
+
+from gateway.config import ConfigError, load_config
+from gateway.opcua_server import VARIABLES
+from gateway.status import DetectorState, RobotStatus
+from tools.opcua_pki import (
     CLIENT_TIMEOUT_S,
     OPERATOR_PASSWORD,
     VIEWER_PASSWORD,
@@ -30,10 +34,6 @@ from opcua_pki import (
     detector_node,
     namespace,
 )
-
-from gateway.config import ConfigError, load_config
-from gateway.opcua_server import VARIABLES
-from gateway.status import DetectorState, RobotStatus
 
 pytestmark = [pytest.mark.asyncio(loop_scope="module"), pytest.mark.timeout(60)]
 

@@ -17,9 +17,9 @@ from asyncua import ua
 from asyncua.ua import ua_binary
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from opcua_pki import VIEWER_PASSWORD, Production, connected, detector_node, namespace
 
 from gateway.status import DetectorState, RobotStatus
+from tools.opcua_pki import VIEWER_PASSWORD, Production, connected, detector_node, namespace
 
 pytestmark = [pytest.mark.asyncio(loop_scope="module"), pytest.mark.timeout(120)]
 

@@ -19,23 +19,22 @@ import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 
-import addresses
-import node_clients
 import pytest
 from cryptography import x509
 from cryptography.hazmat.primitives.serialization import Encoding
-from opcua_pki import (
-    OPERATOR_PASSWORD,
-    VIEWER_PASSWORD,
-    ClientIdentity,
-    free_port,
-    make_client_identity,
-    production_config_file,
-)
-from rel_harness import GatewayProcess
 
 from gateway.config import load_config
 from gateway.opcua_server import VARIABLES
+from tools import addresses, node_clients
+from tools.addresses import free_port
+from tools.gateway_process import GatewayProcess
+from tools.opcua_pki import (
+    OPERATOR_PASSWORD,
+    VIEWER_PASSWORD,
+    ClientIdentity,
+    make_client_identity,
+    production_config_file,
+)
 
 pytestmark = pytest.mark.timeout(300)
 

@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import collections
 import struct
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -30,10 +28,7 @@ from gateway.plc.layout import (
     STOP_ID,
     TORQUE_BUFFER,
 )
-
-# tests/tools on sys.path, as the other suites do (--import-mode=importlib)
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tools"))
-import addresses  # noqa: E402
+from tools import addresses
 
 _ADDRESSES = addresses.cycle(60, 75)  # 77, 78: test_against_mock
 DC_TICKS_PER_SAMPLE = 100_000  # 10 ms in 100 ns units

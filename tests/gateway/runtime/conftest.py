@@ -6,7 +6,6 @@ gateway); ports are asked from the OS.
 
 from __future__ import annotations
 
-import socket
 import struct
 import subprocess
 import sys
@@ -17,12 +16,9 @@ import numpy as np
 import pytest
 
 from gateway.recordings import read_labels, read_recording
-
-# One ``cdpr-gateway run`` subprocess wrapper for every suite: tests/tools/rel_harness.py
-# (put on sys.path as tests/reliability/conftest.py does; --import-mode=importlib).
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tools"))
-import addresses  # noqa: E402
-from rel_harness import GatewayProcess  # noqa: E402
+from tools import addresses
+from tools.addresses import free_port
+from tools.gateway_process import GatewayProcess
 
 # 127.0.0.104 is test_run_command's own
 _ADDRESSES = addresses.cycle(105, 129)
@@ -31,12 +27,6 @@ _ADDRESSES = addresses.cycle(105, 129)
 def next_address() -> str:
     """A loopback address of this suite (127.0.0.105..129), round robin."""
     return next(_ADDRESSES)
-
-
-def free_port(ip: str) -> int:
-    with socket.socket() as probe:
-        probe.bind((ip, 0))
-        return probe.getsockname()[1]
 
 
 @dataclass(frozen=True)

@@ -29,12 +29,13 @@ from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
 from cryptography import x509
 from cryptography.hazmat.primitives.serialization import Encoding
 from cryptography.x509.oid import ExtendedKeyUsageOID
-from rel_harness import GatewayProcess, PlcView, PlcWatcher
 
 from gateway.config import hash_password
 from gateway.recordings import write_labels, write_recording
 from plc_mock.process import start_mock
 from plc_mock.simulator import FanInterval, simulate_schedule
+from tools.gateway_process import GatewayProcess
+from tools.plc_watcher import PlcView, PlcWatcher
 
 SPEED = 3
 RATE = 100.0

@@ -1,6 +1,6 @@
 """One read-only OPC-UA client that works an OPC-UA server as hard as it can; prints JSON.
 
-Run as a separate process: ``python tests/tools/opcua_load.py ARGS_JSON``, where
+Run as a separate process: ``python tools/opcua_load.py ARGS_JSON``, where
 the JSON object holds ``endpoint`` (SecurityPolicy None, anonymous: what any
 client on the network may do where ``allow_insecure_read`` is set), ``robot``,
 ``subscriptions``, ``publishing_interval_ms``, ``browse_nodes`` and ``hold_s``.

@@ -13,12 +13,10 @@ from __future__ import annotations
 import contextlib
 import datetime
 import re
-import socket
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from pathlib import Path
 
-import addresses
 from asyncua import Client, ua
 from asyncua.crypto import cert_gen
 from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
@@ -29,8 +27,8 @@ from cryptography.x509.oid import ExtendedKeyUsageOID
 
 from gateway.config import GatewayConfig, hash_password
 from gateway.opcua_server import NAMESPACE_URI, FlagServer, node_id_string
+from tools import REPO, addresses
 
-REPO = Path(__file__).resolve().parents[2]
 PRODUCTION_CONFIG = REPO / "config" / "gateway.toml"
 OPERATOR_PASSWORD = "shift-lead-secret"
 VIEWER_PASSWORD = "hmi-secret"
@@ -41,12 +39,6 @@ _ADDRESSES = addresses.cycle(130, 134)
 def next_address() -> str:
     """A loopback address of the lock-down tests (127.0.0.130..134), round robin."""
     return next(_ADDRESSES)
-
-
-def free_port(ip: str) -> int:
-    with socket.socket() as probe:
-        probe.bind((ip, 0))
-        return probe.getsockname()[1]
 
 
 @dataclass(frozen=True)

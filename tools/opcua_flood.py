@@ -1,7 +1,7 @@
 """Flood an OPC-UA server with sessions, subscriptions and idle sockets; print JSON results.
 
 Run as a separate process (so the flood's own crypto does not share the
-server's interpreter): ``python tests/tools/opcua_flood.py ARGS_JSON``, where
+server's interpreter): ``python tools/opcua_flood.py ARGS_JSON``, where
 the JSON object holds ``endpoint``, ``certificate``, ``private_key``,
 ``application_uri``, ``server_certificate``, ``user``, ``password``,
 ``sessions``, ``subscriptions_per_session``, ``idle_sockets``, ``hold_s`` and

@@ -15,14 +15,15 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
-from pathlib import Path
 from typing import Any
 
 import pytest
 
+from tools import REPO
+
 __all__ = ["NODE_DIR", "require", "run"]
 
-NODE_DIR = Path(__file__).resolve().parents[1] / "node"
+NODE_DIR = REPO / "tests" / "node"
 _STAMP = NODE_DIR / "node_modules" / ".installed"
 
 

@@ -1,4 +1,4 @@
-"""Loopback addresses of the test suites, shared out between pytest-xdist workers.
+"""Loopback addresses of the test suites, shared out between pytest-xdist workers; free ports.
 
 Each suite owns a range of 127.0.0.x (named in its conftest). With
 ``pytest -n N`` the suites run side by side, so worker k of N gets every N-th
@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import itertools
 import os
+import socket
 from collections.abc import Iterator
 
-__all__ = ["share", "cycle"]
+__all__ = ["share", "cycle", "free_port"]
 
 
 def _worker() -> tuple[int, int]:
@@ -33,3 +34,10 @@ def share(first: int, last: int) -> list[str]:
 def cycle(first: int, last: int) -> Iterator[str]:
     """This worker's addresses of 127.0.0.first..last, round robin."""
     return itertools.cycle(share(first, last))
+
+
+def free_port(ip: str = "127.0.0.1") -> int:
+    """A TCP port of ``ip`` that the OS says is free now (it may be taken before use)."""
+    with socket.socket() as probe:
+        probe.bind((ip, 0))
+        return probe.getsockname()[1]

@@ -1,0 +1,167 @@
+"""An independent pyads client of what reaches the PLC (GVL_CDPR and GVL_IO symbols).
+
+- :class:`PlcWatcher` samples the PLC every few ms in a thread, as :class:`PlcView` s;
+- :func:`press_reset`, :func:`proceed_after_reset`: the operator's reset button;
+- :func:`lag_samples`: how far the verdict trails the newest sample.
+
+It decodes ST_GatewayStatus with the product's layout (``gateway.plc.layout``, whose own
+test pins it to docs/INTERFACES.md) and imports nothing else of ``gateway``.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import pyads
+
+from gateway.plc.layout import GATEWAY_STATUS_SIZE, decode_gateway_status
+
+__all__ = ["CALIBRATING", "FAULT", "MONITORING", "OFFLINE", "UPDATING", "PlcView", "PlcWatcher",
+           "lag_samples", "press_reset", "proceed_after_reset"]
+
+OFFLINE, CALIBRATING, MONITORING, UPDATING, FAULT = range(5)  # E_DetectorState
+
+
+def lag_samples(view: PlcView) -> int:
+    """``nSampleCount - nEvaluatedSeq`` as a signed number: the two are read one after the
+    other, so a write in between can make the verdict look newer than the count (< 0)."""
+    return (view.sample_count - view.evaluated_seq + 2**31) % 2**32 - 2**31
+
+
+@dataclass(frozen=True)
+class PlcView:
+    """What the PLC held at one moment, read by the independent client."""
+
+    wall_s: float
+    sample_count: int
+    heartbeat: int
+    evaluated_seq: int
+    anomaly: bool
+    safe: bool
+    state: int
+    relative_distance: float
+    may_proceed: bool
+    reason: int
+
+
+class PlcWatcher:
+    """Reads count, stGateway, bMayProceed and eGateReason every ``period_s`` in a thread
+    (one ADS sum-free read each: four plain reads; the mock serves many clients).
+    Read errors (PLC down) are recorded as gaps, never raised."""
+
+    def __init__(self, ams_net_id: str, ip: str, period_s: float = 0.005) -> None:
+        self.ams_net_id, self.ip, self.period_s = ams_net_id, ip, period_s
+        self.views: list[PlcView] = []
+        self.errors = 0
+        self.error_times: list[float] = []  # when this client's own reads failed
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True, name="plc-watcher")
+        self._plc: pyads.Connection | None = None
+
+    def _connect(self) -> pyads.Connection:
+        plc = pyads.Connection(self.ams_net_id, 851, self.ip)
+        plc.open()
+        plc.set_timeout(1000)
+        return plc
+
+    def look(self, plc: pyads.Connection) -> PlcView:
+        count = plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT)
+        raw = bytes(plc.read_by_name("GVL_CDPR.stGateway",
+                                     pyads.PLCTYPE_BYTE * GATEWAY_STATUS_SIZE))
+        may = plc.read_by_name("GVL_CDPR.bMayProceed", pyads.PLCTYPE_BOOL)
+        reason = plc.read_by_name("GVL_CDPR.eGateReason", pyads.PLCTYPE_INT)
+        status = decode_gateway_status(raw)
+        return PlcView(time.monotonic(), count, status.heartbeat, status.evaluated_seq,
+                       status.anomaly, status.safe_to_proceed, status.state,
+                       status.relative_distance, bool(may), reason)
+
+    def _run(self) -> None:
+        plc = None
+        while not self._stop.is_set():
+            try:
+                if plc is None:
+                    plc = self._connect()
+                self.views.append(self.look(plc))
+            except (pyads.ADSError, OSError, RuntimeError):
+                self.errors += 1
+                self.error_times.append(time.monotonic())
+                if plc is not None:
+                    try:
+                        plc.close()
+                    except (pyads.ADSError, OSError, RuntimeError):
+                        pass
+                plc = None
+                self._stop.wait(0.05)
+                continue
+            self._stop.wait(self.period_s)
+        if plc is not None:
+            try:
+                plc.close()
+            except (pyads.ADSError, OSError, RuntimeError):
+                pass
+
+    def start(self) -> PlcWatcher:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+    def __enter__(self) -> PlcWatcher:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def latest(self) -> PlcView | None:
+        return self.views[-1] if self.views else None
+
+    def since(self, wall_s: float) -> list[PlcView]:
+        return [v for v in list(self.views) if v.wall_s >= wall_s]
+
+    def wait_for(self, predicate: Callable[[PlcView], bool], timeout_s: float, what: str,
+                 after_s: float = 0.0) -> PlcView:
+        """The first view (at or after ``after_s``) for which ``predicate`` holds."""
+        checked = 0
+        deadline = time.monotonic() + timeout_s
+        while True:
+            views = self.views
+            for view in views[checked:]:
+                if view.wall_s >= after_s and predicate(view):
+                    return view
+            checked = len(views)
+            if time.monotonic() > deadline:
+                raise AssertionError(f"timed out after {timeout_s} s waiting for {what};"
+                                     f" last view: {self.latest()}")
+            time.sleep(0.005)
+
+
+def press_reset(ams_net_id: str, ip: str) -> None:
+    """The operator's reset button (GVL_IO.bReset rising edge), as an HMI would press it."""
+    plc = pyads.Connection(ams_net_id, 851, ip)
+    plc.open()
+    try:
+        plc.write_by_name("GVL_IO.bReset", True, pyads.PLCTYPE_BOOL)
+        time.sleep(0.05)
+        plc.write_by_name("GVL_IO.bReset", False, pyads.PLCTYPE_BOOL)
+    finally:
+        plc.close()
+
+
+def proceed_after_reset(plc: PlcWatcher, ams_net_id: str, ip: str, timeout_s: float) -> PlcView:
+    """Wait for a safe verdict, press reset if a fault latched (start-up stalls on a loaded
+    machine can trip the 300 ms heartbeat), and wait for bMayProceed."""
+    deadline = time.monotonic() + timeout_s
+    plc.wait_for(lambda v: v.safe, timeout_s, "a safe verdict")
+    while True:
+        view = plc.latest()
+        if view.may_proceed:
+            return view
+        if view.reason >= 10:
+            press_reset(ams_net_id, ip)
+        assert time.monotonic() < deadline, f"no bMayProceed: {view}"
+        time.sleep(0.3)

@@ -48,7 +48,6 @@ import re
 import signal
 import socket
 import statistics
-import struct
 import subprocess
 import sys
 import threading
@@ -61,6 +60,8 @@ from pathlib import Path
 
 from prometheus_client.parser import text_string_to_metric_families
 
+from gateway.plc.layout import GATEWAY_STATUS_STRUCT
+
 __all__ = ["Fleet", "FleetStartError", "Metrics", "Watcher", "fleet_config", "measure",
            "proc_cpu_s", "scrape"]
 
@@ -72,7 +73,6 @@ MOCK_IPS = tuple(f"127.0.0.{x}" for x in range(201, 231))
 SAMPLE_PERIOD_S = 0.01
 CLOCK_TICKS_S = os.sysconf("SC_CLK_TCK")
 MONITORING = 2
-STATUS = struct.Struct("<IIBBhf")  # ST_GatewayStatus, docs/INTERFACES.md section 3
 
 CPU_NS = (1, 8, 16)
 RUNS = 3
@@ -208,7 +208,7 @@ class Watcher:
                 for ip, plc in plcs:
                     raw = bytes(plc.read_by_name("GVL_CDPR.stGateway", pyads.PLCTYPE_BYTE * 16))
                     count = plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT)
-                    heartbeat, evaluated_seq = STATUS.unpack(raw)[:2]
+                    heartbeat, evaluated_seq = GATEWAY_STATUS_STRUCT.unpack(raw)[:2]
                     if heartbeat and heartbeat != last.get(ip):
                         if ip in last:  # the first one seen may have been written long ago
                             self.lags_samples.append((count - 1 - evaluated_seq) % 2**32)

@@ -9,16 +9,15 @@ gate runs its normal path and the toolpath moves between stops.
 from __future__ import annotations
 
 import statistics
-import struct
 import time
 from pathlib import Path
 
+from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from plc_mock.plc import start_cell
 from plc_mock.st import load_project
 from plc_mock.st import project as st_project
 
 ROOT = Path(__file__).resolve().parents[1] / "twincat_st"
-STATUS = struct.Struct("<II??hf")
 RUNS = 5
 CYCLES_PER_RUN = 6000          # 60 s of simulated time per run
 ACCESSES = 2000
@@ -39,7 +38,8 @@ def _cycle_run(project) -> list[float]:
         if k % 10 == 0:
             heartbeat += 1
             seq = max(plc.get("GVL_CDPR.nSampleCount") - 1, 0)
-            plc.write_bytes("GVL_CDPR.stGateway", STATUS.pack(heartbeat, seq, False, True, 2, 0.4))
+            plc.write_bytes("GVL_CDPR.stGateway",
+                            GATEWAY_STATUS_STRUCT.pack(heartbeat, seq, False, True, 2, 0.4))
         started = time.perf_counter_ns()
         plc.cycle()
         times_us.append((time.perf_counter_ns() - started) / 1000)
@@ -74,7 +74,7 @@ def run() -> dict:
         p99s.append(_percentile(times, 0.99))
     plc = project.instantiate(programs=["MAIN"])
     plc.run_cycles(600)
-    status = STATUS.pack(1, 0, False, True, 2, 0.4)
+    status = GATEWAY_STATUS_STRUCT.pack(1, 0, False, True, 2, 0.4)
     return {
         "cycle_median_us": round(statistics.median(medians), 1),
         "cycle_p99_us": round(statistics.median(p99s), 1),

@@ -21,6 +21,7 @@ __all__ = [
     "AT_STOP",
     "GATEWAY_STATUS",
     "GATEWAY_STATUS_SIZE",
+    "GATEWAY_STATUS_STRUCT",
     "GatewayStatusRecord",
     "RING_LENGTH",
     "SAMPLE_COUNT",
@@ -58,7 +59,10 @@ UDINT_MODULUS = 2**32  # nSeq and nSampleCount wrap here
 # --- ST_GatewayStatus --------------------------------------------------------
 # nHeartbeat UDINT, nEvaluatedSeq UDINT, bAnomaly BOOL, bSafeToProceed BOOL,
 # eState INT (E_DetectorState), fRelDistance REAL.
-_GATEWAY_STATUS = struct.Struct("<IIBBhf")
+#: The raw fields in that order, with no range checks: for code that must write or read
+#: bytes outside the contract (tests of the PLC's own input checks). Use
+#: :func:`encode_gateway_status` / :func:`decode_gateway_status` otherwise.
+GATEWAY_STATUS_STRUCT = struct.Struct("<IIBBhf")
 GATEWAY_STATUS_SIZE = 16
 
 #: Byte size of every symbol the gateway touches; checked against the PLC's
@@ -72,7 +76,7 @@ SYMBOL_SIZES = {
 }
 
 assert SAMPLE_DTYPE.itemsize == SAMPLE_SIZE
-assert _GATEWAY_STATUS.size == GATEWAY_STATUS_SIZE
+assert GATEWAY_STATUS_STRUCT.size == GATEWAY_STATUS_SIZE
 
 _DETECTOR_STATES = range(0, 5)  # E_DetectorState: OFFLINE .. FAULT
 
@@ -121,7 +125,7 @@ class GatewayStatusRecord:
 
 def encode_gateway_status(record: GatewayStatusRecord) -> bytes:
     """The 16 bytes of ``ST_GatewayStatus`` for one ADS write."""
-    return _GATEWAY_STATUS.pack(
+    return GATEWAY_STATUS_STRUCT.pack(
         record.heartbeat,
         record.evaluated_seq,
         bool(record.anomaly),
@@ -140,5 +144,5 @@ def decode_gateway_status(data: bytes) -> GatewayStatusRecord:
         raise ValueError(
             f"{GATEWAY_STATUS}: expected {GATEWAY_STATUS_SIZE} bytes, got {len(data)}"
         )
-    heartbeat, seq, anomaly, safe, state, distance = _GATEWAY_STATUS.unpack(data)
+    heartbeat, seq, anomaly, safe, state, distance = GATEWAY_STATUS_STRUCT.unpack(data)
     return GatewayStatusRecord(heartbeat, seq, bool(anomaly), bool(safe), state, distance)

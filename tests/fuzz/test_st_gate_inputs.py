@@ -15,18 +15,17 @@ executor stores the bytes ADS writes.
 
 from __future__ import annotations
 
-import struct
 from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, Phase, example, given, settings
 from hypothesis import strategies as st
 
+from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from plc_mock.plc import start_cell
 from plc_mock.st import load_project
 
 TWINCAT_ST = Path(__file__).resolve().parents[2] / "twincat_st"
-STATUS = struct.Struct("<IIBBhf")  # ST_GatewayStatus, pack_mode 1
 HEARTBEAT_TIMEOUT_MS = 300
 MIN_SAFE_MS = 2000
 MAX_SEQ_LAG = 50
@@ -103,7 +102,7 @@ def test_may_proceed_only_on_fresh_healthy_evidence(project, script) -> None:
 
     def write(data: bytes) -> None:
         nonlocal written, last_rise_ms
-        new = STATUS.unpack(data)
+        new = GATEWAY_STATUS_STRUCT.unpack(data)
         step = (new[0] - written[0]) % 2**32
         if new[0] != 0 and 0 < step < 2**31:
             last_rise_ms = plc.now_ms
@@ -116,12 +115,12 @@ def test_may_proceed_only_on_fresh_healthy_evidence(project, script) -> None:
             count = plc.get("GVL_CDPR.nSampleCount")
             if kind == "steady" and cycle % 10 == 0:
                 heartbeat = heartbeat % 0xFFFFFFFF + 1
-                write(STATUS.pack(heartbeat, max(count - 1, 0), 0, 1, 2, 0.5))
+                write(GATEWAY_STATUS_STRUCT.pack(heartbeat, max(count - 1, 0), 0, 1, 2, 0.5))
             elif kind == "healthy" and cycle % 10 == 0:
                 heartbeat = (heartbeat + step["heartbeat_step"]) % 2**32
                 seq = (count + 1 - step["lag"]) % 2**32  # lag as the gate will see it
-                write(STATUS.pack(heartbeat, seq, step["anomaly"], step["safe"], step["state"],
-                                  0.5))
+                write(GATEWAY_STATUS_STRUCT.pack(heartbeat, seq, step["anomaly"], step["safe"],
+                                                 step["state"], 0.5))
             elif kind == "raw" and cycle == 0:
                 write(step["data"])
                 heartbeat = written[0]
@@ -160,6 +159,6 @@ def test_the_oracle_is_not_vacuous(project) -> None:
             heartbeat += 1
             count = plc.get("GVL_CDPR.nSampleCount")
             plc.write_bytes("GVL_CDPR.stGateway",
-                            STATUS.pack(heartbeat, max(count - 1, 0), 0, 1, 2, 0.5))
+                            GATEWAY_STATUS_STRUCT.pack(heartbeat, max(count - 1, 0), 0, 1, 2, 0.5))
         plc.cycle()
     assert plc.get("GVL_CDPR.bMayProceed")

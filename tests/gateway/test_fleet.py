@@ -16,18 +16,17 @@ the same fleet at 1..30 robots).
 
 from __future__ import annotations
 
-import struct
 import time
 
 import pyads
 import pytest
 
 from benchmarks.bench_fleet import Fleet
+from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 
 GATEWAY_IP = "127.0.0.170"
 MOCK_IPS = ("127.0.0.171", "127.0.0.172", "127.0.0.173", "127.0.0.174")
 RUN_SAMPLES = 2000  # 20 s at 100 samples/s
-GATEWAY_STATUS = struct.Struct("<IIBBhf")
 OFFLINE, MONITORING = 0, 2
 MAX_SEQ_LAG = 50  # FB_AnomalyGate.nMaxSeqLag: an older verdict trips the gate
 
@@ -36,7 +35,7 @@ def _look(plc: pyads.Connection) -> tuple[int, tuple]:
     """(nSampleCount, ST_GatewayStatus fields), the verdict read first."""
     raw = bytes(plc.read_by_name("GVL_CDPR.stGateway", pyads.PLCTYPE_BYTE * 16))
     count = plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT)
-    return count, GATEWAY_STATUS.unpack(raw)
+    return count, GATEWAY_STATUS_STRUCT.unpack(raw)
 
 
 @pytest.fixture(scope="module")

@@ -12,11 +12,10 @@ Addresses 127.0.0.170..184.
 
 from __future__ import annotations
 
-import struct
-
 import pyads
 import pytest
 
+from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from plc_mock.plc import DEFAULT_PROJECT_DIR, dc_time_100ns
 from tools import addresses, node_clients
 
@@ -85,7 +84,7 @@ def test_reads_writes_and_decodes_by_name(script, running, st_types, mock_plc_as
     state_name = next(name for name, value in enum_of_state.members.items() if value == 2)
     assert result["gateway"] == {**GATEWAY, "eState": {"name": state_name, "value": 2}}
     raw = bytes(plc.read_by_name("GVL_CDPR.stGateway", pyads.PLCTYPE_BYTE * 16))
-    assert struct.unpack("<IIBBhf", raw) == (7, 123, 1, 0, 2, 0.75)
+    assert GATEWAY_STATUS_STRUCT.unpack(raw) == (7, 123, 1, 0, 2, 0.75)
 
     # handle with TwinCAT 3's extended answer, value read by it
     assert result["handle"] == {"size": 16, "dataType": "ST_GatewayStatus"}

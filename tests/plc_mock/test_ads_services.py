@@ -18,6 +18,7 @@ import time
 import pyads
 import pytest
 
+from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from plc_mock.plc import DEFAULT_PROJECT_DIR, dc_time_100ns, load_runtime
 from plc_mock.replay import DC_TICKS_PER_CYCLE
 from tools import addresses
@@ -415,7 +416,7 @@ def test_on_change_notification_by_handle_sends_only_changes(raw):
     result, notification = raw.add(0xF005, handle, 0xFFFFFFFF, ON_CHANGE)  # the whole symbol
     assert result == 0
     raw.collect(1.0)  # 100 cycles: the status does not change by itself
-    status = struct.pack("<IIBBhf", 9, 77, 1, 0, 2, 0.5)
+    status = GATEWAY_STATUS_STRUCT.pack(9, 77, 1, 0, 2, 0.5)
     write = struct.pack("<III", 0xF005, handle, len(status)) + status
     assert raw.request(3, write) == bytes(4)
     raw.collect(1.0)

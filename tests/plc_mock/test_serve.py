@@ -13,12 +13,12 @@ import numpy as np
 import pyads
 import pytest
 
+from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from plc_mock.plc import dc_time_100ns
 
 from .conftest import TORQUE_ATOL_NM
 
 SAMPLE = struct.Struct("<IQ4f")  # ST_TorqueSample, docs/INTERFACES.md section 3
-GATEWAY = struct.Struct("<IIBBhf")  # ST_GatewayStatus
 RING = 512
 RING_TYPE = pyads.PLCTYPE_BYTE * (RING * SAMPLE.size)
 
@@ -129,7 +129,7 @@ def test_struct_layouts_match_interfaces(mock_plc_recording, mock_plc_start, moc
     ring = symbol_entry(plc, "GVL_CDPR.aTorqueBuffer")  # the same bytes by index group/offset
     assert bytes(plc.read(ring.iGroup, ring.iOffs + 2 * 28, pyads.PLCTYPE_BYTE * 28)) == raw
     # ST_GatewayStatus: one 16-byte write, members read back one by one.
-    status = GATEWAY.pack(7, 123, True, False, 3, 0.75)
+    status = GATEWAY_STATUS_STRUCT.pack(7, 123, True, False, 3, 0.75)
     assert len(status) == 16
     plc.write_by_name("GVL_CDPR.stGateway", status, pyads.PLCTYPE_BYTE * 16)
     member = {"nHeartbeat": (pyads.PLCTYPE_UDINT, 7), "nEvaluatedSeq": (pyads.PLCTYPE_UDINT, 123),
@@ -268,7 +268,7 @@ def test_opcua_reads_equal_ads_reads(mock_plc_recording, mock_plc_start, mock_pl
                            "--opcua-endpoint", "opc.tcp://{ip}:" + str(port)])
     assert mock.opcua_endpoint is not None
     plc = mock_plc_connect(mock)
-    status = GATEWAY.pack(41, 17, False, True, 2, 0.5)
+    status = GATEWAY_STATUS_STRUCT.pack(41, 17, False, True, 2, 0.5)
     plc.write_by_name("GVL_CDPR.stGateway", status, pyads.PLCTYPE_BYTE * 16)
     wait_for(lambda: sample_count(plc) > 20, 10, "20 samples")
     element = bytes(plc.read_by_name("GVL_CDPR.aTorqueBuffer[10]", pyads.PLCTYPE_BYTE * 28))

@@ -8,16 +8,15 @@ checks that the four lengths it reads always belong to one platform pose.
 
 from __future__ import annotations
 
-import struct
 import time
 
 import numpy as np
 import pyads
 from scipy.optimize import least_squares
 
+from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from tools import addresses
 
-STATUS = struct.Struct("<IIBBhf")  # ST_GatewayStatus
 MONITORING = 2
 PULLEYS_M = np.array([[-0.653, -0.397, 1.6], [0.653, -0.397, 1.6],
                       [0.653, 0.397, 1.6], [-0.653, 0.397, 1.6]])
@@ -51,7 +50,8 @@ def test_axes_are_readable_by_name_and_move_on_one_pose(mock_plc_start, mock_plc
         heartbeat += 1
         count = plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT)
         plc.write_by_name("GVL_CDPR.stGateway",
-                          STATUS.pack(heartbeat, max(count - 1, 0), False, True, MONITORING, 0.3),
+                          GATEWAY_STATUS_STRUCT.pack(heartbeat, max(count - 1, 0), False, True,
+                                                     MONITORING, 0.3),
                           pyads.PLCTYPE_BYTE * 16)
         values = plc.read_list_by_name(ACT_POS + ACT_VELO)   # one sum read: one cycle's values
         lengths = np.array([values[name] for name in ACT_POS])

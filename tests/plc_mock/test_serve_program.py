@@ -14,10 +14,11 @@ import time
 import numpy as np
 import pyads
 
+from gateway.plc.layout import GATEWAY_STATUS_STRUCT
+
 from .conftest import TORQUE_ATOL_NM
 
 SAMPLE = struct.Struct("<IQ4f")  # ST_TorqueSample: nSeq, nDcTime, afTorque[1..4]
-STATUS = struct.Struct("<IIBBhf")  # ST_GatewayStatus
 RING = 512
 MONITORING = 2
 GATE_NONE, GATE_OFFLINE, GATE_ANOMALY, GATE_HEARTBEAT_LOST = 0, 2, 4, 10  # E_GateReason
@@ -59,8 +60,8 @@ def test_independent_client_reads_every_sample_at_100_hz_and_drives_the_gate(
         if phase != "silent" and now - last_write >= 0.05:  # the gateway writes every 50 ms
             heartbeat += 1
             anomaly = phase == "anomaly"
-            status = STATUS.pack(heartbeat, count - 1, anomaly, not anomaly, MONITORING,
-                                 1.4 if anomaly else 0.3)
+            status = GATEWAY_STATUS_STRUCT.pack(heartbeat, count - 1, anomaly, not anomaly,
+                                                MONITORING, 1.4 if anomaly else 0.3)
             plc.write_by_name("GVL_CDPR.stGateway", status, pyads.PLCTYPE_BYTE * 16)
             last_write = now
             # The operator presses reset (a rising edge) once the gateway is back.

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from plc_mock.st import (
     StCompileError,
     StRuntimeError,
@@ -282,7 +283,7 @@ def test_contract_symbols_have_the_interface_layout(project):
 
 def test_bytes_written_are_seen_by_the_program_next_cycle(project):
     plc = project.instantiate()
-    data = struct.pack("<II??hf", 7, 0, False, True, 2, 0.25)
+    data = GATEWAY_STATUS_STRUCT.pack(7, 0, False, True, 2, 0.25)
     plc.write_bytes("GVL_CDPR.stGateway", data)
     assert plc.read_bytes("GVL_CDPR.stGateway") == data
     plc.set("GVL_IO.fMotorRatedCurrent", 1.0)    # one count: 1 mN·m

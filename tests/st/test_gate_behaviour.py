@@ -18,13 +18,13 @@ from pathlib import Path
 
 import pytest
 
+from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from plc_mock.st import load_project
 from plc_mock.st.runtime import CycleTiming
 
 TWINCAT_ST = Path(__file__).resolve().parents[2] / "twincat_st"
 GATE_FILE = Path("CDPR/POUs/FB_AnomalyGate.TcPOU")
 RELEASE_LINE = "bMayProceed := bAtStop AND NOT bFault AND bVerdictSafe AND tonSafe.Q;"
-STATUS = struct.Struct("<II??hf")          # ST_GatewayStatus, pack_mode 1, 16 bytes
 MONITORING, FAULT = 2, 4
 HEARTBEAT_LOST, STALE_VERDICT, MAX_HOLD = 10, 11, 13
 WRITE_PERIOD_MS = 100                     # the gateway writes every 100 ms
@@ -67,7 +67,7 @@ class Run:
                 self.evaluated_seq = max(plc.get("GVL_CDPR.nSampleCount") - 1, 0)
             bad = self.anomaly(t)
             self.last_write = (self.heartbeat, self.evaluated_seq, bad, not bad, MONITORING, 0.5)
-            plc.write_bytes("GVL_CDPR.stGateway", STATUS.pack(*self.last_write))
+            plc.write_bytes("GVL_CDPR.stGateway", GATEWAY_STATUS_STRUCT.pack(*self.last_write))
         verdict_unsafe = self.last_write[2] or not self.last_write[3]
         if verdict_unsafe or not self.gateway_alive(t) or self.detector_stalled(t):
             self.last_unsafe_ms = t
@@ -199,7 +199,7 @@ def _gate_after(project, writes: list[tuple], cycles_between: int = 10):
     for heartbeat, seq, *rest in writes:
         if seq is None:
             seq = max(plc.get("GVL_CDPR.nSampleCount") - 1, 0)
-        plc.write_bytes("GVL_CDPR.stGateway", STATUS.pack(heartbeat, seq, *rest))
+        plc.write_bytes("GVL_CDPR.stGateway", GATEWAY_STATUS_STRUCT.pack(heartbeat, seq, *rest))
         plc.run_cycles(cycles_between)
     return plc
 

@@ -8,18 +8,17 @@ one does over ADS; the checks read the axes (``plc.axes``), not the FB's own var
 from __future__ import annotations
 
 import shutil
-import struct
 from pathlib import Path
 
 import numpy as np
 
+from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from plc_mock.plc import start_cell
 from plc_mock.st import load_project
 
 TWINCAT_ST = Path(__file__).resolve().parents[2] / "twincat_st"
 TOOLPATH_FILE = Path("CDPR/POUs/FB_CdprToolpath.TcPOU")
 STOP_TABLE_X = "afStopX  : ARRAY[1..4] OF LREAL := [0.0, 0.10, 0.10, -0.05];"
-STATUS = struct.Struct("<II??hf")          # ST_GatewayStatus, pack_mode 1
 MONITORING = 2
 ERR_OUTSIDE_WORKSPACE = 0x8002
 PULLEYS_M = np.array([[-0.653, -0.397, 1.6], [0.653, -0.397, 1.6],
@@ -42,7 +41,8 @@ class HealthyCell:
                 self.heartbeat += 1
                 seq = max(plc.get("GVL_CDPR.nSampleCount") - 1, 0)
                 plc.write_bytes("GVL_CDPR.stGateway",
-                                STATUS.pack(self.heartbeat, seq, False, True, MONITORING, 0.3))
+                                GATEWAY_STATUS_STRUCT.pack(self.heartbeat, seq, False, True,
+                                                           MONITORING, 0.3))
             plc.cycle()
 
     def winches(self) -> list:

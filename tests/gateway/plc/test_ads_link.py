@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import struct
 import time
 
 import numpy as np
@@ -24,7 +23,12 @@ from gateway.plc import (
     SampleBatch,
     WriteNotAllowed,
 )
-from gateway.plc.layout import GATEWAY_STATUS, decode_gateway_status, encode_gateway_status
+from gateway.plc.layout import (
+    GATEWAY_STATUS,
+    GATEWAY_STATUS_STRUCT,
+    decode_gateway_status,
+    encode_gateway_status,
+)
 from gateway.status import DetectorState, RobotStatus
 
 pytestmark = pytest.mark.timeout(30)
@@ -100,7 +104,7 @@ async def test_sink_writes_one_status_with_a_rising_heartbeat(fake_plc, link):
     assert on_plc == second
     assert (on_plc.evaluated_seq, on_plc.safe_to_proceed, on_plc.anomaly) == (1239, True, False)
     assert on_plc.state == DetectorState.MONITORING
-    assert fake_plc.value(GATEWAY_STATUS) == struct.pack("<IIBBhf", 2, 1239, 0, 1, 2, 0.25)
+    assert fake_plc.value(GATEWAY_STATUS) == GATEWAY_STATUS_STRUCT.pack(2, 1239, 0, 1, 2, 0.25)
 
 
 async def test_heartbeat_skips_zero_on_wrap(fake_plc, link):

@@ -10,6 +10,7 @@ import pytest
 
 from gateway.plc.layout import (
     GATEWAY_STATUS_SIZE,
+    GATEWAY_STATUS_STRUCT,
     RING_LENGTH,
     SAMPLE_SIZE,
     TORQUE_BUFFER_SIZE,
@@ -18,6 +19,12 @@ from gateway.plc.layout import (
     decode_ring,
     encode_gateway_status,
 )
+
+# ST_GatewayStatus as docs/INTERFACES.md section 3 declares it (pack_mode 1): nHeartbeat
+# UDINT, nEvaluatedSeq UDINT, bAnomaly BOOL, bSafeToProceed BOOL, eState INT,
+# fRelDistance REAL. The one statement of the wire format outside gateway.plc.layout:
+# every other test and benchmark takes it from the layout, which this file pins.
+ST_GATEWAY_STATUS_WIRE = "<IIBBhf"
 
 
 def test_record_sizes_match_the_pack_mode_1_structs():
@@ -71,11 +78,18 @@ def test_gateway_status_encodes_to_exact_bytes():
 
 
 def test_gateway_status_negative_state_bytes_are_refused_on_decode():
-    data = struct.pack("<IIBBhf", 1, 2, 0, 0, -1, 0.0)
+    data = struct.pack(ST_GATEWAY_STATUS_WIRE, 1, 2, 0, 0, -1, 0.0)
     with pytest.raises(ValueError, match="E_DetectorState"):
         decode_gateway_status(data)
     with pytest.raises(ValueError, match="expected 16 bytes, got 15"):
         decode_gateway_status(data[:15])
+
+
+def test_raw_status_struct_is_the_wire_layout_without_range_checks():
+    fields = (0xFFFFFFFF, 7, 255, 2, -1, -0.5)  # out of the contract, still 16 bytes
+    assert GATEWAY_STATUS_STRUCT.pack(*fields) == struct.pack(ST_GATEWAY_STATUS_WIRE, *fields)
+    assert GATEWAY_STATUS_STRUCT.unpack(struct.pack(ST_GATEWAY_STATUS_WIRE, *fields)) == fields
+    assert GATEWAY_STATUS_STRUCT.size == GATEWAY_STATUS_SIZE
 
 
 def test_nan_distance_travels_as_a_real_nan():

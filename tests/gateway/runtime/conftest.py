@@ -6,7 +6,6 @@ gateway); ports are asked from the OS.
 
 from __future__ import annotations
 
-import struct
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -61,8 +60,6 @@ def gust_recording(tmp_path_factory) -> Simulated:
 
 
 # --------------------------------------------------------------------------- processes
-
-GATEWAY_STATUS = struct.Struct("<IIBBhf")  # ST_GatewayStatus, docs/INTERFACES.md section 3
 
 
 def write_config(folder: Path, ip: str, *, models: Path | None = None, opcua_port: int,

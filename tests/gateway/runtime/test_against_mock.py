@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import struct
 import time
 import urllib.request
 from dataclasses import dataclass, field
@@ -21,10 +20,10 @@ import pyads
 import pytest
 from asyncua import Client
 
+from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from plc_mock.process import start_mock
 
 SPEED = 3  # heartbeat timeout 300 ms of PLC time = 100 ms of wall time
-GATEWAY_STATUS = struct.Struct("<IIBBhf")
 OFFLINE, CALIBRATING, MONITORING = 0, 1, 2
 ANOMALY_REASON = 4  # E_GateReason.ANOMALY
 STATE_NAMES = ("OFFLINE", "CALIBRATING", "MONITORING", "UPDATING", "FAULT")
@@ -58,7 +57,7 @@ class Watcher:
     def look(self) -> PlcView:
         plc = self.plc
         raw = bytes(plc.read_by_name("GVL_CDPR.stGateway", pyads.PLCTYPE_BYTE * 16))
-        heartbeat, seq, anomaly, safe, state, distance = GATEWAY_STATUS.unpack(raw)
+        heartbeat, seq, anomaly, safe, state, distance = GATEWAY_STATUS_STRUCT.unpack(raw)
         count = plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT)
         return PlcView(
             wall_s=time.monotonic(), plc_s=count / 100.0,

@@ -9,12 +9,12 @@ calibration and then a gust replay.
 
 from __future__ import annotations
 
-import struct
 import time
 
 import pyads
 import pytest
 
+from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from gateway.recordings import write_recording
 from plc_mock.process import start_mock
 from plc_mock.simulator import FanInterval, simulate_schedule
@@ -22,7 +22,6 @@ from plc_mock.simulator import FanInterval, simulate_schedule
 SPEED = 3
 GUST = FanInterval(start_s=22.0, end_s=32.0, level=3)
 DURATION_S = 36.0
-GATEWAY_STATUS = struct.Struct("<IIBBhf")
 CALIBRATING, MONITORING = 1, 2
 
 
@@ -49,7 +48,7 @@ def opcua_run(tmp_path_factory, gateway_config, start_gateway, addresses):
             deadline = time.monotonic() + DURATION_S / SPEED + 20
             while time.monotonic() < deadline:
                 raw = bytes(plc.read_by_name("GVL_CDPR.stGateway", pyads.PLCTYPE_BYTE * 16))
-                heartbeat, seq, anomaly, safe, state, _ = GATEWAY_STATUS.unpack(raw)
+                heartbeat, seq, anomaly, safe, state, _ = GATEWAY_STATUS_STRUCT.unpack(raw)
                 count = plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT)
                 may = plc.read_by_name("GVL_CDPR.bMayProceed", pyads.PLCTYPE_BOOL)
                 views.append(dict(plc_s=count / 100, heartbeat=heartbeat, seq=seq,

@@ -7,20 +7,19 @@ reads what reaches the PLC.
 
 from __future__ import annotations
 
-import struct
 import time
 
 import pyads
 
+from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from plc_mock.process import start_mock
 
 SPEED = 3
-GATEWAY_STATUS = struct.Struct("<IIBBhf")
 MONITORING, OFFLINE = 2, 0
 
 
 def gateway_status(plc: pyads.Connection) -> tuple:
-    return GATEWAY_STATUS.unpack(bytes(plc.read_by_name("GVL_CDPR.stGateway",
+    return GATEWAY_STATUS_STRUCT.unpack(bytes(plc.read_by_name("GVL_CDPR.stGateway",
                                                         pyads.PLCTYPE_BYTE * 16)))
 
 

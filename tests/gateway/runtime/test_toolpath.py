@@ -17,12 +17,12 @@ safe for 12 s.
 from __future__ import annotations
 
 import shutil
-import struct
 import time
 
 import pyads
 import pytest
 
+from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from gateway.recordings import write_labels, write_recording
 from plc_mock.plc import DEFAULT_PROJECT_DIR
 from plc_mock.process import start_mock
@@ -32,7 +32,6 @@ SPEED = 3
 GUST = FanInterval(start_s=19.0, end_s=30.0, level=3)
 DURATION_S = 95.0
 MIN_SAFE_TIME = "T#12S"
-GATEWAY_STATUS = struct.Struct("<IIBBhf")
 HEARTBEAT_LOST, STALE_VERDICT = 10, 11
 
 
@@ -66,7 +65,7 @@ def toolpath_run(tmp_path_factory, gateway_config, start_gateway, addresses):
             latched_since = None
             while time.monotonic() < deadline:
                 raw = bytes(plc.read_by_name("GVL_CDPR.stGateway", pyads.PLCTYPE_BYTE * 16))
-                _, _, anomaly, safe, state, _ = GATEWAY_STATUS.unpack(raw)
+                _, _, anomaly, safe, state, _ = GATEWAY_STATUS_STRUCT.unpack(raw)
                 view = dict(
                     plc_s=plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT) / 100,
                     at_stop=plc.read_by_name("GVL_CDPR.bAtStop", pyads.PLCTYPE_BOOL),

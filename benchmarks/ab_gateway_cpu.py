@@ -17,10 +17,13 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import tempfile
 from pathlib import Path
 
 from benchmarks import bench_poll_paths, bench_runtime
+from tools.addresses import free_port
+from tools.gateway_process import GATEWAY_MAIN, GatewayProcess
 
 
 def _one_run(tree: Path, config: Path, recording: Path, folder: Path) -> float:
@@ -32,16 +35,13 @@ def _one_run(tree: Path, config: Path, recording: Path, folder: Path) -> float:
                  "sys.meta_path[:] = [f for f in sys.meta_path "
                  "if '__editable__' not in repr(f)]; "
                  f"import gateway; assert gateway.__file__.startswith({str(tree)!r}), "
-                 f"gateway.__file__; {bench_runtime.GATEWAY_MAIN}")
-    log_path = folder / "gateway.log"
-    gateway = bench_runtime.start_gateway(config, log_path, main_code=main_code)
-    try:
+                 f"gateway.__file__; {GATEWAY_MAIN}")
+    with GatewayProcess("--config", str(config), command=(sys.executable, "-c", main_code),
+                        log_path=folder / "gateway.log") as gateway:
+        gateway.wait_for_line("event=robot_start", timeout_s=90)
         with start_mock(["--recording", str(recording), "--ip", bench_runtime.IP]):
             share = bench_poll_paths._window(gateway.pid)
-    finally:
-        gateway.terminate()
-        gateway.wait(30)
-    if "state=MONITORING" not in log_path.read_text():
+    if "state=MONITORING" not in gateway.log:
         raise RuntimeError(f"{tree}: the gateway did not reach MONITORING")
     return share
 
@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> None:
     with tempfile.TemporaryDirectory(prefix="ab-gateway-cpu-") as tmp:
         folder = Path(tmp)
         recording = bench_runtime._recording(folder)
-        config = bench_runtime._config(folder, bench_runtime._free_port(), "adaptive")
+        config = bench_runtime._config(folder, free_port(bench_runtime.IP), "adaptive")
         for _ in range(args.runs):
             for name, tree in trees.items():
                 shares[name].append(_one_run(tree, config, recording, folder))

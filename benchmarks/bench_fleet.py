@@ -19,9 +19,9 @@ gateway, wait until every robot is MONITORING, then for ``window_s``:
   samples processed and lost per robot, the ``cdpr_sample_to_write_seconds``
   and ``cdpr_verdict_change_latency_seconds`` histograms (quantiles are
   given as the upper bound of the bucket that holds them: honest, coarse);
-- an independent check (:class:`Watcher`, plain pyads, nothing of
-  ``gateway.plc``): a thread reads ``stGateway`` then ``nSampleCount`` of a
-  few robots every ~2 ms; at each new heartbeat, the written verdict's
+- an independent check (:class:`Watcher`, its own pyads connections; the status
+  bytes taken apart with the layout's raw struct): a thread reads ``stGateway``
+  then ``nSampleCount`` of a few robots every ~2 ms; at each new heartbeat, the written verdict's
   age is ``(nSampleCount - 1 - nEvaluatedSeq) x 10 ms``: how far the newest
   sample the PLC has is ahead of the newest the verdict covers. It is
   quantised to 10 ms and includes the watcher's own delay, so it is an upper
@@ -37,42 +37,33 @@ point: N is raised (``BREAK_NS``) until a robot loses samples, falls behind
 the gateway at ``--speed 2`` (every poll, write and sample twice as often:
 a robot at 2x loads the gateway like two at 1x).
 
-The module also is the fleet harness of ``tests/gateway/test_fleet.py``
-(:class:`Fleet`, :func:`scrape`).
+The fleet itself (:class:`tools.fleet.Fleet`, :func:`tools.fleet.scrape`) is shared
+with ``tests/gateway/test_fleet.py``.
 """
 
 from __future__ import annotations
 
 import os
-import re
-import signal
-import socket
 import statistics
 import subprocess
 import sys
 import threading
 import time
-import urllib.request
-from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from collections.abc import Sequence
 from pathlib import Path
 
-from prometheus_client.parser import text_string_to_metric_families
+from tools import REPO
+from tools.fleet import Fleet, Metrics
+from tools.gateway_log import verdict_change_ms
+from tools.plc_watcher import read_gateway_status
+from tools.process_usage import cpu_s
 
-from gateway.plc.layout import GATEWAY_STATUS_STRUCT
+__all__ = ["Watcher", "measure"]
 
-__all__ = ["Fleet", "FleetStartError", "Metrics", "Watcher", "fleet_config", "measure",
-           "proc_cpu_s", "scrape"]
-
-REPO = Path(__file__).resolve().parents[1]
-BIN = Path(sys.executable).parent
 WORK_DIR = REPO / "build" / "bench-fleet"
 GATEWAY_IP = "127.0.0.200"
 MOCK_IPS = tuple(f"127.0.0.{x}" for x in range(201, 231))
 SAMPLE_PERIOD_S = 0.01
-CLOCK_TICKS_S = os.sysconf("SC_CLK_TCK")
-MONITORING = 2
 
 CPU_NS = (1, 8, 16)
 RUNS = 3
@@ -83,18 +74,7 @@ LATENCY_TARGET_S = 0.075
 CORE_SHARE_TARGET = 0.05
 
 
-class FleetStartError(RuntimeError):
-    """A mock or the gateway did not come up; the message holds what it said."""
-
-
 # ----------------------------------------------------------------------------- /proc
-
-def proc_cpu_s(pid: int) -> float:
-    """User + system CPU seconds of process ``pid`` (its own threads, not its children)."""
-    stat = Path(f"/proc/{pid}/stat").read_text()
-    fields = stat[stat.rindex(")") + 2:].split()  # after "pid (comm) "
-    return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS_S  # utime, stime
-
 
 def loop_thread_schedstat_s(pid: int) -> tuple[float, float]:
     """(seconds on a CPU, seconds runnable but waiting for one) of the main thread of
@@ -103,52 +83,7 @@ def loop_thread_schedstat_s(pid: int) -> tuple[float, float]:
     return int(on_cpu_ns) / 1e9, int(waiting_ns) / 1e9
 
 
-def child_pids(pid: int) -> list[int]:
-    pids: list[int] = []
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        with_children = (task / "children").read_text().split()
-        pids.extend(int(p) for p in with_children)
-    return pids
-
-
 # --------------------------------------------------------------------------- metrics
-
-@dataclass(frozen=True)
-class Metrics:
-    """One scrape of the gateway's /metrics: counters and histograms per robot."""
-
-    counters: dict[str, dict[str, float]]  # metric -> robot -> value
-    gauges: dict[str, dict[str, float]]
-    buckets: dict[str, dict[str, list[tuple[float, float]]]]  # hist -> robot -> [(le, count)]
-
-    def counter(self, name: str, robot: str) -> float:
-        return self.counters.get(name, {}).get(robot, 0.0)
-
-    def gauge(self, name: str, robot: str) -> float | None:
-        return self.gauges.get(name, {}).get(robot)
-
-
-def scrape(url: str, timeout_s: float = 5.0) -> Metrics:
-    """Fetch and parse ``url`` (the gateway's Prometheus text)."""
-    with urllib.request.urlopen(url, timeout=timeout_s) as response:
-        text = response.read().decode("utf-8")
-    counters: dict[str, dict[str, float]] = {}
-    gauges: dict[str, dict[str, float]] = {}
-    buckets: dict[str, dict[str, list[tuple[float, float]]]] = {}
-    for family in text_string_to_metric_families(text):
-        for sample in family.samples:
-            robot = sample.labels.get("robot")
-            if robot is None:
-                continue
-            if family.type == "counter" and sample.name.endswith("_total"):
-                counters.setdefault(family.name, {})[robot] = sample.value
-            elif family.type == "gauge":
-                gauges.setdefault(family.name, {})[robot] = sample.value
-            elif family.type == "histogram" and sample.name.endswith("_bucket"):
-                buckets.setdefault(family.name, {}).setdefault(robot, []).append(
-                    (float(sample.labels["le"]), sample.value))
-    return Metrics(counters, gauges, buckets)
-
 
 def histogram_delta(before: Metrics, after: Metrics, name: str) -> list[tuple[float, float]]:
     """Cumulative (le, count) of ``name`` between two scrapes, summed over robots."""
@@ -206,9 +141,8 @@ class Watcher:
         try:
             while not self._stop.wait(self.period_s):
                 for ip, plc in plcs:
-                    raw = bytes(plc.read_by_name("GVL_CDPR.stGateway", pyads.PLCTYPE_BYTE * 16))
+                    heartbeat, evaluated_seq = read_gateway_status(plc)[:2]
                     count = plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT)
-                    heartbeat, evaluated_seq = GATEWAY_STATUS_STRUCT.unpack(raw)[:2]
                     if heartbeat and heartbeat != last.get(ip):
                         if ip in last:  # the first one seen may have been written long ago
                             self.lags_samples.append((count - 1 - evaluated_seq) % 2**32)
@@ -219,198 +153,12 @@ class Watcher:
                 plc.close()
 
 
-# ----------------------------------------------------------------------------- fleet
-
-def free_port(ip: str) -> int:
-    with socket.socket() as probe:
-        probe.bind((ip, 0))
-        return probe.getsockname()[1]
-
-
-def robot_name(index: int) -> str:
-    return f"robot{index + 1:02d}"
-
-
-def fleet_config(path: Path, mock_ips: Sequence[str], *, gateway_ip: str, opcua_port: int,
-                 metrics_port: int, models_dir: Path, calibration_s: float = 10.0,
-                 detector_extra: str = "") -> Path:
-    """Write a gateway config with one ``[[robots]]`` per mock address
-    (``detector_extra``: more TOML lines of ``[detector]``)."""
-    robots = "".join(
-        f'\n[[robots]]\nname = "{robot_name(i)}"\nip = "{ip}"\nams_net_id = "{ip}.1.1"\n'
-        for i, ip in enumerate(mock_ips))
-    path.write_text(f"""# cdpr-gateway fleet: {len(mock_ips)} robots in one process (docs/FLEET.md)
-[opcua]
-endpoint = "opc.tcp://{gateway_ip}:{opcua_port}/cdpr-gateway"
-allow_insecure_read = true
-security_policies = []
-
-[detector]
-calibration_s = {calibration_s}
-{detector_extra}
-
-[metrics]
-host = "{gateway_ip}"
-port = {metrics_port}
-
-[models]
-directory = "{models_dir}"
-{robots}""", encoding="utf-8")
-    return path
-
-
-@dataclass
-class Fleet:
-    """N mock PLCs and one ``cdpr-gateway run`` over all of them (a context manager).
-
-    ``mock_ips`` gives N; ``folder`` holds the config and the gateway's log.
-    """
-
-    mock_ips: Sequence[str]
-    folder: Path
-    gateway_ip: str
-    models_dir: Path
-    speed: float = 1.0
-    scenario: str = "gust-cycles"
-    hours: float = 0.04
-    no_program: bool = True
-    calibration_s: float = 10.0
-    detector_extra: str = ""
-    #: replay this recording (looped) on every mock instead of ``scenario``
-    recording: Path | None = None
-    #: the command that runs the gateway (default: this venv's ``cdpr-gateway``)
-    gateway_argv: tuple[str, ...] = ()
-    mocks: list = field(default_factory=list)
-    gateway: subprocess.Popen | None = None
-    metrics_url: str = ""
-    log_path: Path | None = None
-
-    @property
-    def robots(self) -> list[str]:
-        return [robot_name(i) for i in range(len(self.mock_ips))]
-
-    def __enter__(self) -> Fleet:
-        try:
-            self.start()
-        except BaseException:
-            self.stop()
-            raise
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
-    def start(self) -> None:
-        from plc_mock.process import MockStartError, start_mock
-
-        self.folder.mkdir(parents=True, exist_ok=True)
-        metrics_port = free_port(self.gateway_ip)
-        config = fleet_config(self.folder / "fleet.toml", self.mock_ips,
-                              gateway_ip=self.gateway_ip, opcua_port=free_port(self.gateway_ip),
-                              metrics_port=metrics_port, models_dir=self.models_dir,
-                              calibration_s=self.calibration_s,
-                              detector_extra=self.detector_extra)
-        self.metrics_url = f"http://{self.gateway_ip}:{metrics_port}/metrics"
-
-        def one(index_ip: tuple[int, str]):
-            index, ip = index_ip
-            source = (["--recording", str(self.recording)] if self.recording is not None else
-                      ["--scenario", self.scenario, "--hours", str(self.hours),
-                       "--seed", str(index + 1)])
-            args = [*source, "--loop", "--ip", ip, "--speed", str(self.speed)]
-            return start_mock([*args, "--no-program"] if self.no_program else args,
-                              timeout_s=120)
-
-        # Started a few at a time: 16 interpreters importing numpy at once on 2 cores
-        # take longer than one after the other in small groups.
-        with ThreadPoolExecutor(max_workers=4) as pool:
-            futures = [pool.submit(one, item) for item in enumerate(self.mock_ips)]
-            errors = []
-            for future in futures:
-                try:
-                    self.mocks.append(future.result())
-                except MockStartError as error:
-                    errors.append(str(error))
-        if errors:
-            raise FleetStartError("\n".join(errors))
-        self.log_path = self.folder / "gateway.log"
-        with self.log_path.open("w") as log:
-            self.gateway = subprocess.Popen(
-                [*(self.gateway_argv or (str(BIN / "cdpr-gateway"),)), "run", "--config",
-                 str(config),
-                 "--speed", str(self.speed)],
-                stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-
-    def log(self) -> str:
-        return self.log_path.read_text() if self.log_path and self.log_path.exists() else ""
-
-    def scrape(self) -> Metrics:
-        return scrape(self.metrics_url)
-
-    def wait_until(self, condition: Callable[[Metrics], bool], timeout_s: float,
-                   what: str) -> Metrics:
-        """Scrape every 0.5 s until ``condition(metrics)``; FleetStartError after ``timeout_s``."""
-        deadline = time.monotonic() + timeout_s
-        last: Metrics | None = None
-        while time.monotonic() < deadline:
-            if self.gateway is not None and self.gateway.poll() is not None:
-                raise FleetStartError(f"gateway exited ({self.gateway.returncode}):\n{self.log()}")
-            try:
-                last = self.scrape()
-            except OSError:
-                last = None  # not serving yet
-            if last is not None and condition(last):
-                return last
-            time.sleep(0.5)
-        states = {r: last.gauge("cdpr_detector_state", r) for r in self.robots} if last else {}
-        raise FleetStartError(f"timed out after {timeout_s} s waiting for {what}; "
-                              f"states {states}\n{self.log()[-4000:]}")
-
-    def all_monitoring(self, metrics: Metrics) -> bool:
-        return all(metrics.gauge("cdpr_detector_state", r) == MONITORING for r in self.robots)
-
-    def fit_worker_pids(self) -> list[int]:
-        return child_pids(self.gateway.pid) if self.gateway is not None else []
-
-    def stop(self) -> int | None:
-        """Stop the gateway, then the mocks; returns the gateway's exit code."""
-        code = self.stop_gateway()
-        with ThreadPoolExecutor(max_workers=8) as pool:
-            list(pool.map(lambda mock: mock.stop(), self.mocks))
-        self.mocks.clear()
-        return code
-
-    def stop_gateway(self) -> int | None:
-        """SIGTERM the gateway (it writes a last not-safe verdict); its exit code."""
-        code = None
-        if self.gateway is not None:
-            if self.gateway.poll() is None:
-                self.gateway.send_signal(signal.SIGTERM)
-            try:
-                code = self.gateway.wait(30)
-            except subprocess.TimeoutExpired:
-                self.gateway.kill()
-                code = self.gateway.wait(5)
-        return code
-
-
 # ------------------------------------------------------------------------- measuring
 
 def _count_warnings(log: str, since_line: int) -> dict[str, int]:
     lines = log.splitlines()[since_line:]
     return {event: sum(f"event={event} " in line for line in lines)
             for event in ("write_late", "slow_step", "stale_verdict", "gap", "link_down")}
-
-
-_WRITTEN_AFTER = re.compile(r"event=verdict .*written_after_ms=([0-9.]+)")
-
-
-def verdict_change_ms(log: str, from_line: int = 0) -> list[float]:
-    """Every verdict change the gateway logged from ``from_line`` on: ``written_after_ms``,
-    the age of the sample that changed the verdict when its ADS write returned
-    (the gateway's own estimate, docs/RUNTIME.md; the method of ``bench_runtime``)."""
-    return [float(m[1]) for line in log.splitlines()[from_line:]
-            if (m := _WRITTEN_AFTER.search(line))]
 
 
 def measure(n_robots: int, *, window_s: float = WINDOW_S, speed: float = 1.0,
@@ -435,18 +183,18 @@ def measure(n_robots: int, *, window_s: float = WINDOW_S, speed: float = 1.0,
         load_before = os.getloadavg()[0]
         before = fleet.scrape()
         t0 = time.monotonic()
-        cpu0 = proc_cpu_s(fleet.gateway.pid)
+        cpu0 = cpu_s(fleet.gateway.pid)
         sched0 = loop_thread_schedstat_s(fleet.gateway.pid)
-        fit0 = sum(proc_cpu_s(p) for p in pids)
-        mocks0 = sum(proc_cpu_s(p) for p in mock_pids)
+        fit0 = sum(cpu_s(p) for p in pids)
+        mocks0 = sum(cpu_s(p) for p in mock_pids)
         with Watcher(targets) as watcher:
             time.sleep(window_s)
         after = fleet.scrape()
         wall_s = time.monotonic() - t0
-        cpu_s = proc_cpu_s(fleet.gateway.pid) - cpu0
+        gateway_cpu_s = cpu_s(fleet.gateway.pid) - cpu0
         sched1 = loop_thread_schedstat_s(fleet.gateway.pid)
-        fit_s = sum(proc_cpu_s(p) for p in pids) - fit0
-        mocks_s = sum(proc_cpu_s(p) for p in mock_pids) - mocks0
+        fit_s = sum(cpu_s(p) for p in pids) - fit0
+        mocks_s = sum(cpu_s(p) for p in mock_pids) - mocks0
         load_after = os.getloadavg()[0]
         warnings = _count_warnings(fleet.log(), log_lines)
         changes_ms = verdict_change_ms(fleet.log(), log_lines)
@@ -466,8 +214,8 @@ def measure(n_robots: int, *, window_s: float = WINDOW_S, speed: float = 1.0,
         "robots": n_robots, "speed": speed, "window_s": round(wall_s, 2),
         "ready_s": round(ready_s, 1),
         "load_average_1min": [round(load_before, 2), round(load_after, 2)],
-        "gateway_core_share": cpu_s / wall_s,
-        "per_robot_core_share": cpu_s / wall_s / n_robots / speed,
+        "gateway_core_share": gateway_cpu_s / wall_s,
+        "per_robot_core_share": gateway_cpu_s / wall_s / n_robots / speed,
         "fit_worker_core_share": fit_s / wall_s,
         "loop_on_cpu_share": (sched1[0] - sched0[0]) / wall_s,
         "loop_runqueue_wait_share": (sched1[1] - sched0[1]) / wall_s,

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import socket
 import subprocess
 import sys
 import time
@@ -31,6 +30,7 @@ from asyncua import Server, ua
 
 from gateway.config import OpcUaConfig
 from gateway.opcua_server import FlagServer
+from tools.addresses import free_port
 
 HOLD_S = 5.0
 TICK_S = 0.005
@@ -76,12 +76,6 @@ def browse_params():
 
 asyncio.run(main(sys.argv[1], float(sys.argv[2])))
 """
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 class _Stalls:
@@ -140,13 +134,13 @@ async def _measure() -> dict:
     ticker = asyncio.create_task(stalls.run())
     results = {}
     try:
-        url = f"opc.tcp://127.0.0.1:{_free_port()}/stock"
+        url = f"opc.tcp://127.0.0.1:{free_port()}/stock"
         stock = await _stock_server(url)
         try:
             results["asyncua"] = await _attack(url, stalls)
         finally:
             await stock.stop()
-        config = OpcUaConfig(endpoint=f"opc.tcp://127.0.0.1:{_free_port()}/cdpr-gateway",
+        config = OpcUaConfig(endpoint=f"opc.tcp://127.0.0.1:{free_port()}/cdpr-gateway",
                              allow_insecure_read=True, security_policies=())
         async with FlagServer(config, ["cdpr1"]):
             results["flag_server"] = await _attack(config.endpoint, stalls)

@@ -34,7 +34,6 @@ import datetime as dt
 import json
 import os
 import re
-import signal
 import statistics
 import subprocess
 import sys
@@ -45,10 +44,13 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.bench_runtime import GATEWAY_MAIN, SHIFT_NM, start_gateway
+from benchmarks.bench_runtime import SHIFT_NM
 from tools import REPO
 from tools.addresses import free_port
+from tools.gateway_log import verdict_change_ms
+from tools.gateway_process import GATEWAY_MAIN, GatewayProcess
 from tools.plc_watcher import PlcWatcher
+from tools.process_usage import cpu_s
 
 IP = "127.0.0.98"
 DURATION_S = 70.0
@@ -112,13 +114,6 @@ directory = "{folder / 'models'}"
     return path, endpoint
 
 
-def _cpu_s(pid: int | None) -> float:
-    if pid is None:
-        return float("nan")
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 _GATEWAY_LINE = re.compile(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3} level=")
 
 
@@ -132,12 +127,12 @@ def _one_run(folder: Path, recording: Path, mode: str) -> dict:
     from plc_mock.process import start_mock
 
     config, endpoint = _config(folder)
-    log_path = folder / f"gateway-{mode}.log"
-    gateway = start_gateway(config, log_path,
-                            main_code=GATEWAY_MAIN if mode == "isolated" else IN_PROCESS_MAIN)
+    main_code = GATEWAY_MAIN if mode == "isolated" else IN_PROCESS_MAIN
     flood_out: dict = {}
-    try:
-        serving = re.search(r"event=opcua_serving .*pid=(\d+)", log_path.read_text())
+    with GatewayProcess("--config", str(config), command=(sys.executable, "-c", main_code),
+                        log_path=folder / f"gateway-{mode}.log") as gateway:
+        gateway.wait_for_line("event=robot_start", timeout_s=90)
+        serving = re.search(r"event=opcua_serving .*pid=(\d+)", gateway.log)
         server_pid = int(serving[1]) if serving else gateway.pid
         with start_mock(["--recording", str(recording), "--ip", IP, "--linger", "30"]) as mock, \
                 PlcWatcher(mock.ams_net_id, IP) as plc:
@@ -145,7 +140,7 @@ def _one_run(folder: Path, recording: Path, mode: str) -> dict:
             time.sleep(FLOOD_FROM_S)
             args = {**FLOOD, "endpoint": endpoint,
                     "hold_s": DURATION_S - (time.monotonic() - started)}
-            cpu0, wall0, mono0 = _cpu_s(server_pid), time.time(), time.monotonic()
+            cpu0, wall0, mono0 = cpu_s(server_pid), time.time(), time.monotonic()
 
             def flood() -> None:
                 done = subprocess.run([sys.executable, str(LOAD_SCRIPT), json.dumps(args)],
@@ -156,21 +151,16 @@ def _one_run(folder: Path, recording: Path, mode: str) -> dict:
             flooder = threading.Thread(target=flood)
             flooder.start()
             time.sleep(max(0.0, DURATION_S - (time.monotonic() - started)))
-            cpu1, wall1, mono1 = _cpu_s(server_pid), time.time(), time.monotonic()
+            cpu1, wall1, mono1 = cpu_s(server_pid), time.time(), time.monotonic()
             faults = [v.reason for v in plc.since(mono0) if v.wall_s <= mono1 and v.reason >= 10]
             flooder.join(600)
-        gateway.send_signal(signal.SIGTERM)
-        gateway.wait(30)
-    finally:
-        if gateway.poll() is None:
-            gateway.kill()
-    window = [line for line in log_path.read_text().splitlines()
+        gateway.terminate(30)
+    window = [line for line in gateway.log.splitlines()
               if _GATEWAY_LINE.match(line) and wall0 <= _log_time(line) <= wall1]
     text = "\n".join(window)
     return {
         "mode": mode,
-        "latency_ms": [float(m) for m in re.findall(r"event=verdict .*written_after_ms=([0-9.]+)",
-                                                    text)],
+        "latency_ms": verdict_change_ms(text),
         "write_late_lines": text.count("event=write_late"),
         "write_slow_lines": text.count("event=write_slow"),
         "gate_faults": len(faults),

@@ -23,7 +23,6 @@ between calls) is divided by the number of publishes.
 from __future__ import annotations
 
 import asyncio
-import socket
 import statistics
 import subprocess
 import sys
@@ -34,16 +33,11 @@ from asyncua import Client, ua
 from gateway.config import OpcUaConfig, hash_password, verify_password
 from gateway.opcua_server import VARIABLES, FlagServer, node_id_string
 from gateway.status import DetectorState, RobotStatus
+from tools.addresses import free_port
 
 CALLS_PER_RUN = 2000
 RUNS = 5
 LOGIN_CALLS = 20
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def _status(i: int) -> RobotStatus:
@@ -106,7 +100,7 @@ async def _subscriber(endpoint: str) -> None:
 
 async def _run() -> dict:
     config = OpcUaConfig(
-        endpoint=f"opc.tcp://127.0.0.1:{_free_port()}/cdpr-gateway",
+        endpoint=f"opc.tcp://127.0.0.1:{free_port()}/cdpr-gateway",
         allow_insecure_read=True,
         security_policies=(),
     )

@@ -43,6 +43,9 @@ import time
 from pathlib import Path
 
 from benchmarks import bench_runtime
+from tools.addresses import free_port
+from tools.gateway_process import GatewayProcess
+from tools.process_usage import cpu_s
 
 VARIANTS = ("gateway", "async_link", "thread_link", "thread_pipeline")
 RUNS = 2
@@ -72,22 +75,19 @@ def _window(pid: int | None = None) -> float:
     this process) and its children over the window."""
     pid = os.getpid() if pid is None else pid
     time.sleep(WARM_UP_S)
-    cpu0, wall0 = bench_runtime._cpu_s(pid), time.monotonic()
+    cpu0, wall0 = cpu_s(pid, with_children=True), time.monotonic()
     time.sleep(WINDOW_S)
-    return 100.0 * (bench_runtime._cpu_s(pid) - cpu0) / (time.monotonic() - wall0)
+    return 100.0 * (cpu_s(pid, with_children=True) - cpu0) / (time.monotonic() - wall0)
 
 
 def _gateway(config_path: Path) -> float:
-    log_path = config_path.with_name("gateway.log")
-    gateway = bench_runtime.start_gateway(config_path, log_path, timeout_s=60.0)
-    try:
+    with GatewayProcess("--config", str(config_path),
+                        log_path=config_path.with_name("gateway.log")) as gateway:
+        gateway.wait_for_line("event=robot_start", timeout_s=60)
         share = _window(gateway.pid)
-        if "state=MONITORING" not in log_path.read_text():
+        if "state=MONITORING" not in gateway.log:
             raise RuntimeError("the gateway did not reach MONITORING")
         return share
-    finally:
-        gateway.terminate()
-        gateway.wait(30)
 
 
 def _async_link() -> float:
@@ -225,7 +225,7 @@ def run() -> dict:
     with tempfile.TemporaryDirectory(prefix="bench-poll-paths-") as tmp:
         folder = Path(tmp)
         recording = bench_runtime._recording(folder)
-        config = bench_runtime._config(folder, bench_runtime._free_port(), "adaptive")
+        config = bench_runtime._config(folder, free_port(bench_runtime.IP), "adaptive")
         for _ in range(RUNS):
             for variant in VARIANTS:
                 # a fresh mock per run: it stops serving when its recording ends

@@ -31,8 +31,6 @@ from __future__ import annotations
 
 import os
 import re
-import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -44,6 +42,10 @@ from pathlib import Path
 import numpy as np
 
 from gateway.detector import DEFAULT_METHOD
+from tools.addresses import free_port
+from tools.gateway_log import verdict_change_ms
+from tools.gateway_process import GatewayProcess
+from tools.process_usage import cpu_s
 
 IP = "127.0.0.129"
 RUNS = 2
@@ -54,12 +56,6 @@ SHIFT_NM = np.array([0.02, 0.0, -0.02, 0.0])
 CPU_WINDOW_S = (15.0, 45.0)  # PLC seconds after the start: calm monitoring
 TARGET_P99_MS = 75.0
 TARGET_CPU_PCT = 5.0
-
-
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind((IP, 0))
-        return probe.getsockname()[1]
 
 
 def _recording(folder: Path) -> Path:
@@ -83,7 +79,7 @@ def _config(folder: Path, metrics_port: int, method: str) -> Path:
     path = folder / "bench.toml"
     path.write_text(f"""
 [opcua]
-endpoint = "opc.tcp://{IP}:{_free_port()}/cdpr-gateway"
+endpoint = "opc.tcp://{IP}:{free_port(IP)}/cdpr-gateway"
 allow_insecure_read = true
 security_policies = []
 [detector]
@@ -100,72 +96,27 @@ directory = "{folder / 'models'}"
     return path
 
 
-def _cpu_s(pid: int) -> float:
-    """utime + stime of ``pid`` and its live children, seconds."""
-    ticks = os.sysconf("SC_CLK_TCK")
-    total = 0.0
-    pids = [pid]
-    try:
-        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
-        pids += [int(c) for c in children]
-    except OSError:
-        pass
-    for p in pids:
-        try:
-            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        total += (int(fields[11]) + int(fields[12])) / ticks
-    return total
-
-
-GATEWAY_MAIN = "from gateway.cli import main; main()"
-
-
-def start_gateway(config: Path, log_path: Path, timeout_s: float = 90.0,
-                  main_code: str = GATEWAY_MAIN) -> subprocess.Popen:
-    """``cdpr-gateway run --config config``, logging to ``log_path``; returns once it
-    logged ``event=robot_start`` (the caller stops it). ``main_code`` is the Python
-    that runs the CLI (``benchmarks.ab_gateway_cpu`` pins a source tree there)."""
-    with log_path.open("w") as log:
-        gateway = subprocess.Popen(
-            [sys.executable, "-c", main_code, "run", "--config", str(config)],
-            stdout=subprocess.DEVNULL, stderr=log)
-    deadline = time.monotonic() + timeout_s
-    while "event=robot_start" not in log_path.read_text():
-        if gateway.poll() is not None or time.monotonic() > deadline:
-            gateway.kill()
-            raise RuntimeError(f"gateway did not start:\n{log_path.read_text()[-2000:]}")
-        time.sleep(0.1)
-    return gateway
-
-
 def _one_run(folder: Path, recording: Path, method: str = "no-update",
              duration_s: float = DURATION_S) -> dict:
     from plc_mock.process import start_mock
 
-    metrics_port = _free_port()
+    metrics_port = free_port(IP)
     config = _config(folder, metrics_port, method)
-    log_path = folder / "gateway.log"
-    gateway = start_gateway(config, log_path)
-    try:
+    with GatewayProcess("--config", str(config), log_path=folder / "gateway.log") as gateway:
+        gateway.wait_for_line("event=robot_start", timeout_s=90)
         with start_mock(["--recording", str(recording), "--ip", IP, "--linger", "30"]):
             started = time.monotonic()
             time.sleep(CPU_WINDOW_S[0])
-            cpu0, wall0 = _cpu_s(gateway.pid), time.monotonic()
+            cpu0, wall0 = cpu_s(gateway.pid, with_children=True), time.monotonic()
             time.sleep(CPU_WINDOW_S[1] - CPU_WINDOW_S[0])
-            cpu1, wall1 = _cpu_s(gateway.pid), time.monotonic()
+            cpu1, wall1 = cpu_s(gateway.pid, with_children=True), time.monotonic()
             time.sleep(max(0.0, duration_s - (time.monotonic() - started) - 1.0))
             with urllib.request.urlopen(f"http://{IP}:{metrics_port}/metrics", timeout=5) as r:
                 scrape = r.read().decode()
-            gateway.send_signal(signal.SIGTERM)
-            gateway.wait(30)
-    finally:
-        if gateway.poll() is None:
-            gateway.kill()
-    text = log_path.read_text()
+            gateway.terminate(30)
+    text = gateway.log
     # every verdict change the gateway wrote with a known cause sample
-    switching = [float(m) for m in re.findall(r"event=verdict .*written_after_ms=([0-9.]+)", text)]
+    switching = verdict_change_ms(text)
     lost = float(re.search(r'cdpr_samples_lost_total\{robot="cdpr1"\} ([0-9.e+]+)',
                            scrape)[1])
     processed = float(re.search(r'cdpr_samples_processed_total\{robot="cdpr1"\} ([0-9.e+]+)',

@@ -12,7 +12,7 @@ sample lost, every unsafe-to-safe change of the verdict made on fresh evidence
 warm-up. ``tests/reliability/test_soak_short.py`` runs the same :func:`run` for two
 minutes in ``make test``.
 
-The observers come from ``tests/tools/rel_harness.py`` (put on ``sys.path`` here).
+The processes and observers come from the shared harness (``tools/``).
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from tools import REPO
 from tools.gateway_process import GatewayProcess, opcua_endpoint_of, write_gateway_config
 from tools.opcua_flags import FlagPoller
 from tools.plc_watcher import PlcWatcher, lag_samples, proceed_after_reset
-from tools.process_usage import rss_kib
+from tools.process_usage import child_pids, cpu_s, rss_kib
 from tools.recordings import calm_recording
 
 __all__ = ["Interval", "markdown", "run"]
@@ -60,25 +60,6 @@ class Interval:
     samples_lost: int
     safe_share_pct: float
     watcher_errors: int  # failed reads of the observing pyads client (cumulative)
-
-
-def _children(pid: int) -> list[int]:
-    found = []
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                with open(f"/proc/{entry}/stat", encoding="ascii") as stat:
-                    if int(stat.read().rsplit(")", 1)[1].split()[1]) == pid:
-                        found.append(int(entry))
-            except (OSError, ValueError, IndexError):
-                pass
-    return found
-
-
-def _cpu_s(pid: int) -> float:
-    with open(f"/proc/{pid}/stat", encoding="ascii") as stat:
-        fields = stat.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _rss_mib(pids: list[int]) -> float:
@@ -141,7 +122,7 @@ def run(duration_s: float = 3600.0, interval_s: float = 60.0, ip: str = "127.0.0
             lost_at_start = flags.samples[-1][1]["SamplesLost"] if flags.samples else 0
             mock_pid = mock.process.pid
             last_s = started_s
-            cpu_last = {gateway.pid: _cpu_s(gateway.pid), mock_pid: _cpu_s(mock_pid)}
+            cpu_last = {gateway.pid: cpu_s(gateway.pid), mock_pid: cpu_s(mock_pid)}
             mark = len(plc.views)
             report(f"soak: {duration_s:.0f} s at 1x (100 samples/s), report every "
                    f"{interval_s:.0f} s; gateway pid {gateway.pid}, mock pid {mock_pid}")
@@ -151,8 +132,8 @@ def run(duration_s: float = 3600.0, interval_s: float = 60.0, ip: str = "127.0.0
                 now_s = time.monotonic()
                 views = plc.views[mark:]
                 mark += len(views)
-                cpu = {pid: _cpu_s(pid) for pid in cpu_last}
-                workers = _children(gateway.pid)
+                cpu = {pid: cpu_s(pid) for pid in cpu_last}
+                workers = child_pids(gateway.pid)
                 latest = flags.samples[-1][1] if flags.samples else {}
                 interval = Interval(
                     elapsed_s=round(now_s - started_s, 1),

@@ -31,12 +31,15 @@ class GatewayProcess:
     """``cdpr-gateway run ARGS`` in a subprocess; stderr (the log) and stdout collected.
 
     ``command`` replaces the program before ``run`` (default: this interpreter running
-    :data:`GATEWAY_MAIN`), e.g. another tree's CLI. A context manager: leaving it
+    :data:`GATEWAY_MAIN`), e.g. another tree's CLI. ``log_path``: every line also goes
+    to that file (kept for a look after a benchmark). A context manager: leaving it
     terminates the process.
     """
 
     def __init__(self, *args: str, env: dict[str, str] | None = None,
-                 command: Sequence[str] = (sys.executable, "-c", GATEWAY_MAIN)) -> None:
+                 command: Sequence[str] = (sys.executable, "-c", GATEWAY_MAIN),
+                 log_path: Path | None = None) -> None:
+        self._log_file = log_path.open("w", encoding="utf-8") if log_path else None
         self.process = subprocess.Popen(
             [*command, "run", *args],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1,
@@ -55,6 +58,9 @@ class GatewayProcess:
             with self._changed:
                 self.lines.append(line.rstrip("\n"))
                 self.line_times.append(time.monotonic())
+                if self._log_file is not None and not self._log_file.closed:
+                    self._log_file.write(line)
+                    self._log_file.flush()
                 self._changed.notify_all()
 
     @property
@@ -103,6 +109,9 @@ class GatewayProcess:
             code = self.process.wait(5)
         for pump in self._pumps:
             pump.join(5)
+        if self._log_file is not None:
+            with self._changed:
+                self._log_file.close()
         return code
 
     def __enter__(self) -> GatewayProcess:

@@ -2,10 +2,13 @@
 
 - :class:`PlcWatcher` samples the PLC every few ms in a thread, as :class:`PlcView` s;
 - :func:`press_reset`, :func:`proceed_after_reset`: the operator's reset button;
+- :func:`read_gateway_status`: one read of ``stGateway``, its raw fields;
 - :func:`lag_samples`: how far the verdict trails the newest sample.
 
-It decodes ST_GatewayStatus with the product's layout (``gateway.plc.layout``, whose own
-test pins it to docs/INTERFACES.md) and imports nothing else of ``gateway``.
+The bytes of ST_GatewayStatus are taken apart with the layout's raw struct
+(``gateway.plc.layout``, whose own test pins it to docs/INTERFACES.md), without its
+range checks: an observer reports what the PLC holds, whatever it is. Nothing else
+of ``gateway`` is used.
 """
 
 from __future__ import annotations
@@ -17,12 +20,19 @@ from dataclasses import dataclass
 
 import pyads
 
-from gateway.plc.layout import GATEWAY_STATUS_SIZE, decode_gateway_status
+from gateway.plc.layout import GATEWAY_STATUS, GATEWAY_STATUS_SIZE, GATEWAY_STATUS_STRUCT
 
 __all__ = ["CALIBRATING", "FAULT", "MONITORING", "OFFLINE", "UPDATING", "PlcView", "PlcWatcher",
-           "lag_samples", "press_reset", "proceed_after_reset"]
+           "lag_samples", "press_reset", "proceed_after_reset", "read_gateway_status"]
 
 OFFLINE, CALIBRATING, MONITORING, UPDATING, FAULT = range(5)  # E_DetectorState
+
+
+def read_gateway_status(plc: pyads.Connection) -> tuple[int, int, int, int, int, float]:
+    """(nHeartbeat, nEvaluatedSeq, bAnomaly, bSafeToProceed, eState, fRelDistance) as the
+    PLC holds them now (flags as the bytes 0/1 they are on the wire)."""
+    raw = bytes(plc.read_by_name(GATEWAY_STATUS, pyads.PLCTYPE_BYTE * GATEWAY_STATUS_SIZE))
+    return GATEWAY_STATUS_STRUCT.unpack(raw)
 
 
 def lag_samples(view: PlcView) -> int:
@@ -45,6 +55,13 @@ class PlcView:
     relative_distance: float
     may_proceed: bool
     reason: int
+    at_stop: bool | None = None  # read only by watchers that need it
+    stop_id: int | None = None
+
+    @property
+    def plc_s(self) -> float:
+        """PLC time: nSampleCount at 100 samples/s."""
+        return self.sample_count / 100.0
 
 
 class PlcWatcher:
@@ -69,14 +86,11 @@ class PlcWatcher:
 
     def look(self, plc: pyads.Connection) -> PlcView:
         count = plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT)
-        raw = bytes(plc.read_by_name("GVL_CDPR.stGateway",
-                                     pyads.PLCTYPE_BYTE * GATEWAY_STATUS_SIZE))
+        hb, seq, anomaly, safe, state, distance = read_gateway_status(plc)
         may = plc.read_by_name("GVL_CDPR.bMayProceed", pyads.PLCTYPE_BOOL)
         reason = plc.read_by_name("GVL_CDPR.eGateReason", pyads.PLCTYPE_INT)
-        status = decode_gateway_status(raw)
-        return PlcView(time.monotonic(), count, status.heartbeat, status.evaluated_seq,
-                       status.anomaly, status.safe_to_proceed, status.state,
-                       status.relative_distance, bool(may), reason)
+        return PlcView(time.monotonic(), count, hb, seq, bool(anomaly), bool(safe), state,
+                       distance, bool(may), reason)
 
     def _run(self) -> None:
         plc = None

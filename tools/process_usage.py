@@ -11,9 +11,13 @@ _CLOCK_TICKS_S = os.sysconf("SC_CLK_TCK")
 
 
 def child_pids(pid: int) -> list[int]:
-    """The live children of every thread of ``pid``."""
+    """The live children of every thread of ``pid`` (none once ``pid`` has ended)."""
     pids: list[int] = []
-    for task in Path(f"/proc/{pid}/task").iterdir():
+    try:
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+    except OSError:
+        return pids
+    for task in tasks:
         try:
             pids.extend(int(p) for p in (task / "children").read_text().split())
         except OSError:  # the thread ended meanwhile

@@ -4,13 +4,13 @@ For 20 s of PLC time at 1x, every robot's samples must be judged (the
 gateway's ``cdpr_samples_processed_total`` keeps pace with the PLC's own
 ``nSampleCount``), none lost (``cdpr_samples_lost_total`` stays 0), and
 every robot's verdict must reach its own PLC: an independent pyads client
-(the byte layout of docs/INTERFACES.md section 3, nothing of ``gateway.plc``)
+(its own connections; the status bytes taken apart with the layout's raw struct)
 sees each ``stGateway`` heartbeat rise about ten times a second, a fresh
 ``nEvaluatedSeq`` and a MONITORING verdict. On SIGTERM every PLC gets a
 last not-safe verdict.
 
 Addresses 127.0.0.170..199 belong to this file (gateway 170, mocks 171..);
-the fleet harness is ``benchmarks/bench_fleet.py`` (the benchmark measures
+the fleet harness is ``tools/fleet.py`` (``benchmarks/bench_fleet.py`` measures
 the same fleet at 1..30 robots).
 """
 
@@ -21,8 +21,8 @@ import time
 import pyads
 import pytest
 
-from benchmarks.bench_fleet import Fleet
-from gateway.plc.layout import GATEWAY_STATUS_STRUCT
+from tools.fleet import Fleet
+from tools.plc_watcher import read_gateway_status
 
 GATEWAY_IP = "127.0.0.170"
 MOCK_IPS = ("127.0.0.171", "127.0.0.172", "127.0.0.173", "127.0.0.174")
@@ -33,9 +33,9 @@ MAX_SEQ_LAG = 50  # FB_AnomalyGate.nMaxSeqLag: an older verdict trips the gate
 
 def _look(plc: pyads.Connection) -> tuple[int, tuple]:
     """(nSampleCount, ST_GatewayStatus fields), the verdict read first."""
-    raw = bytes(plc.read_by_name("GVL_CDPR.stGateway", pyads.PLCTYPE_BYTE * 16))
+    status = read_gateway_status(plc)
     count = plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT)
-    return count, GATEWAY_STATUS_STRUCT.unpack(raw)
+    return count, status
 
 
 @pytest.fixture(scope="module")

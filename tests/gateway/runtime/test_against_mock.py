@@ -1,7 +1,8 @@
 """The whole loop: mock PLC (ST program) in one process, ``cdpr-gateway run`` in another.
 
-An independent pyads client (the byte layout of docs/INTERFACES.md section 3,
-nothing of ``gateway.plc``) and an independent asyncua client watch what
+An independent pyads client (its own connection; the bytes of stGateway taken
+apart with the layout's raw struct, which test_layout pins to docs/INTERFACES.md
+section 3) and an independent asyncua client watch what
 reaches the PLC and the gateway's OPC-UA server while a gust recording
 replays at 3x; the gateway runs with ``--speed 3`` so that in PLC time it
 polls every 50 ms and writes every 100 ms.
@@ -20,31 +21,13 @@ import pyads
 import pytest
 from asyncua import Client
 
-from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from plc_mock.process import start_mock
+from tools.plc_watcher import PlcView, read_gateway_status
 
 SPEED = 3  # heartbeat timeout 300 ms of PLC time = 100 ms of wall time
 OFFLINE, CALIBRATING, MONITORING = 0, 1, 2
 ANOMALY_REASON = 4  # E_GateReason.ANOMALY
 STATE_NAMES = ("OFFLINE", "CALIBRATING", "MONITORING", "UPDATING", "FAULT")
-
-
-@dataclass(frozen=True)
-class PlcView:
-    """One look at the PLC by the independent client."""
-
-    wall_s: float
-    plc_s: float  # nSampleCount / 100
-    at_stop: bool
-    stop_id: int
-    may_proceed: bool
-    reason: int
-    heartbeat: int
-    evaluated_seq: int
-    anomaly: bool
-    safe: bool
-    state: int
-    relative_distance: float
 
 
 class Watcher:
@@ -56,11 +39,10 @@ class Watcher:
 
     def look(self) -> PlcView:
         plc = self.plc
-        raw = bytes(plc.read_by_name("GVL_CDPR.stGateway", pyads.PLCTYPE_BYTE * 16))
-        heartbeat, seq, anomaly, safe, state, distance = GATEWAY_STATUS_STRUCT.unpack(raw)
+        heartbeat, seq, anomaly, safe, state, distance = read_gateway_status(plc)
         count = plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT)
         return PlcView(
-            wall_s=time.monotonic(), plc_s=count / 100.0,
+            wall_s=time.monotonic(), sample_count=count,
             at_stop=plc.read_by_name("GVL_CDPR.bAtStop", pyads.PLCTYPE_BOOL),
             stop_id=plc.read_by_name("GVL_CDPR.nStopId", pyads.PLCTYPE_UINT),
             may_proceed=plc.read_by_name("GVL_CDPR.bMayProceed", pyads.PLCTYPE_BOOL),

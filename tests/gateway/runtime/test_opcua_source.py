@@ -14,10 +14,10 @@ import time
 import pyads
 import pytest
 
-from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from gateway.recordings import write_recording
 from plc_mock.process import start_mock
 from plc_mock.simulator import FanInterval, simulate_schedule
+from tools.plc_watcher import read_gateway_status
 
 SPEED = 3
 GUST = FanInterval(start_s=22.0, end_s=32.0, level=3)
@@ -47,8 +47,7 @@ def opcua_run(tmp_path_factory, gateway_config, start_gateway, addresses):
         try:
             deadline = time.monotonic() + DURATION_S / SPEED + 20
             while time.monotonic() < deadline:
-                raw = bytes(plc.read_by_name("GVL_CDPR.stGateway", pyads.PLCTYPE_BYTE * 16))
-                heartbeat, seq, anomaly, safe, state, _ = GATEWAY_STATUS_STRUCT.unpack(raw)
+                heartbeat, seq, anomaly, safe, state, _ = read_gateway_status(plc)
                 count = plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT)
                 may = plc.read_by_name("GVL_CDPR.bMayProceed", pyads.PLCTYPE_BOOL)
                 views.append(dict(plc_s=count / 100, heartbeat=heartbeat, seq=seq,

@@ -7,30 +7,14 @@ reads what reaches the PLC.
 
 from __future__ import annotations
 
-import time
-
 import pyads
 
-from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from plc_mock.process import start_mock
+from tools.plc_watcher import press_reset, read_gateway_status
+from tools.waiting import wait_until
 
 SPEED = 3
 MONITORING, OFFLINE = 2, 0
-
-
-def gateway_status(plc: pyads.Connection) -> tuple:
-    return GATEWAY_STATUS_STRUCT.unpack(bytes(plc.read_by_name("GVL_CDPR.stGateway",
-                                                        pyads.PLCTYPE_BYTE * 16)))
-
-
-def wait_until(condition, timeout_s: float, what: str):
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = condition()
-        if value:
-            return value
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.02)
 
 
 def test_a_restarted_gateway_reloads_the_stop_model_checks_it_and_trusts_it(
@@ -49,27 +33,25 @@ def test_a_restarted_gateway_reloads_the_stop_model_checks_it_and_trusts_it(
         try:
             first.wait_for_line("event=model_saved robot=cdpr1 stop=1", timeout_s=60)
             assert (models / "cdpr1" / "stop-1.npz").is_file()
-            wait_until(lambda: gateway_status(plc)[3], 30, "a safe verdict from the first run")
+            wait_until(lambda: read_gateway_status(plc)[3], 30, "a safe verdict from the first run")
             assert first.terminate() == 0
-            final = gateway_status(plc)
+            final = read_gateway_status(plc)
             assert final[3] == 0 and final[4] == OFFLINE  # the last verdict: not safe
 
             second = start_gateway("--config", str(config), "--speed", str(SPEED))
             second.wait_for_line(r"event=robot_start .* models_loaded=\[1\]", timeout_s=60)
             # the second run's heartbeat starts again at 1
-            checking = wait_until(lambda: (s := gateway_status(plc))[0] != final[0] and s, 30,
+            checking = wait_until(lambda: (s := read_gateway_status(plc))[0] != final[0] and s, 30,
                                   "the second run's first write")
             assert not checking[3]  # not safe while the loaded model is checked
             second.wait_for_line("event=model_trusted robot=cdpr1 stop=1", timeout_s=60)
-            safe = wait_until(lambda: (s := gateway_status(plc))[3] and s, 30,
+            safe = wait_until(lambda: (s := read_gateway_status(plc))[3] and s, 30,
                               "a safe verdict from the reloaded model")
             assert safe[4] == MONITORING
             assert "event=calibration_fit" not in second.log  # no new calibration
             # The PLC latched HEARTBEAT_LOST while no gateway ran: an operator reset with a
             # healthy gateway clears it and the gate releases again.
-            plc.write_by_name("GVL_IO.bReset", True, pyads.PLCTYPE_BOOL)
-            time.sleep(0.05)
-            plc.write_by_name("GVL_IO.bReset", False, pyads.PLCTYPE_BOOL)
+            press_reset(mock.ams_net_id, mock.ip)
             wait_until(lambda: plc.read_by_name("GVL_CDPR.bMayProceed", pyads.PLCTYPE_BOOL),
                        30, "the gate to release after the reset")
             assert second.terminate() == 0

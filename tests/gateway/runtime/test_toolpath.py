@@ -22,11 +22,11 @@ import time
 import pyads
 import pytest
 
-from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from gateway.recordings import write_labels, write_recording
 from plc_mock.plc import DEFAULT_PROJECT_DIR
 from plc_mock.process import start_mock
 from plc_mock.simulator import FanInterval, simulate_schedule
+from tools.plc_watcher import read_gateway_status
 
 SPEED = 3
 GUST = FanInterval(start_s=19.0, end_s=30.0, level=3)
@@ -64,8 +64,7 @@ def toolpath_run(tmp_path_factory, gateway_config, start_gateway, addresses):
             deadline = time.monotonic() + DURATION_S / SPEED + 30
             latched_since = None
             while time.monotonic() < deadline:
-                raw = bytes(plc.read_by_name("GVL_CDPR.stGateway", pyads.PLCTYPE_BYTE * 16))
-                _, _, anomaly, safe, state, _ = GATEWAY_STATUS_STRUCT.unpack(raw)
+                _, _, anomaly, safe, state, _ = read_gateway_status(plc)
                 view = dict(
                     plc_s=plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT) / 100,
                     at_stop=plc.read_by_name("GVL_CDPR.bAtStop", pyads.PLCTYPE_BOOL),

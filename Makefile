@@ -32,7 +32,7 @@ $(NODE_STAMP): $(NODE_DIR)/package.json $(NODE_DIR)/package-lock.json
 	else echo "node-clients: npm not found; the interop tests will skip"; fi
 
 # Two workers, whole files each (a file's servers and fixtures stay on one worker;
-# tests/tools/addresses.py gives each worker its own loopback addresses).
+# tools/addresses.py gives each worker its own loopback addresses).
 test: install node-clients
 	$(BIN)/python -m pytest -n 2 --dist loadfile
 

@@ -4,7 +4,7 @@ Setup as ``bench_runtime`` (``cdpr-gateway run``, method no-update, and
 ``cdpr-plc-mock serve`` with its ST program at 1x on loopback, 127.0.0.98),
 replaying the robot at rest with a +-0.02 N·m tension shift switched every
 2 s after 20 s, so the verdict flips about 20 times a run. From 18 s on, one
-read-only OPC-UA client (``tests/tools/opcua_load.py``: 20 subscriptions at a
+read-only OPC-UA client (``tools/opcua_load.py``: 20 subscriptions at a
 0.001 ms publishing interval on every detector variable, Browse requests of
 20,000 nodes back to back, at normal priority on the same machine) floods
 the gateway's OPC-UA endpoint until the recording ends.
@@ -238,7 +238,7 @@ loopback, the verdict flipping every {SWITCH_PERIOD_S / 2:g} s; from {FLOOD_FROM
 {DURATION_S:g} s one read-only OPC-UA client holds {FLOOD['subscriptions']} subscriptions at a
 {FLOOD['publishing_interval_ms']:g} ms publishing interval on every detector variable and
 sends Browse requests of {FLOOD['browse_nodes']:,} nodes back to back
-(`tests/tools/opcua_load.py`, on the same machine). Figures only from the flood window; medians over
+(`tools/opcua_load.py`, on the same machine). Figures only from the flood window; medians over
 runs, the two ways interleaved. Machine: {result['machine']}, {result['measured_on']}; 1-minute
 load average at the end {result['load_average']:.1f} (shared machine).
 

@@ -25,6 +25,7 @@ import numpy as np
 from gateway.detector import Detector, params_for
 from gateway.detector.model import fit_gmm, windows
 from plc_mock.simulator import FanInterval, simulate_schedule
+from tools.noise import coloured
 
 PARAMS = params_for("adaptive", calibration_s=10.0)
 
@@ -35,18 +36,6 @@ def refit(torque: np.ndarray):
                    reg_covar=p.reg_covar, random_state=p.random_state,
                    threshold_mode=p.threshold_mode, threshold_scale=p.threshold_scale,
                    greedy=True)
-
-
-def coloured(torque: np.ndarray, seed: int, phi: float = 0.9) -> np.ndarray:
-    """``torque`` plus AR(1) noise as large as the drives' own noise."""
-    rng = np.random.default_rng(seed)
-    scale = np.std(np.diff(torque, axis=0), axis=0) / np.sqrt(2.0)
-    shocks = rng.normal(size=torque.shape) * np.sqrt(1.0 - phi * phi)
-    noise = np.empty_like(shocks)
-    noise[0] = shocks[0]
-    for k in range(1, len(shocks)):
-        noise[k] = phi * noise[k - 1] + shocks[k]
-    return torque + noise * scale
 
 
 def main() -> None:

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import asyncio
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from typing import TypeVar
 
-__all__ = ["wait_until"]
+__all__ = ["wait_until", "wait_until_async"]
 
 T = TypeVar("T")
 
@@ -22,3 +23,16 @@ def wait_until(condition: Callable[[], T], timeout_s: float, what: str,
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
         time.sleep(poll_s)
+
+
+async def wait_until_async(condition: Callable[[], Awaitable[T]], timeout_s: float, what: str,
+                           poll_s: float = 0.05) -> T:
+    """:func:`wait_until` for a coroutine ``condition`` (the event loop runs meanwhile)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = await condition()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        await asyncio.sleep(poll_s)

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import socket
 import struct
-import time
 
 import numpy as np
 import pyads
@@ -23,6 +22,7 @@ from hypothesis import strategies as st
 
 from gateway.recordings import write_recording
 from plc_mock.process import start_mock
+from tools.waiting import wait_until
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -114,10 +114,8 @@ def assert_untouched_and_alive(plc: pyads.Connection) -> None:
     before = plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT)
     assert bytes(plc.read_by_name("GVL_CDPR.stGateway", pyads.PLCTYPE_BYTE * 16)) == b"\0" * 16
     assert plc.read_by_name("GVL_CDPR.bMayProceed", pyads.PLCTYPE_BOOL) is False
-    deadline = time.monotonic() + 2.0
-    while plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT) <= before:
-        assert time.monotonic() < deadline, "the mock's task stopped"
-        time.sleep(0.02)
+    wait_until(lambda: plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT) > before,
+               2.0, "the mock's task to run on", poll_s=0.02)
 
 
 def test_hand_made_malformed_frames(mock) -> None:

@@ -37,6 +37,7 @@ from tools.opcua_pki import (
     make_client_identity,
     production_config_file,
 )
+from tools.waiting import wait_until, wait_until_async
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -50,15 +51,6 @@ def insecure_config() -> OpcUaConfig:
     ip = next(_ADDRESSES)
     return OpcUaConfig(endpoint=f"opc.tcp://{ip}:{free_port(ip)}/cdpr-gateway",
                        allow_insecure_read=True, security_policies=[])
-
-
-async def until(condition, timeout_s: float, what: str):
-    deadline = time.monotonic() + timeout_s
-    while not (value := await condition()):
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        await asyncio.sleep(0.05)
-    return value
 
 
 async def read_flags(endpoint: str) -> dict[str, object]:
@@ -109,8 +101,9 @@ async def test_statuses_arrive_in_write_order(server: FlagServerProcess) -> None
         for heartbeat in range(1, 501):
             await server.publish("cdpr1", dataclasses.replace(SAFE, heartbeat=heartbeat))
         last = await publish_for(server, SAFE, 1.0, first_heartbeat=501)
-        await until(lambda: asyncio.sleep(0, result=bool(seen) and seen[-1] == last), 10,
-                    f"heartbeat {last} at the subscriber")
+        await wait_until_async(
+            lambda: asyncio.sleep(0, result=bool(seen) and seen[-1] == last), 10,
+            f"heartbeat {last} at the subscriber")
     rising = [h for h in seen if h]
     assert all(b > a for a, b in zip(rising, rising[1:], strict=False)), rising[:50]
     assert (await read_flags(server.endpoint))["Heartbeat"] == last
@@ -122,8 +115,8 @@ async def test_the_child_says_not_safe_when_the_gateway_goes_quiet(
     flags = await read_flags(server.endpoint)
     assert flags["SafeToProceed"] is True and flags["Heartbeat"] == last
     # nothing published for longer than stale_after_s: as if the gateway were stopped
-    flags = await until(lambda: _flags_if(server, safe=False), 5 * STALE_S + 5,
-                        "SafeToProceed FALSE after the statuses stopped")
+    flags = await wait_until_async(lambda: _flags_if(server, safe=False), 5 * STALE_S + 5,
+                                   "SafeToProceed FALSE after the statuses stopped")
     assert flags["Heartbeat"] == last  # the liveness signal stands still
     last = await publish_for(server, SAFE, 0.3, first_heartbeat=last + 1)
     assert (await read_flags(server.endpoint))["SafeToProceed"] is True
@@ -142,11 +135,13 @@ async def test_a_killed_child_is_restarted_with_the_newest_status(
     os.kill(first_pid, signal.SIGKILL)
     # The gateway keeps publishing meanwhile (publish never waits on the child).
     publisher = asyncio.create_task(publish_for(server, SAFE, 4.0, first_heartbeat=last + 1))
-    await until(lambda: asyncio.sleep(0, result=server.pid not in (None, first_pid)), 60,
-                "a new OPC-UA process")
+    await wait_until_async(
+        lambda: asyncio.sleep(0, result=server.pid not in (None, first_pid)), 60,
+        "a new OPC-UA process")
     newest = await publisher
     assert len(server.restart_times) == 1 and server.restarts == 1
-    flags = await until(lambda: _flags_if(server, safe=True), 60, "the new child serving")
+    flags = await wait_until_async(lambda: _flags_if(server, safe=True), 60,
+                                   "the new child serving")
     assert flags["Heartbeat"] == newest and flags["State"] == "MONITORING"
 
 
@@ -222,10 +217,8 @@ def test_the_child_exits_when_its_gateway_is_killed() -> None:
         os.kill(child_pid, 0)  # alive
         parent.kill()
         parent.wait(10)
-        deadline = time.monotonic() + 30
-        while _alive(child_pid):
-            assert time.monotonic() < deadline, "the OPC-UA process outlived its gateway"
-            time.sleep(0.05)
+        wait_until(lambda: not _alive(child_pid), 30, "the OPC-UA process to end with its gateway",
+                   poll_s=0.05)
     finally:
         if parent.poll() is None:
             parent.kill()

@@ -22,6 +22,7 @@ from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from plc_mock.plc import DEFAULT_PROJECT_DIR, dc_time_100ns, load_runtime
 from plc_mock.replay import DC_TICKS_PER_CYCLE
 from tools import addresses
+from tools.waiting import wait_until
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -359,10 +360,8 @@ def test_write_control_stop_reset_run_and_the_state_notification(mock, mock_plc_
     assert plc.read_state() == (pyads.ADSSTATE_RUN, 0)
     assert wait_for(len(initial) + 2) == [*initial, (pyads.ADSSTATE_STOP, 0),
                                           (pyads.ADSSTATE_RUN, 0)]
-    deadline = time.monotonic() + 20
-    while plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT) == stopped_at:
-        assert time.monotonic() < deadline, "the task did not run again after RUN"
-        time.sleep(0.05)
+    wait_until(lambda: plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT)
+               != stopped_at, 20, "the task to run again after RUN", poll_s=0.05)
     plc.del_device_notification(*handles)
 
 
@@ -399,10 +398,8 @@ def test_registrations_end_with_the_connection():
         assert handler.notifications.count() == 3
         assert second.delete(handles[0]) == 0x714
         first.close()
-        deadline = time.monotonic() + 20
-        while handler.notifications.count() and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert handler.notifications.count() == 0
+        wait_until(lambda: handler.notifications.count() == 0, 20,
+                   "the closed connection's registrations to go", poll_s=0.05)
         assert second.delete(handles[0]) == 0x714
         second.close()
     finally:

@@ -15,6 +15,7 @@ import pytest
 
 from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from plc_mock.plc import dc_time_100ns
+from tools.waiting import wait_until
 
 from .conftest import TORQUE_ATOL_NM
 
@@ -36,17 +37,6 @@ def sample_count(plc: pyads.Connection) -> int:
 def read_ring(plc: pyads.Connection) -> list[tuple]:
     raw = bytes(plc.read_by_name("GVL_CDPR.aTorqueBuffer", RING_TYPE))
     return [SAMPLE.unpack_from(raw, SAMPLE.size * i) for i in range(RING)]
-
-
-def wait_for(condition, timeout_s: float, what: str, poll_s: float = 0.01):
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = condition()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(poll_s)
 
 
 def collect_samples(plc: pyads.Connection, mock, rows: int, timeout_s: float) -> dict[int, tuple]:
@@ -120,7 +110,7 @@ def test_struct_layouts_match_interfaces(mock_plc_recording, mock_plc_start, moc
                      "GVL_CDPR.bAtStop": 1, "GVL_CDPR.nStopId": 2, "GVL_CDPR.stGateway": 16,
                      "GVL_CDPR.bMayProceed": 1, "GVL_CDPR.eGateReason": 2}
     # ST_TorqueSample: one element, decoded with the documented layout.
-    wait_for(lambda: sample_count(plc) > 3, 10, "three samples")
+    wait_until(lambda: sample_count(plc) > 3, 10, "three samples")
     raw = bytes(plc.read_by_name("GVL_CDPR.aTorqueBuffer[2]", pyads.PLCTYPE_BYTE * 28))
     seq, dc_time, *values = SAMPLE.unpack(raw)
     assert (seq, dc_time) == (2, dc_time_100ns(recording.start) + 2 * 100_000)
@@ -187,7 +177,7 @@ def test_loop_keeps_counting_and_replays_from_row_zero(mock_plc_recording, mock_
     mock = mock_plc_start(["--recording", str(recording.path), "--speed", "10", "--loop",
                            "--no-program"])
     plc = mock_plc_connect(mock)
-    count = wait_for(lambda: (n := sample_count(plc)) > 250 and n, 20, "250 samples")
+    count = wait_until(lambda: (n := sample_count(plc)) > 250 and n, 20, "250 samples")
     ring = read_ring(plc)
     reported = mock_plc_as_reported(plc, recording.torque)
     newest = count - 1
@@ -223,7 +213,7 @@ def test_two_mocks_serve_side_by_side(mock_plc_recording, mock_plc_start, mock_p
     assert mocks[0].ip != mocks[1].ip
     plcs = [mock_plc_connect(m) for m in mocks]
     for plc in plcs:
-        wait_for(lambda plc=plc: sample_count(plc) > 300, 20, "300 samples")
+        wait_until(lambda plc=plc: sample_count(plc) > 300, 20, "300 samples")
     for plc, recording in zip(plcs, (first, second), strict=True):
         ring = read_ring(plc)
         reported = mock_plc_as_reported(plc, recording.torque)
@@ -270,7 +260,7 @@ def test_opcua_reads_equal_ads_reads(mock_plc_recording, mock_plc_start, mock_pl
     plc = mock_plc_connect(mock)
     status = GATEWAY_STATUS_STRUCT.pack(41, 17, False, True, 2, 0.5)
     plc.write_by_name("GVL_CDPR.stGateway", status, pyads.PLCTYPE_BYTE * 16)
-    wait_for(lambda: sample_count(plc) > 20, 10, "20 samples")
+    wait_until(lambda: sample_count(plc) > 20, 10, "20 samples")
     element = bytes(plc.read_by_name("GVL_CDPR.aTorqueBuffer[10]", pyads.PLCTYPE_BYTE * 28))
     seq, dc_time, *torques = SAMPLE.unpack(element)
 

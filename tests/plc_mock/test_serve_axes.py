@@ -16,6 +16,7 @@ from scipy.optimize import least_squares
 
 from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from tools import addresses
+from tools.waiting import wait_until
 
 MONITORING = 2
 PULLEYS_M = np.array([[-0.653, -0.397, 1.6], [0.653, -0.397, 1.6],
@@ -35,10 +36,8 @@ def test_axes_are_readable_by_name_and_move_on_one_pose(mock_plc_start, mock_plc
     ip = addresses.share(30, 45)[0]
     mock = mock_plc_start(["--scenario", "calm", "--toolpath"], ip=ip)
     plc = mock_plc_connect(mock)
-    deadline = time.monotonic() + 10
-    while not plc.read_by_name("GVL_CDPR.bAtStop", pyads.PLCTYPE_BOOL):
-        assert time.monotonic() < deadline, "the platform never came to rest at stop 1"
-        time.sleep(0.05)
+    wait_until(lambda: plc.read_by_name("GVL_CDPR.bAtStop", pyads.PLCTYPE_BOOL), 10,
+               "the platform to come to rest at stop 1", poll_s=0.05)
     at_rest = np.array([plc.read_by_name(name, pyads.PLCTYPE_LREAL) for name in ACT_POS])
     park = 1000.0 * np.linalg.norm(PULLEYS_M - [0.0, 0.0, 0.7], axis=1)
     np.testing.assert_allclose(at_rest, park, atol=1e-6)

@@ -1,8 +1,7 @@
 """Fixtures of the fault-matrix and soak tests: a calm recording, loopback addresses.
 
-Helpers live in ``tests/tools`` (``rel_harness.py``, ``fault_proxy.py``), put on
-``sys.path`` here since pytest runs with ``--import-mode=importlib``. Addresses
-127.0.0.140..165 belong to these tests (one per mock PLC, proxy and gateway).
+Helpers live in the shared harness ``tools/`` (gateway process, PLC watcher, fault
+proxy). Addresses 127.0.0.140..165 belong to these tests (one per mock PLC, proxy and gateway).
 """
 
 from __future__ import annotations

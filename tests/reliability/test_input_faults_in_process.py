@@ -218,7 +218,10 @@ def test_a_nan_torque_faults_the_detector_and_is_not_safe_for_a_window(make_loop
 
 @pytest.fixture
 def tiny_mount(tmp_path):
-    """A mount point for a 64 KiB tmpfs (we run as root in CI); unmounted afterwards."""
+    """A mount point for a 64 KiB tmpfs (we run as root in CI); unmounted afterwards.
+    Skips the test without root: only root may mount."""
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs root")
     point = tmp_path / "mnt"
     point.mkdir()
     mounted = []

@@ -2,7 +2,7 @@
 
 ``cdpr-plc-mock serve`` (ST program, 1x) and ``cdpr-gateway run``, two real
 processes on loopback (127.0.0.90..99). Once the gate lets the toolpath go,
-one read-only OPC-UA client (``tests/tools/opcua_load.py``, anonymous on the
+one read-only OPC-UA client (``tools/opcua_load.py``, anonymous on the
 None endpoint) opens 20 subscriptions at a 0.001 ms publishing interval on
 every detector variable and browses 20,000 nodes per request, back to back,
 for 15 s. With the flag server in the gateway process (as before) this test

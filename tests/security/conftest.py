@@ -1,7 +1,6 @@
 """Fixtures of the OPC-UA lock-down tests: the flag server built from config/gateway.toml.
 
-Helpers live in ``tests/tools/opcua_pki.py`` (put on ``sys.path`` here, since
-pytest runs with ``--import-mode=importlib``). Addresses 127.0.0.130..134 for
+Helpers live in ``tools/opcua_pki.py`` (the shared harness). Addresses 127.0.0.130..134 for
 this fixture, 127.0.0.185..194 for the servers and gateway processes of
 ``test_opcua_abuse.py`` and ``test_opcua_node_clients.py``.
 """

@@ -1,7 +1,7 @@
 """A flood of sessions, subscriptions and idle sockets stays bounded, and the 100 Hz
 publish path keeps going.
 
-The flood comes from another process (``tests/tools/opcua_flood.py``) with a
+The flood comes from another process (``tools/opcua_flood.py``) with a
 trusted certificate and a valid viewer login, the strongest flood an insider
 could send; meanwhile this process publishes a rising heartbeat every 10 ms,
 as the runtime's write path does (at ten times its rate). The bounds are

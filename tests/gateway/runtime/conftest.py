@@ -1,4 +1,5 @@
-"""Fixtures of the runtime tests: simulated torques, a short gust recording, free addresses.
+"""Fixtures of the runtime tests: simulated torques, a short gust recording, free addresses,
+the pipeline feeder and the inline fit executor.
 
 Addresses 127.0.0.100..129 belong to these tests (one per mock PLC and
 gateway); ports are asked from the OS.
@@ -6,18 +7,21 @@ gateway); ports are asked from the OS.
 
 from __future__ import annotations
 
-import subprocess
-import sys
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from gateway.detector import params_for
+from gateway.plc.stream import Gap, SampleBatch
 from gateway.recordings import read_labels, read_recording
+from gateway.runtime.pipeline import RobotPipeline
 from tools import addresses
 from tools.addresses import free_port
 from tools.gateway_process import GatewayProcess
+from tools.recordings import simulate
 
 # 127.0.0.104 is test_run_command's own
 _ADDRESSES = addresses.cycle(105, 129)
@@ -38,10 +42,7 @@ class Simulated:
 
 
 def _simulate(folder: Path, scenario: str, hours: float, seed: int) -> Simulated:
-    path = folder / f"{scenario}.csv"
-    subprocess.run([sys.executable, "-m", "plc_mock", "simulate", "--scenario", scenario,
-                    "--hours", str(hours), "--seed", str(seed), "--out", str(path)],
-                   check=True, capture_output=True, timeout=120)
+    path = simulate(folder / f"{scenario}.csv", scenario, hours, seed)
     rec = read_recording(path)
     return Simulated(path, rec.time_s, rec.torque, read_labels(path.with_suffix(".log")),
                      rec.calibration_s)
@@ -57,6 +58,51 @@ def calm_torques(tmp_path_factory) -> Simulated:
 def gust_recording(tmp_path_factory) -> Simulated:
     """gust-cycles compressed to 144 s: calm calibration, a gust at ~33-55 s, another at ~88 s."""
     return _simulate(tmp_path_factory.mktemp("gust"), "gust-cycles", 0.04, 7)
+
+
+# --------------------------------------------------------------------------- pipelines
+# Shared by test_pipeline.py and test_model_trust.py (``from .conftest import ...``).
+
+PARAMS = params_for("adaptive", calibration_s=4.0)  # 400 samples: short tests
+BATCH = 5  # samples per poll, as at 100 Hz every 50 ms
+
+
+class Feeder:
+    """Cuts torques into SampleBatches with rising nSeq and feeds a pipeline."""
+
+    def __init__(self, pipeline: RobotPipeline) -> None:
+        self.pipeline = pipeline
+        self.seq = 0
+        self.first = True
+        self.outputs = []
+
+    def feed(self, torque: np.ndarray, *, at_stop: bool = True, stop_id: int = 1,
+             lost: int = 0, gaps: Gap = Gap.NONE, batch_size: int = BATCH):
+        start = len(self.outputs)
+        for i in range(0, len(torque), batch_size):
+            part = torque[i:i + batch_size]
+            self.seq += lost
+            seq = np.arange(self.seq, self.seq + len(part), dtype=np.uint32)
+            self.seq += len(part)
+            batch_gaps = gaps | (Gap.START if self.first else Gap.NONE)
+            batch = SampleBatch(seq=seq, dc_time=seq.astype(np.uint64) * 100_000,
+                                torque_nm=part, at_stop=at_stop, stop_id=stop_id, lost=lost,
+                                gaps=batch_gaps, read_monotonic_s=0.0)
+            self.outputs.append(self.pipeline.handle([batch]))
+            self.first, lost, gaps = False, 0, Gap.NONE
+        return self.outputs[start:]
+
+
+class InlineExecutor(Executor):
+    """Runs each submitted fit at once, so a test knows exactly when it is done."""
+
+    def submit(self, fn, /, *args, **kwargs) -> Future:
+        future: Future = Future()
+        try:
+            future.set_result(fn(*args, **kwargs))
+        except Exception as error:  # handed to the pipeline, as a pool would
+            future.set_exception(error)
+        return future
 
 
 # --------------------------------------------------------------------------- processes

@@ -2,7 +2,7 @@
 bound and Recalibrate (docs/RUNTIME.md, "Which models are kept"). No network.
 
 Torques come from the simulator (plc_mock.simulator, the physics the mock PLC replays),
-model files are real, fits run inline (test_pipeline.InlineExecutor) so a test knows when
+model files are real, fits run inline (conftest.InlineExecutor) so a test knows when
 each is done.
 """
 
@@ -10,9 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import sys
 from functools import cache
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,9 +24,9 @@ from gateway.runtime.pipeline import (
 )
 from gateway.status import DetectorState
 from plc_mock.simulator import FanInterval, simulate_schedule
+from tools.noise import coloured
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # --import-mode=importlib
-from test_pipeline import BATCH, PARAMS, Feeder, InlineExecutor  # noqa: E402
+from .conftest import BATCH, PARAMS, Feeder, InlineExecutor
 
 RATE = 100  # samples per second
 OFFSET = np.array([0.08, -0.08, 0.08, -0.08])  # tension moved between cables, N·m
@@ -38,18 +36,6 @@ OFFSET = np.array([0.08, -0.08, 0.08, -0.08])  # tension moved between cables, N
 def recording(schedule: tuple[FanInterval, ...], duration_s: float, seed: int) -> np.ndarray:
     return simulate_schedule(list(schedule), duration_s, PARAMS.calibration_s,
                              seed=seed).torque_nm
-
-
-def coloured(torque: np.ndarray, seed: int, phi: float = 0.9) -> np.ndarray:
-    """``torque`` plus AR(1) noise (coefficient ``phi``) as large as the drives' own noise."""
-    rng = np.random.default_rng(seed)
-    scale = np.std(np.diff(torque, axis=0), axis=0) / np.sqrt(2.0)
-    shocks = rng.normal(size=torque.shape) * np.sqrt(1.0 - phi * phi)
-    noise = np.empty_like(shocks)
-    noise[0] = shocks[0]
-    for k in range(1, len(shocks)):
-        noise[k] = phi * noise[k - 1] + shocks[k]
-    return torque + noise * scale
 
 
 def span(torque: np.ndarray, start_s: float, length_s: float) -> np.ndarray:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import time
-from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -17,54 +17,15 @@ import pytest
 
 from gateway.detector import FittedState, load_detector, params_for
 from gateway.plc.errors import PlcUnreachable
-from gateway.plc.stream import Gap, LinkDown, LinkUp, SampleBatch
+from gateway.plc.stream import Gap, LinkDown, LinkUp
 from gateway.runtime.pipeline import RobotPipeline, model_path
 from gateway.status import DetectorState
 
-PARAMS = params_for("adaptive", calibration_s=4.0)  # 400 samples: short tests
-BATCH = 5  # samples per poll, as at 100 Hz every 50 ms
-
-
-class Feeder:
-    """Cuts torques into SampleBatches with rising nSeq and feeds a pipeline."""
-
-    def __init__(self, pipeline: RobotPipeline) -> None:
-        self.pipeline = pipeline
-        self.seq = 0
-        self.first = True
-        self.outputs = []
-
-    def feed(self, torque: np.ndarray, *, at_stop: bool = True, stop_id: int = 1,
-             lost: int = 0, gaps: Gap = Gap.NONE, batch_size: int = BATCH):
-        start = len(self.outputs)
-        for i in range(0, len(torque), batch_size):
-            part = torque[i:i + batch_size]
-            self.seq += lost
-            seq = np.arange(self.seq, self.seq + len(part), dtype=np.uint32)
-            self.seq += len(part)
-            batch_gaps = gaps | (Gap.START if self.first else Gap.NONE)
-            batch = SampleBatch(seq=seq, dc_time=seq.astype(np.uint64) * 100_000,
-                                torque_nm=part, at_stop=at_stop, stop_id=stop_id, lost=lost,
-                                gaps=batch_gaps, read_monotonic_s=0.0)
-            self.outputs.append(self.pipeline.handle([batch]))
-            self.first, lost, gaps = False, 0, Gap.NONE
-        return self.outputs[start:]
+from .conftest import BATCH, PARAMS, Feeder, InlineExecutor
 
 
 def states(outputs) -> set[DetectorState]:
     return {o.status.state for o in outputs}
-
-
-class InlineExecutor(Executor):
-    """Runs each submitted fit at once, so a test knows exactly when it is done."""
-
-    def submit(self, fn, /, *args, **kwargs) -> Future:
-        future: Future = Future()
-        try:
-            future.set_result(fn(*args, **kwargs))
-        except Exception as error:  # handed to the pipeline, as a pool would
-            future.set_exception(error)
-        return future
 
 
 @pytest.fixture

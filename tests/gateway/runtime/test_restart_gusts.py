@@ -1,7 +1,7 @@
 """Saved models never make a restarted gateway blind, and a Recalibrate in a gust does not.
 
 ``cdpr-gateway run`` and ``cdpr-plc-mock serve`` (the ST program replaying simulated
-recordings at 3x) in subprocesses; an independent pyads client (tests/tools/rel_harness
+recordings at 3x) in subprocesses; an independent pyads client (tools.plc_watcher
 PlcWatcher) records every verdict that reaches ``GVL_CDPR.stGateway``, with the PLC's own
 sample count as the clock, so each verdict can be placed inside or outside a gust.
 

@@ -38,7 +38,17 @@ def replace_section(doc: str, name: str, body: str) -> str:
 
 
 def main(argv: list[str]) -> int:
-    names = argv or sorted(p.stem.removeprefix("bench_") for p in HERE.glob("bench_*.py"))
+    known = sorted(p.stem.removeprefix("bench_") for p in HERE.glob("bench_*.py"))
+    if argv[:1] in (["-h"], ["--help"], ["--list"]):
+        print("usage: python -m benchmarks [NAME ...]  (from the repository root; no NAME: "
+              "all of them)\nbenchmarks: " + " ".join(known))
+        return 0
+    unknown = [name for name in argv if name not in known]
+    if unknown:
+        print(f"python -m benchmarks: unknown benchmark {unknown[0]!r}; one of: "
+              + " ".join(known), file=sys.stderr)
+        return 2
+    names = argv or known
     results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
     doc = DOC.read_text() if DOC.exists() else "# Performance\n"
     for name in names:

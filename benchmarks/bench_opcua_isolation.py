@@ -46,11 +46,16 @@ import numpy as np
 
 from benchmarks.bench_runtime import SHIFT_NM
 from tools import REPO
-from tools.addresses import free_port
 from tools.gateway_log import verdict_change_ms
-from tools.gateway_process import GATEWAY_MAIN, GatewayProcess
+from tools.gateway_process import (
+    GATEWAY_MAIN,
+    GatewayProcess,
+    opcua_endpoint_of,
+    write_gateway_config,
+)
 from tools.plc_watcher import PlcWatcher
 from tools.process_usage import cpu_s
+from tools.recordings import switching_recording
 
 IP = "127.0.0.98"
 DURATION_S = 70.0
@@ -78,40 +83,8 @@ app.FlagServerProcess = InProcess
 
 
 def _recording(folder: Path) -> Path:
-    from gateway.recordings import read_recording, write_recording
-
-    calm = folder / "calm.csv"
-    subprocess.run([sys.executable, "-m", "plc_mock", "simulate", "--scenario", "calm",
-                    "--hours", str(DURATION_S / 3600), "--seed", "11", "--out", str(calm)],
-                   check=True, capture_output=True)
-    rec = read_recording(calm)
-    torque, t = rec.torque.copy(), rec.time_s
-    on = (t >= SWITCH_FROM_S) & (((t - SWITCH_FROM_S) // (SWITCH_PERIOD_S / 2)) % 2 == 0)
-    torque[on] += SHIFT_NM
-    path = folder / "switching.csv"
-    write_recording(path, t, torque, calibration_s=10.0)
-    return path
-
-
-def _config(folder: Path) -> tuple[Path, str]:
-    endpoint = f"opc.tcp://{IP}:{free_port(IP)}/cdpr-gateway"
-    path = folder / "bench.toml"
-    path.write_text(f"""
-[opcua]
-endpoint = "{endpoint}"
-allow_insecure_read = true
-security_policies = []
-[detector]
-method = "no-update"
-[[robots]]
-name = "cdpr1"
-ip = "{IP}"
-[metrics]
-enabled = false
-[models]
-directory = "{folder / 'models'}"
-""", encoding="utf-8")
-    return path, endpoint
+    return switching_recording(folder, DURATION_S, switch_from_s=SWITCH_FROM_S,
+                               switch_period_s=SWITCH_PERIOD_S, shift_nm=SHIFT_NM)
 
 
 _GATEWAY_LINE = re.compile(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3} level=")
@@ -126,7 +99,9 @@ def _log_time(line: str) -> float:
 def _one_run(folder: Path, recording: Path, mode: str) -> dict:
     from plc_mock.process import start_mock
 
-    config, endpoint = _config(folder)
+    config = write_gateway_config(folder, plc_ip=IP, opcua_ip=IP, metrics=False,
+                                  calibration_s=None, detector_extra='method = "no-update"')
+    endpoint = opcua_endpoint_of(config)
     main_code = GATEWAY_MAIN if mode == "isolated" else IN_PROCESS_MAIN
     flood_out: dict = {}
     with GatewayProcess("--config", str(config), command=(sys.executable, "-c", main_code),

@@ -32,8 +32,6 @@ from __future__ import annotations
 import os
 import re
 import statistics
-import subprocess
-import sys
 import tempfile
 import time
 import urllib.request
@@ -44,8 +42,9 @@ import numpy as np
 from gateway.detector import DEFAULT_METHOD
 from tools.addresses import free_port
 from tools.gateway_log import verdict_change_ms
-from tools.gateway_process import GatewayProcess
+from tools.gateway_process import GatewayProcess, write_gateway_config
 from tools.process_usage import cpu_s
+from tools.recordings import switching_recording
 
 IP = "127.0.0.129"
 RUNS = 2
@@ -59,41 +58,13 @@ TARGET_CPU_PCT = 5.0
 
 
 def _recording(folder: Path) -> Path:
-    from gateway.recordings import read_recording, write_recording
-
-    calm = folder / "calm.csv"
-    subprocess.run([sys.executable, "-m", "plc_mock", "simulate", "--scenario", "calm",
-                    "--hours", str(DURATION_S / 3600), "--seed", "11", "--out", str(calm)],
-                   check=True, capture_output=True)
-    rec = read_recording(calm)
-    torque = rec.torque.copy()
-    t = rec.time_s
-    on = (t >= SWITCH_FROM_S) & (((t - SWITCH_FROM_S) // (SWITCH_PERIOD_S / 2)) % 2 == 0)
-    torque[on] += SHIFT_NM
-    path = folder / "switching.csv"
-    write_recording(path, t, torque, calibration_s=10.0)
-    return path
+    return switching_recording(folder, DURATION_S, switch_from_s=SWITCH_FROM_S,
+                               switch_period_s=SWITCH_PERIOD_S, shift_nm=SHIFT_NM)
 
 
 def _config(folder: Path, metrics_port: int, method: str) -> Path:
-    path = folder / "bench.toml"
-    path.write_text(f"""
-[opcua]
-endpoint = "opc.tcp://{IP}:{free_port(IP)}/cdpr-gateway"
-allow_insecure_read = true
-security_policies = []
-[detector]
-method = "{method}"
-[[robots]]
-name = "cdpr1"
-ip = "{IP}"
-[metrics]
-host = "{IP}"
-port = {metrics_port}
-[models]
-directory = "{folder / 'models'}"
-""", encoding="utf-8")
-    return path
+    return write_gateway_config(folder, plc_ip=IP, opcua_ip=IP, metrics_port=metrics_port,
+                                calibration_s=None, detector_extra=f'method = "{method}"')
 
 
 def _one_run(folder: Path, recording: Path, method: str = "no-update",

@@ -121,34 +121,43 @@ class GatewayProcess:
         self.terminate()
 
 
-def write_gateway_config(folder: Path, *, plc_ip: str, ams_net_id: str, opcua_ip: str,
-                         models: Path | None = None, calibration_s: float = 4.0,
-                         extra_robot: str = "", extra: str = "") -> Path:
-    """One robot ``cdpr1`` on the PLC at ``plc_ip`` (its ADS port 48898); OPC-UA None,
-    read-only, on ``opcua_ip``; metrics on ``opcua_ip`` too."""
+def write_gateway_config(folder: Path, *, plc_ip: str, opcua_ip: str,
+                         ams_net_id: str | None = None, opcua_port: int | None = None,
+                         metrics_port: int | None = None, metrics: bool = True,
+                         calibration_s: float | None = 4.0, detector_extra: str = "",
+                         models: Path | None = None, extra_robot: str = "",
+                         extra: str = "") -> Path:
+    """``folder/gateway.toml``: one robot ``cdpr1`` on the PLC at ``plc_ip`` (its ADS port
+    48898; ``ams_net_id`` default: ``plc_ip.1.1``); OPC-UA None, read-only, on
+    ``opcua_ip``; metrics there too (``metrics=False``: none). Ports not given are asked
+    from the OS. ``calibration_s=None`` leaves the default; ``detector_extra`` goes into
+    ``[detector]``, ``extra_robot`` into ``[[robots]]``, ``extra`` at the end."""
     path = folder / "gateway.toml"
-    models = models or folder / "models"
+    calibration = "" if calibration_s is None else f"calibration_s = {calibration_s}"
+    ams = "" if ams_net_id is None else f'ams_net_id = "{ams_net_id}"'
+    metrics_table = (f'host = "{opcua_ip}"\nport = {metrics_port or free_port(opcua_ip)}'
+                     if metrics else "enabled = false")
     path.write_text(f"""
 [opcua]
-endpoint = "opc.tcp://{opcua_ip}:{free_port(opcua_ip)}/cdpr-gateway"
+endpoint = "opc.tcp://{opcua_ip}:{opcua_port or free_port(opcua_ip)}/cdpr-gateway"
 allow_insecure_read = true
 security_policies = []
 
 [detector]
-calibration_s = {calibration_s}
+{calibration}
+{detector_extra}
 
 [[robots]]
 name = "cdpr1"
 ip = "{plc_ip}"
-ams_net_id = "{ams_net_id}"
+{ams}
 {extra_robot}
 
 [metrics]
-host = "{opcua_ip}"
-port = {free_port(opcua_ip)}
+{metrics_table}
 
 [models]
-directory = "{models}"
+directory = "{models or folder / 'models'}"
 {extra}
 """, encoding="utf-8")
     return path

@@ -7,7 +7,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-__all__ = ["calm_recording", "simulate"]
+import numpy as np
+
+__all__ = ["calm_recording", "simulate", "switching_recording"]
 
 
 def simulate(path: Path, scenario: str, hours: float, seed: int) -> Path:
@@ -33,4 +35,20 @@ def calm_recording(folder: Path, seconds: float, *, seed: int = 3,
                 lines[index] = re.sub(r"Data: \([^)]*\)", f"Data: ({values})", line)
         path = folder / f"bad-{seed}-{int(seconds)}.csv"
         path.write_text("".join(lines), encoding="utf-8")
+    return path
+
+
+def switching_recording(folder: Path, duration_s: float, *, switch_from_s: float,
+                        switch_period_s: float, shift_nm: np.ndarray, seed: int = 11) -> Path:
+    """The robot at rest (``calm``, 10 s calibration) with, from ``switch_from_s`` on, a
+    tension shift ``shift_nm`` switched on and off every ``switch_period_s / 2``: every
+    switch flips the verdict of a detector that does not follow it."""
+    from gateway.recordings import read_recording, write_recording
+
+    rec = read_recording(simulate(folder / "calm.csv", "calm", duration_s / 3600, seed))
+    torque, t = rec.torque.copy(), rec.time_s
+    on = (t >= switch_from_s) & (((t - switch_from_s) // (switch_period_s / 2)) % 2 == 0)
+    torque[on] += shift_nm
+    path = folder / "switching.csv"
+    write_recording(path, t, torque, calibration_s=10.0)
     return path

@@ -20,7 +20,7 @@ from gateway.recordings import read_labels, read_recording
 from gateway.runtime.pipeline import RobotPipeline
 from tools import addresses
 from tools.addresses import free_port
-from tools.gateway_process import GatewayProcess
+from tools.gateway_process import GatewayProcess, write_gateway_config
 from tools.recordings import simulate
 
 # 127.0.0.104 is test_run_command's own
@@ -110,32 +110,12 @@ class InlineExecutor(Executor):
 
 def write_config(folder: Path, ip: str, *, models: Path | None = None, opcua_port: int,
                  metrics_port: int, extra_robot: str = "", extra: str = "") -> Path:
-    """A gateway config for one robot on the mock PLC at ``ip`` (OPC-UA None, read-only);
-    ``extra_robot`` goes into its ``[[robots]]`` table, ``extra`` at the end."""
-    path = folder / "gateway.toml"
-    path.write_text(f"""
-[opcua]
-endpoint = "opc.tcp://{ip}:{opcua_port}/cdpr-gateway"
-allow_insecure_read = true
-security_policies = []
-
-[detector]
-calibration_s = 10.0
-
-[[robots]]
-name = "cdpr1"
-ip = "{ip}"
-{extra_robot}
-
-[metrics]
-host = "{ip}"
-port = {metrics_port}
-
-[models]
-directory = "{models or folder / 'models'}"
-{extra}
-""", encoding="utf-8")
-    return path
+    """A gateway config for one robot on the mock PLC at ``ip`` (OPC-UA None, read-only,
+    10 s calibration); ``extra_robot`` goes into its ``[[robots]]`` table, ``extra`` at
+    the end."""
+    return write_gateway_config(folder, plc_ip=ip, opcua_ip=ip, opcua_port=opcua_port,
+                                metrics_port=metrics_port, calibration_s=10.0, models=models,
+                                extra_robot=extra_robot, extra=extra)
 
 
 @pytest.fixture(scope="session")

@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import os
 import re
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -33,6 +31,7 @@ from scipy.optimize import least_squares
 
 from plc_mock.process import start_mock
 from plc_mock.st.stdlib import _trapezoid
+from tools.gateway_process import GatewayProcess
 
 DOC = "PLC.md"
 SPEED = 1.0
@@ -181,16 +180,12 @@ def run() -> dict:
                                         models=Path(folder) / "models"))
         mock = start_mock(["--scenario", "calm", "--toolpath", "--speed", str(SPEED),
                            "--ip", IP], timeout_s=60)
-        gateway = subprocess.Popen(
-            [sys.executable, "-c", "from gateway.cli import main; main()", "run", "--config",
-             str(config), "--speed", str(SPEED)],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=os.environ.copy())
+        gateway = GatewayProcess("--config", str(config), "--speed", str(SPEED))
         started = time.monotonic()
         try:
             snapshots, resets = _poll(mock, MOVES, started + TIMEOUT_S)
         finally:
-            gateway.terminate()
-            gateway.wait(30)
+            gateway.terminate(30)
             mock.stop()
     moves = _moves(snapshots)
     return {"speed": SPEED, "moves": moves, "snapshots": len(snapshots), "operator_resets": resets,

@@ -4,48 +4,59 @@ anonymous, read-only): one read (:func:`read_flags`) or a poller thread (:class:
 from __future__ import annotations
 
 import asyncio
-import threading
 import time
 from collections.abc import Callable
 
-__all__ = ["FlagPoller", "read_flags"]
+from tools.background import BackgroundThread
+from tools.waiting import wait_for_item
+
+__all__ = ["FLAG_NAMES", "FlagPoller", "read_flags"]
 
 
-def read_flags(endpoint: str, names: tuple[str, ...] = ("SafeToProceed", "State", "Heartbeat",
-                                                        "SamplesLost", "SamplesProcessed"),
+FLAG_NAMES = ("SafeToProceed", "State", "Heartbeat", "SamplesLost", "SamplesProcessed")
+
+
+async def _detector_nodes(client, names: tuple[str, ...]) -> list:
+    """The nodes of robot cdpr1's Detector variables ``names`` (node ids as the HMI has them)."""
+    ns = await client.get_namespace_index("urn:cdpr-gateway")
+    return [client.get_node(f"ns={ns};s=CDPR.cdpr1.Detector.{n}") for n in names]
+
+
+def read_flags(endpoint: str, names: tuple[str, ...] = FLAG_NAMES,
                timeout_s: float = 5.0) -> dict:
     """One read of the gateway's OPC-UA flags of robot cdpr1 (None endpoint, anonymous)."""
     from asyncua import Client
 
     async def read() -> dict:
         async with Client(endpoint, timeout=timeout_s) as client:
-            ns = await client.get_namespace_index("urn:cdpr-gateway")
-            nodes = [client.get_node(f"ns={ns};s=CDPR.cdpr1.Detector.{n}") for n in names]
+            nodes = await _detector_nodes(client, names)
             return dict(zip(names, await client.read_values(nodes), strict=True))
 
     return asyncio.run(read())
 
 
-class FlagPoller:
+class FlagPoller(BackgroundThread):
     """Reads the OPC-UA flags every ``period_s`` in a thread, on one session."""
+
+    join_s = 10.0
 
     def __init__(self, endpoint: str, period_s: float = 0.02) -> None:
         self.endpoint, self.period_s = endpoint, period_s
         self.samples: list[tuple[float, dict]] = []
         self.errors = 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=lambda: asyncio.run(self._run()), daemon=True)
+        super().__init__("flag-poller")
 
-    async def _run(self) -> None:
+    def _run(self) -> None:
+        asyncio.run(self._poll())
+
+    async def _poll(self) -> None:
         from asyncua import Client
 
-        names = ("SafeToProceed", "State", "Heartbeat", "SamplesLost", "SamplesProcessed")
+        names = FLAG_NAMES
         while not self._stop.is_set():
             try:
                 async with Client(self.endpoint, timeout=2) as client:
-                    ns = await client.get_namespace_index("urn:cdpr-gateway")
-                    nodes = [client.get_node(f"ns={ns};s=CDPR.cdpr1.Detector.{n}")
-                             for n in names]
+                    nodes = await _detector_nodes(client, names)
                     while not self._stop.is_set():
                         values = await client.read_values(nodes)
                         self.samples.append((time.monotonic(),
@@ -55,31 +66,9 @@ class FlagPoller:
                 self.errors += 1
                 await asyncio.sleep(0.2)
 
-    def start(self) -> FlagPoller:
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(10)
-
-    def __enter__(self) -> FlagPoller:
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
     def wait_for(self, predicate: Callable[[dict], bool], timeout_s: float, what: str,
                  after_s: float = 0.0) -> tuple[float, dict]:
-        deadline = time.monotonic() + timeout_s
-        checked = 0
-        while True:
-            samples = self.samples
-            for wall_s, flags in samples[checked:]:
-                if wall_s >= after_s and predicate(flags):
-                    return wall_s, flags
-            checked = len(samples)
-            if time.monotonic() > deadline:
-                raise AssertionError(f"timed out after {timeout_s} s waiting for {what}; "
-                                     f"last: {self.samples[-1] if self.samples else None}")
-            time.sleep(0.005)
+        """The first (time, flags) sample (at or after ``after_s``) whose flags satisfy
+        ``predicate``."""
+        return wait_for_item(self.samples, lambda s: s[0] >= after_s and predicate(s[1]),
+                             timeout_s, what)

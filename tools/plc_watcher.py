@@ -13,7 +13,6 @@ of ``gateway`` is used.
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -21,6 +20,8 @@ from dataclasses import dataclass
 import pyads
 
 from gateway.plc.layout import GATEWAY_STATUS, GATEWAY_STATUS_SIZE, GATEWAY_STATUS_STRUCT
+from tools.background import BackgroundThread
+from tools.waiting import wait_for_item
 
 __all__ = ["CALIBRATING", "FAULT", "MONITORING", "OFFLINE", "UPDATING", "PlcView", "PlcWatcher",
            "lag_samples", "press_reset", "proceed_after_reset", "read_gateway_status"]
@@ -64,7 +65,7 @@ class PlcView:
         return self.sample_count / 100.0
 
 
-class PlcWatcher:
+class PlcWatcher(BackgroundThread):
     """Reads count, stGateway, bMayProceed and eGateReason every ``period_s`` in a thread
     (one ADS sum-free read each: four plain reads; the mock serves many clients).
     Read errors (PLC down) are recorded as gaps, never raised."""
@@ -74,8 +75,7 @@ class PlcWatcher:
         self.views: list[PlcView] = []
         self.errors = 0
         self.error_times: list[float] = []  # when this client's own reads failed
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True, name="plc-watcher")
+        super().__init__("plc-watcher")
         self._plc: pyads.Connection | None = None
 
     def _connect(self) -> pyads.Connection:
@@ -117,20 +117,6 @@ class PlcWatcher:
             except (pyads.ADSError, OSError, RuntimeError):
                 pass
 
-    def start(self) -> PlcWatcher:
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(5)
-
-    def __enter__(self) -> PlcWatcher:
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
     def latest(self) -> PlcView | None:
         return self.views[-1] if self.views else None
 
@@ -140,18 +126,8 @@ class PlcWatcher:
     def wait_for(self, predicate: Callable[[PlcView], bool], timeout_s: float, what: str,
                  after_s: float = 0.0) -> PlcView:
         """The first view (at or after ``after_s``) for which ``predicate`` holds."""
-        checked = 0
-        deadline = time.monotonic() + timeout_s
-        while True:
-            views = self.views
-            for view in views[checked:]:
-                if view.wall_s >= after_s and predicate(view):
-                    return view
-            checked = len(views)
-            if time.monotonic() > deadline:
-                raise AssertionError(f"timed out after {timeout_s} s waiting for {what};"
-                                     f" last view: {self.latest()}")
-            time.sleep(0.005)
+        return wait_for_item(self.views, lambda v: v.wall_s >= after_s and predicate(v),
+                             timeout_s, what)
 
 
 def press_reset(ams_net_id: str, ip: str) -> None:

@@ -22,14 +22,11 @@ import pytest
 import pytest_asyncio
 from asyncua import Client, ua
 from asyncua.common.connection import MessageChunk
-from asyncua.crypto import cert_gen
 from asyncua.crypto.security_policies import (
     SecurityPolicyAes256Sha256RsaPss,
     SecurityPolicyBasic256Sha256,
 )
 from cryptography import x509
-from cryptography.hazmat.primitives.serialization import Encoding
-from cryptography.x509.oid import ExtendedKeyUsageOID
 
 import gateway.opcua_server as opcua_server_module
 from gateway.config import OpcUaConfig, OpcUaUser, hash_password
@@ -43,6 +40,7 @@ from gateway.opcua_server import (
 )
 from gateway.status import DetectorState, RobotStatus
 from tools.addresses import free_port
+from tools.opcua_pki import ClientIdentity, make_client_identity
 
 pytestmark = [pytest.mark.asyncio(loop_scope="module"), pytest.mark.timeout(60)]
 
@@ -62,29 +60,6 @@ MONITORING = RobotStatus(
     stop_id=12,
     motor_contribution=(0.125, 0.25, 0.5, 0.125),
 )
-
-
-@dataclass(frozen=True)
-class ClientIdentity:
-    application_uri: str
-    certificate: Path
-    private_key: Path
-
-
-def make_client_identity(folder: Path, name: str) -> ClientIdentity:
-    uri = f"urn:cdpr-gateway-tests:{name}"
-    key = cert_gen.generate_private_key()
-    cert = cert_gen.generate_self_signed_app_certificate(
-        key,
-        name,
-        {},
-        [x509.UniformResourceIdentifier(uri), x509.DNSName("localhost")],
-        extended=[ExtendedKeyUsageOID.CLIENT_AUTH],
-    )
-    cert_path, key_path = folder / f"{name}.der", folder / f"{name}.pem"
-    cert_path.write_bytes(cert.public_bytes(Encoding.DER))
-    key_path.write_bytes(cert_gen.dump_private_key_as_pem(key))
-    return ClientIdentity(uri, cert_path, key_path)
 
 
 @dataclass(frozen=True)

@@ -50,7 +50,7 @@ soak: install
 	$(BIN)/python -m benchmarks.soak
 
 lint: install
-	$(BIN)/ruff check gateway plc_mock tests benchmarks
+	$(BIN)/ruff check gateway plc_mock tests benchmarks tools
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache $(NODE_DIR)/node_modules

@@ -32,7 +32,7 @@ $(NODE_STAMP): $(NODE_DIR)/package.json $(NODE_DIR)/package-lock.json
 	else echo "node-clients: npm not found; the interop tests will skip"; fi
 
 # Two workers, whole files each (a file's servers and fixtures stay on one worker;
-# tests/tools/addresses.py gives each worker its own loopback addresses).
+# tools/addresses.py gives each worker its own loopback addresses).
 test: install node-clients
 	$(BIN)/python -m pytest -n 2 --dist loadfile
 
@@ -51,7 +51,7 @@ soak: install
 
 # ruff, then mypy on the two packages (settings in pyproject.toml [tool.mypy]).
 lint: install
-	$(BIN)/ruff check gateway plc_mock tests benchmarks
+	$(BIN)/ruff check gateway plc_mock tests benchmarks tools
 	$(BIN)/mypy gateway plc_mock
 
 clean:

@@ -4,7 +4,7 @@ Setup as ``bench_runtime`` (``cdpr-gateway run``, method no-update, and
 ``cdpr-plc-mock serve`` with its ST program at 1x on loopback, 127.0.0.98),
 replaying the robot at rest with a +-0.02 N·m tension shift switched every
 2 s after 20 s, so the verdict flips about 20 times a run. From 18 s on, one
-read-only OPC-UA client (``tests/tools/opcua_load.py``: 20 subscriptions at a
+read-only OPC-UA client (``tools/opcua_load.py``: 20 subscriptions at a
 0.001 ms publishing interval on every detector variable, Browse requests of
 20,000 nodes back to back, at normal priority on the same machine) floods
 the gateway's OPC-UA endpoint until the recording ends.
@@ -34,7 +34,6 @@ import datetime as dt
 import json
 import os
 import re
-import signal
 import statistics
 import subprocess
 import sys
@@ -45,12 +44,18 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.bench_runtime import GATEWAY_MAIN, SHIFT_NM, start_gateway
-
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tests" / "tools"))
-
-from rel_harness import PlcWatcher, free_port  # noqa: E402
+from benchmarks.bench_runtime import SHIFT_NM
+from tools import REPO
+from tools.gateway_log import verdict_change_ms
+from tools.gateway_process import (
+    GATEWAY_MAIN,
+    GatewayProcess,
+    opcua_endpoint_of,
+    write_gateway_config,
+)
+from tools.plc_watcher import PlcWatcher
+from tools.process_usage import cpu_s
+from tools.recordings import switching_recording
 
 IP = "127.0.0.98"
 DURATION_S = 70.0
@@ -59,7 +64,7 @@ SWITCH_PERIOD_S = 4.0
 FLOOD_FROM_S = 18.0
 FLOOD = {"subscriptions": 20, "publishing_interval_ms": 0.001, "browse_nodes": 20_000,
          "robot": "cdpr1"}
-LOAD_SCRIPT = REPO / "tests" / "tools" / "opcua_load.py"
+LOAD_SCRIPT = REPO / "tools" / "opcua_load.py"
 TARGET_P99_MS = 75.0
 MODES = ("isolated", "in_process", "isolated", "in_process", "isolated")
 
@@ -78,47 +83,8 @@ app.FlagServerProcess = InProcess
 
 
 def _recording(folder: Path) -> Path:
-    from gateway.recordings import read_recording, write_recording
-
-    calm = folder / "calm.csv"
-    subprocess.run([sys.executable, "-m", "plc_mock", "simulate", "--scenario", "calm",
-                    "--hours", str(DURATION_S / 3600), "--seed", "11", "--out", str(calm)],
-                   check=True, capture_output=True)
-    rec = read_recording(calm)
-    torque, t = rec.torque.copy(), rec.time_s
-    on = (t >= SWITCH_FROM_S) & (((t - SWITCH_FROM_S) // (SWITCH_PERIOD_S / 2)) % 2 == 0)
-    torque[on] += SHIFT_NM
-    path = folder / "switching.csv"
-    write_recording(path, t, torque, calibration_s=10.0)
-    return path
-
-
-def _config(folder: Path) -> tuple[Path, str]:
-    endpoint = f"opc.tcp://{IP}:{free_port(IP)}/cdpr-gateway"
-    path = folder / "bench.toml"
-    path.write_text(f"""
-[opcua]
-endpoint = "{endpoint}"
-allow_insecure_read = true
-security_policies = []
-[detector]
-method = "no-update"
-[[robots]]
-name = "cdpr1"
-ip = "{IP}"
-[metrics]
-enabled = false
-[models]
-directory = "{folder / 'models'}"
-""", encoding="utf-8")
-    return path, endpoint
-
-
-def _cpu_s(pid: int | None) -> float:
-    if pid is None:
-        return float("nan")
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return switching_recording(folder, DURATION_S, switch_from_s=SWITCH_FROM_S,
+                               switch_period_s=SWITCH_PERIOD_S, shift_nm=SHIFT_NM)
 
 
 _GATEWAY_LINE = re.compile(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3} level=")
@@ -133,13 +99,15 @@ def _log_time(line: str) -> float:
 def _one_run(folder: Path, recording: Path, mode: str) -> dict:
     from plc_mock.process import start_mock
 
-    config, endpoint = _config(folder)
-    log_path = folder / f"gateway-{mode}.log"
-    gateway = start_gateway(config, log_path,
-                            main_code=GATEWAY_MAIN if mode == "isolated" else IN_PROCESS_MAIN)
+    config = write_gateway_config(folder, plc_ip=IP, opcua_ip=IP, metrics=False,
+                                  calibration_s=None, detector_extra='method = "no-update"')
+    endpoint = opcua_endpoint_of(config)
+    main_code = GATEWAY_MAIN if mode == "isolated" else IN_PROCESS_MAIN
     flood_out: dict = {}
-    try:
-        serving = re.search(r"event=opcua_serving .*pid=(\d+)", log_path.read_text())
+    with GatewayProcess("--config", str(config), command=(sys.executable, "-c", main_code),
+                        log_path=folder / f"gateway-{mode}.log") as gateway:
+        gateway.wait_for_line("event=robot_start", timeout_s=90)
+        serving = re.search(r"event=opcua_serving .*pid=(\d+)", gateway.log)
         server_pid = int(serving[1]) if serving else gateway.pid
         with start_mock(["--recording", str(recording), "--ip", IP, "--linger", "30"]) as mock, \
                 PlcWatcher(mock.ams_net_id, IP) as plc:
@@ -147,7 +115,7 @@ def _one_run(folder: Path, recording: Path, mode: str) -> dict:
             time.sleep(FLOOD_FROM_S)
             args = {**FLOOD, "endpoint": endpoint,
                     "hold_s": DURATION_S - (time.monotonic() - started)}
-            cpu0, wall0, mono0 = _cpu_s(server_pid), time.time(), time.monotonic()
+            cpu0, wall0, mono0 = cpu_s(server_pid), time.time(), time.monotonic()
 
             def flood() -> None:
                 done = subprocess.run([sys.executable, str(LOAD_SCRIPT), json.dumps(args)],
@@ -158,21 +126,16 @@ def _one_run(folder: Path, recording: Path, mode: str) -> dict:
             flooder = threading.Thread(target=flood)
             flooder.start()
             time.sleep(max(0.0, DURATION_S - (time.monotonic() - started)))
-            cpu1, wall1, mono1 = _cpu_s(server_pid), time.time(), time.monotonic()
+            cpu1, wall1, mono1 = cpu_s(server_pid), time.time(), time.monotonic()
             faults = [v.reason for v in plc.since(mono0) if v.wall_s <= mono1 and v.reason >= 10]
             flooder.join(600)
-        gateway.send_signal(signal.SIGTERM)
-        gateway.wait(30)
-    finally:
-        if gateway.poll() is None:
-            gateway.kill()
-    window = [line for line in log_path.read_text().splitlines()
+        gateway.terminate(30)
+    window = [line for line in gateway.log.splitlines()
               if _GATEWAY_LINE.match(line) and wall0 <= _log_time(line) <= wall1]
     text = "\n".join(window)
     return {
         "mode": mode,
-        "latency_ms": [float(m) for m in re.findall(r"event=verdict .*written_after_ms=([0-9.]+)",
-                                                    text)],
+        "latency_ms": verdict_change_ms(text),
         "write_late_lines": text.count("event=write_late"),
         "write_slow_lines": text.count("event=write_slow"),
         "gate_faults": len(faults),
@@ -250,7 +213,7 @@ loopback, the verdict flipping every {SWITCH_PERIOD_S / 2:g} s; from {FLOOD_FROM
 {DURATION_S:g} s one read-only OPC-UA client holds {FLOOD['subscriptions']} subscriptions at a
 {FLOOD['publishing_interval_ms']:g} ms publishing interval on every detector variable and
 sends Browse requests of {FLOOD['browse_nodes']:,} nodes back to back
-(`tests/tools/opcua_load.py`, on the same machine). Figures only from the flood window; medians over
+(`tools/opcua_load.py`, on the same machine). Figures only from the flood window; medians over
 runs, the two ways interleaved. Machine: {result['machine']}, {result['measured_on']}; 1-minute
 load average at the end {result['load_average']:.1f} (shared machine).
 

@@ -24,13 +24,10 @@ import pyads
 import pytest
 
 from plc_mock.st import load_project
-
-sys.path.insert(0, str(Path(__file__).resolve().parent / "tools"))  # --import-mode=importlib
-import addresses  # noqa: E402
+from tools import REPO, addresses
 
 pytestmark = pytest.mark.slow
 
-REPO = Path(__file__).resolve().parents[1]
 GATEWAY_OFFLINE = 2  # E_GateReason: no heartbeat from a gateway yet
 _NOT_COPIED = shutil.ignore_patterns(".git", ".venv", "node_modules", "build", "*.egg-info",
                                      "__pycache__", ".*_cache", ".hypothesis", "out")

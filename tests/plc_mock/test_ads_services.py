@@ -12,20 +12,18 @@ from __future__ import annotations
 
 import socket
 import struct
-import sys
 import threading
 import time
-from pathlib import Path
 
 import pyads
 import pytest
 
+from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from plc_mock.plc import DEFAULT_PROJECT_DIR, load_runtime
 from plc_mock.replay import DC_TICKS_PER_CYCLE
 from plc_mock.task import dc_time_100ns
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-import addresses  # noqa: E402
+from tools import addresses
+from tools.waiting import wait_until
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -363,10 +361,8 @@ def test_write_control_stop_reset_run_and_the_state_notification(mock, mock_plc_
     assert plc.read_state() == (pyads.ADSSTATE_RUN, 0)
     assert wait_for(len(initial) + 2) == [*initial, (pyads.ADSSTATE_STOP, 0),
                                           (pyads.ADSSTATE_RUN, 0)]
-    deadline = time.monotonic() + 20
-    while plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT) == stopped_at:
-        assert time.monotonic() < deadline, "the task did not run again after RUN"
-        time.sleep(0.05)
+    wait_until(lambda: plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT)
+               != stopped_at, 20, "the task to run again after RUN", poll_s=0.05)
     plc.del_device_notification(*handles)
 
 
@@ -403,10 +399,8 @@ def test_registrations_end_with_the_connection():
         assert handler.notifications.count() == 3
         assert second.delete(handles[0]) == 0x714
         first.close()
-        deadline = time.monotonic() + 20
-        while handler.notifications.count() and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert handler.notifications.count() == 0
+        wait_until(lambda: handler.notifications.count() == 0, 20,
+                   "the closed connection's registrations to go", poll_s=0.05)
         assert second.delete(handles[0]) == 0x714
         second.close()
     finally:
@@ -420,7 +414,7 @@ def test_on_change_notification_by_handle_sends_only_changes(raw):
     result, notification = raw.add(0xF005, handle, 0xFFFFFFFF, ON_CHANGE)  # the whole symbol
     assert result == 0
     raw.collect(1.0)  # 100 cycles: the status does not change by itself
-    status = struct.pack("<IIBBhf", 9, 77, 1, 0, 2, 0.5)
+    status = GATEWAY_STATUS_STRUCT.pack(9, 77, 1, 0, 2, 0.5)
     write = struct.pack("<III", 0xF005, handle, len(status)) + status
     assert raw.request(3, write) == bytes(4)
     raw.collect(1.0)

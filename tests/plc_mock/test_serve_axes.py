@@ -8,19 +8,16 @@ checks that the four lengths it reads always belong to one platform pose.
 
 from __future__ import annotations
 
-import struct
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pyads
 from scipy.optimize import least_squares
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-import addresses  # noqa: E402
+from gateway.plc.layout import GATEWAY_STATUS_STRUCT
+from tools import addresses
+from tools.waiting import wait_until
 
-STATUS = struct.Struct("<IIBBhf")  # ST_GatewayStatus
 MONITORING = 2
 PULLEYS_M = np.array([[-0.653, -0.397, 1.6], [0.653, -0.397, 1.6],
                       [0.653, 0.397, 1.6], [-0.653, 0.397, 1.6]])
@@ -39,10 +36,8 @@ def test_axes_are_readable_by_name_and_move_on_one_pose(mock_plc_start, mock_plc
     ip = addresses.share(30, 45)[0]
     mock = mock_plc_start(["--scenario", "calm", "--toolpath"], ip=ip)
     plc = mock_plc_connect(mock)
-    deadline = time.monotonic() + 10
-    while not plc.read_by_name("GVL_CDPR.bAtStop", pyads.PLCTYPE_BOOL):
-        assert time.monotonic() < deadline, "the platform never came to rest at stop 1"
-        time.sleep(0.05)
+    wait_until(lambda: plc.read_by_name("GVL_CDPR.bAtStop", pyads.PLCTYPE_BOOL), 10,
+               "the platform to come to rest at stop 1", poll_s=0.05)
     at_rest = np.array([plc.read_by_name(name, pyads.PLCTYPE_LREAL) for name in ACT_POS])
     park = 1000.0 * np.linalg.norm(PULLEYS_M - [0.0, 0.0, 0.7], axis=1)
     np.testing.assert_allclose(at_rest, park, atol=1e-6)
@@ -54,7 +49,8 @@ def test_axes_are_readable_by_name_and_move_on_one_pose(mock_plc_start, mock_plc
         heartbeat += 1
         count = plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT)
         plc.write_by_name("GVL_CDPR.stGateway",
-                          STATUS.pack(heartbeat, max(count - 1, 0), False, True, MONITORING, 0.3),
+                          GATEWAY_STATUS_STRUCT.pack(heartbeat, max(count - 1, 0), False, True,
+                                                     MONITORING, 0.3),
                           pyads.PLCTYPE_BYTE * 16)
         values = plc.read_list_by_name(ACT_POS + ACT_VELO)   # one sum read: one cycle's values
         lengths = np.array([values[name] for name in ACT_POS])

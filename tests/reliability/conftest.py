@@ -1,21 +1,17 @@
 """Fixtures of the fault-matrix and soak tests: a calm recording, loopback addresses.
 
-Helpers live in ``tests/tools`` (``rel_harness.py``, ``fault_proxy.py``), put on
-``sys.path`` here since pytest runs with ``--import-mode=importlib``. Addresses
-127.0.0.140..165 belong to these tests (one per mock PLC, proxy and gateway).
+Helpers live in the shared harness ``tools/`` (gateway process, PLC watcher, fault
+proxy). Addresses 127.0.0.140..165 belong to these tests (one per mock PLC, proxy and gateway).
 """
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-
-import addresses  # noqa: E402
-from rel_harness import calm_recording  # noqa: E402
+from tools import addresses
+from tools.recordings import calm_recording
 
 _ADDRESSES = addresses.cycle(140, 165)
 

@@ -1,32 +1,27 @@
 """Fixtures of the OPC-UA lock-down tests: the flag server built from config/gateway.toml.
 
-Helpers live in ``tests/tools/opcua_pki.py`` (put on ``sys.path`` here, since
-pytest runs with ``--import-mode=importlib``). Addresses 127.0.0.130..134 for
+Helpers live in ``tools/opcua_pki.py`` (the shared harness). Addresses 127.0.0.130..134 for
 this fixture, 127.0.0.185..194 for the servers and gateway processes of
 ``test_opcua_abuse.py`` and ``test_opcua_node_clients.py``.
 """
 
 from __future__ import annotations
 
-import sys
 from collections.abc import AsyncIterator
 from pathlib import Path
 
 import pytest
 import pytest_asyncio
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-
-from opcua_pki import (  # noqa: E402
+from gateway.config import load_config
+from gateway.opcua.server import FlagServer
+from tools.addresses import free_port
+from tools.opcua_pki import (
     Production,
-    free_port,
     make_client_identity,
     next_address,
     production_config_file,
 )
-
-from gateway.config import load_config  # noqa: E402
-from gateway.opcua.server import FlagServer  # noqa: E402
 
 
 @pytest.fixture(scope="session")

@@ -1,7 +1,7 @@
 """A flood of sessions, subscriptions and idle sockets stays bounded, and the 100 Hz
 publish path keeps going.
 
-The flood comes from another process (``tests/tools/opcua_flood.py``) with a
+The flood comes from another process (``tools/opcua_flood.py``) with a
 trusted certificate and a valid viewer login, the strongest flood an insider
 could send; meanwhile this process publishes a rising heartbeat every 10 ms,
 as the runtime's write path does (at ten times its rate). The bounds are
@@ -16,18 +16,18 @@ import dataclasses
 import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-from opcua_pki import VIEWER_PASSWORD, Production, connected, detector_node, namespace
 
 from gateway.opcua.server import node_id_string
 from gateway.status import DetectorState, RobotStatus
+from tools import REPO
+from tools.opcua_pki import VIEWER_PASSWORD, Production, connected, detector_node, namespace
 
 pytestmark = [pytest.mark.asyncio(loop_scope="module"), pytest.mark.timeout(90)]
 
-FLOOD_SCRIPT = Path(__file__).resolve().parents[1] / "tools" / "opcua_flood.py"
+FLOOD_SCRIPT = REPO / "tools" / "opcua_flood.py"
 PERIOD_S = 0.01
 HOLD_S = 3.0
 

@@ -1,7 +1,7 @@
 """Saved models never make a restarted gateway blind, and a Recalibrate in a gust does not.
 
 ``cdpr-gateway run`` and ``cdpr-plc-mock serve`` (the ST program replaying simulated
-recordings at 3x) in subprocesses; an independent pyads client (tests/tools/rel_harness
+recordings at 3x) in subprocesses; an independent pyads client (tools.plc_watcher
 PlcWatcher) records every verdict that reaches ``GVL_CDPR.stGateway``, with the PLC's own
 sample count as the clock, so each verdict can be placed inside or outside a gust.
 
@@ -29,12 +29,13 @@ from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
 from cryptography import x509
 from cryptography.hazmat.primitives.serialization import Encoding
 from cryptography.x509.oid import ExtendedKeyUsageOID
-from rel_harness import GatewayProcess, PlcView, PlcWatcher
 
 from gateway.opcua.passwords import hash_password
 from gateway.recordings import write_labels, write_recording
 from plc_mock.process import start_mock
 from plc_mock.simulator import FanInterval, simulate_schedule
+from tools.gateway_process import GatewayProcess
+from tools.plc_watcher import PlcView, PlcWatcher
 
 SPEED = 3
 RATE = 100.0

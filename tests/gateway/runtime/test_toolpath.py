@@ -18,7 +18,6 @@ has been safe for 20 s.
 from __future__ import annotations
 
 import shutil
-import struct
 import time
 
 import pyads
@@ -28,12 +27,12 @@ from gateway.recordings import write_labels, write_recording
 from plc_mock.plc import DEFAULT_PROJECT_DIR
 from plc_mock.process import start_mock
 from plc_mock.simulator import FanInterval, simulate_schedule
+from tools.plc_watcher import read_gateway_status
 
 SPEED = 3
 GUST = FanInterval(start_s=26.0, end_s=37.0, level=3)
 DURATION_S = 110.0
 MIN_SAFE_TIME = "T#20S"
-GATEWAY_STATUS = struct.Struct("<IIBBhf")
 HEARTBEAT_LOST, STALE_VERDICT = 10, 11
 
 
@@ -66,8 +65,7 @@ def toolpath_run(tmp_path_factory, gateway_config, start_gateway, addresses):
             deadline = time.monotonic() + DURATION_S / SPEED + 30
             latched_since = None
             while time.monotonic() < deadline:
-                raw = bytes(plc.read_by_name("GVL_CDPR.stGateway", pyads.PLCTYPE_BYTE * 16))
-                _, _, anomaly, safe, state, _ = GATEWAY_STATUS.unpack(raw)
+                _, _, anomaly, safe, state, _ = read_gateway_status(plc)
                 view = dict(
                     plc_s=plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT) / 100,
                     at_stop=plc.read_by_name("GVL_CDPR.bAtStop", pyads.PLCTYPE_BOOL),

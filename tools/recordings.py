@@ -1,0 +1,54 @@
+"""Simulated recordings for the tests and benchmarks (``cdpr-plc-mock simulate``)."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["calm_recording", "simulate", "switching_recording"]
+
+
+def simulate(path: Path, scenario: str, hours: float, seed: int) -> Path:
+    """``cdpr-plc-mock simulate`` of ``scenario`` into ``path`` (its labels beside it)."""
+    subprocess.run([sys.executable, "-m", "plc_mock", "simulate", "--scenario", scenario,
+                    "--hours", str(hours), "--seed", str(seed), "--out", str(path)],
+                   check=True, capture_output=True, timeout=120)
+    return path
+
+
+def calm_recording(folder: Path, seconds: float, *, seed: int = 3,
+                   replace_rows: dict[int, tuple[float, float, float, float]] | None = None
+                   ) -> Path:
+    """A calm recording of ``seconds``; ``replace_rows`` {row: torques} overwrites some rows."""
+    path = simulate(folder / f"calm-{seed}-{int(seconds)}.csv", "calm", seconds / 3600, seed)
+    if replace_rows:
+        # Edit the text itself: the writer refuses values it cannot print exactly (1e39).
+        lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
+        for index, line in enumerate(lines):
+            match = re.match(r"#(\d+),", line)
+            if match and int(match[1]) in replace_rows:
+                values = ", ".join(repr(float(v)) for v in replace_rows[int(match[1])])
+                lines[index] = re.sub(r"Data: \([^)]*\)", f"Data: ({values})", line)
+        path = folder / f"bad-{seed}-{int(seconds)}.csv"
+        path.write_text("".join(lines), encoding="utf-8")
+    return path
+
+
+def switching_recording(folder: Path, duration_s: float, *, switch_from_s: float,
+                        switch_period_s: float, shift_nm: np.ndarray, seed: int = 11) -> Path:
+    """The robot at rest (``calm``, 10 s calibration) with, from ``switch_from_s`` on, a
+    tension shift ``shift_nm`` switched on and off every ``switch_period_s / 2``: every
+    switch flips the verdict of a detector that does not follow it."""
+    from gateway.recordings import read_recording, write_recording
+
+    rec = read_recording(simulate(folder / "calm.csv", "calm", duration_s / 3600, seed))
+    torque, t = rec.torque.copy(), rec.time_s
+    on = (t >= switch_from_s) & (((t - switch_from_s) // (switch_period_s / 2)) % 2 == 0)
+    torque[on] += shift_nm
+    path = folder / "switching.csv"
+    write_recording(path, t, torque, calibration_s=10.0)
+    return path

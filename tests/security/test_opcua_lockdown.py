@@ -4,7 +4,7 @@ What an attacker on the plant network could try, each against the real
 asyncua server over loopback TCP: no security, deprecated policies, Sign
 without Encrypt, untrusted or expired client certificates, anonymous
 logins, a viewer calling Recalibrate, anyone writing a flag or changing the
-address space. ``tests/gateway/test_opcua_server.py`` covers the server's
+address space. ``tests/gateway/opcua/test_server.py`` covers the server's
 own unit behaviour; this file checks the shipped configuration end to end.
 """
 

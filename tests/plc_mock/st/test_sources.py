@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import re
 import xml.etree.ElementTree as ET
-from pathlib import Path
 
 import pytest
 
 from plc_mock.st.project import SOURCE_SUFFIXES, _parse_cached
+from tools import REPO
 
-TWINCAT_ST = Path(__file__).resolve().parents[2] / "twincat_st"
+TWINCAT_ST = REPO / "twincat_st"
 FILES = sorted(p for p in TWINCAT_ST.rglob("*") if p.suffix in SOURCE_SUFFIXES)
 GUID = re.compile(r"^\{[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}\}$")
 KIND = {".TcPOU": "POU", ".TcGVL": "GVL", ".TcDUT": "DUT"}

@@ -15,8 +15,9 @@ import numpy as np
 from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from plc_mock.plc import start_cell
 from plc_mock.st import load_project
+from tools import REPO
 
-TWINCAT_ST = Path(__file__).resolve().parents[2] / "twincat_st"
+TWINCAT_ST = REPO / "twincat_st"
 TOOLPATH_FILE = Path("CDPR/POUs/FB_CdprToolpath.TcPOU")
 STOP_TABLE_X = "afStopX  : ARRAY[1..4] OF LREAL := [0.0, 0.10, 0.10, -0.05];"
 MONITORING = 2

@@ -7,8 +7,9 @@ from pathlib import Path
 import pytest
 
 from plc_mock.st import load_project
+from tools import REPO
 
-TWINCAT_ST = Path(__file__).resolve().parents[2] / "twincat_st"
+TWINCAT_ST = REPO / "twincat_st"
 
 
 @pytest.fixture(scope="session")

@@ -11,8 +11,9 @@ import pytest
 
 from plc_mock.st import StCompileError, load_project
 from plc_mock.st.plcproj import SOURCE_SUFFIXES
+from tools import REPO
 
-TWINCAT_ST = Path(__file__).resolve().parents[2] / "twincat_st"
+TWINCAT_ST = REPO / "twincat_st"
 PLC_FOLDER = TWINCAT_ST / "CDPR"
 PLCPROJ = PLC_FOLDER / "CDPR.plcproj"
 MSBUILD = "{http://schemas.microsoft.com/developer/msbuild/2003}"

@@ -21,8 +21,9 @@ import pytest
 from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from plc_mock.st import load_project
 from plc_mock.st.runtime import CycleTiming
+from tools import REPO
 
-TWINCAT_ST = Path(__file__).resolve().parents[2] / "twincat_st"
+TWINCAT_ST = REPO / "twincat_st"
 GATE_FILE = Path("CDPR/POUs/FB_AnomalyGate.TcPOU")
 RELEASE_LINE = "bMayProceed := bAtStop AND NOT bFault AND bVerdictSafe AND tonSafe.Q;"
 MONITORING, FAULT = 2, 4

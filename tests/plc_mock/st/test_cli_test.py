@@ -9,7 +9,9 @@ from pathlib import Path
 
 import pytest
 
-TWINCAT_ST = Path(__file__).resolve().parents[2] / "twincat_st"
+from tools import REPO
+
+TWINCAT_ST = REPO / "twincat_st"
 SAMPLER_TEST = "CDPR/Tests/FB_TorqueSampler_Test.TcPOU"
 SAMPLER = "CDPR/POUs/FB_TorqueSampler.TcPOU"
 

@@ -8,8 +8,9 @@ from pathlib import Path
 import pytest
 
 from plc_mock.st import load_project
+from tools import REPO
 
-TWINCAT_ST = Path(__file__).resolve().parents[2] / "twincat_st"
+TWINCAT_ST = REPO / "twincat_st"
 # Collected from the sources themselves (TEST('...') calls); the session fixture reuses the
 # in-process parse cache, so the project is parsed once.
 _TESTS = load_project(TWINCAT_ST).tcunit_tests()

@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install node-clients test fuzz demo bench soak lint clean
+.PHONY: install node-clients test test-quick fuzz demo bench soak lint clean
 
 install: $(STAMP)
 
@@ -32,9 +32,14 @@ $(NODE_STAMP): $(NODE_DIR)/package.json $(NODE_DIR)/package-lock.json
 	else echo "node-clients: npm not found; the interop tests will skip"; fi
 
 # Two workers, whole files each (a file's servers and fixtures stay on one worker;
-# tools/addresses.py gives each worker its own loopback addresses).
+# tools/addresses.py gives each worker its own loopback addresses). The real-time
+# files (marker `slow`) are handed out first, so the long ones do not come last.
 test: install node-clients
 	$(BIN)/python -m pytest -n 2 --dist loadfile
+
+# The same without the real-time files: the quick loop while editing (not what CI runs).
+test-quick: install
+	$(BIN)/python -m pytest -n 2 --dist loadfile -m "not slow"
 
 fuzz: install
 	CDPR_FUZZ_RANDOM=1 $(BIN)/python -m pytest tests/fuzz tests/gateway/detector

@@ -24,6 +24,8 @@ import pytest
 from tools.fleet import Fleet
 from tools.plc_watcher import read_gateway_status
 
+pytestmark = pytest.mark.slow  # real time against subprocesses and servers
+
 GATEWAY_IP = "127.0.0.170"
 MOCK_IPS = ("127.0.0.171", "127.0.0.172", "127.0.0.173", "127.0.0.174")
 RUN_SAMPLES = 2000  # 20 s at 100 samples/s

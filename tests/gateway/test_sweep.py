@@ -18,6 +18,8 @@ from click.testing import CliRunner
 from gateway.cli import main
 from gateway.sweep import parse_grid, plan_tasks, slowest_first
 
+pytestmark = pytest.mark.slow  # real time against subprocesses and servers
+
 BIN = Path(sys.executable).parent
 TIMING_KEYS = {"wall_s"}  # the only key allowed to differ between sweep and evaluate
 

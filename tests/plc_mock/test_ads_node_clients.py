@@ -20,7 +20,7 @@ from plc_mock.plc import DEFAULT_PROJECT_DIR
 from plc_mock.task import dc_time_100ns
 from tools import addresses, node_clients
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
 _ADDRESSES = addresses.cycle(170, 184)
 SCRIPTS = {"ads-client 2.1": "ads_client_v2.js", "ads-client 1.14": "ads_client_v1.js"}

@@ -25,7 +25,7 @@ from plc_mock.task import dc_time_100ns
 from tools import addresses
 from tools.waiting import wait_until
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(120)]
 
 _ADDRESSES = addresses.cycle(170, 184)
 CMD_READ, CMD_STATE, CMD_CONTROL, CMD_ADD, CMD_DELETE, CMD_READWRITE = 2, 4, 5, 6, 7, 9

@@ -12,11 +12,14 @@ import time
 
 import numpy as np
 import pyads
+import pytest
 from scipy.optimize import least_squares
 
 from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 from tools import addresses
 from tools.waiting import wait_until
+
+pytestmark = pytest.mark.slow  # real time against subprocesses and servers
 
 MONITORING = 2
 PULLEYS_M = np.array([[-0.653, -0.397, 1.6], [0.653, -0.397, 1.6],

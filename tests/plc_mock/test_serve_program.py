@@ -13,10 +13,13 @@ import time
 
 import numpy as np
 import pyads
+import pytest
 
 from gateway.plc.layout import GATEWAY_STATUS_STRUCT
 
 from .conftest import TORQUE_ATOL_NM
+
+pytestmark = pytest.mark.slow  # real time against subprocesses and servers
 
 SAMPLE = struct.Struct("<IQ4f")  # ST_TorqueSample: nSeq, nDcTime, afTorque[1..4]
 RING = 512

@@ -23,7 +23,7 @@ from tools.gateway_process import GatewayProcess, write_gateway_config
 from tools.plc_watcher import FAULT, PlcWatcher
 from tools.recordings import calm_recording
 
-pytestmark = pytest.mark.timeout(150)
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(150)]
 SPEED = 2
 OUT_OF_RANGE_ROW, HUGE_ROW = 1200, 2000
 S_SAMPLES = 100

@@ -20,7 +20,7 @@ from tools.gateway_process import GatewayProcess, write_gateway_config
 from tools.plc_watcher import CALIBRATING, PlcWatcher, proceed_after_reset
 from tools.waiting import wait_until
 
-pytestmark = pytest.mark.timeout(150)
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(150)]
 
 
 def fit_workers(parent_pid: int) -> list[int]:

@@ -41,7 +41,7 @@ from gateway.runtime.models import model_path
 from gateway.runtime.pipeline import RobotPipeline, detector_params
 from gateway.status import DetectorState
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(120)]
 BATCH = 5  # samples per 50 ms poll
 S_SAMPLES = 100
 

@@ -31,7 +31,7 @@ from tools.gateway_process import GatewayProcess, opcua_endpoint_of, write_gatew
 from tools.opcua_flags import FlagPoller
 from tools.plc_watcher import PlcWatcher, press_reset, proceed_after_reset
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 FAULT_S = 2.0
 S_SAMPLES = 100
 FAULTS = ("delay", "blackhole", "reset", "drop")

@@ -32,7 +32,7 @@ from tools.gateway_process import GatewayProcess, opcua_endpoint_of, write_gatew
 from tools.plc_watcher import PlcWatcher, proceed_after_reset
 from tools.process_usage import cpu_s
 
-pytestmark = pytest.mark.timeout(600)
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
 LOAD_SCRIPT = REPO / "tools" / "opcua_load.py"
 FAULTS_FROM = 10  # E_GateReason: HEARTBEAT_LOST 10, STALE_VERDICT 11, GATEWAY_FAULT 12, MAX_HOLD 13

@@ -34,7 +34,7 @@ from tools.gateway_process import GatewayProcess, opcua_endpoint_of, write_gatew
 from tools.opcua_flags import FlagPoller
 from tools.plc_watcher import CALIBRATING, PlcView, PlcWatcher, press_reset, proceed_after_reset
 
-pytestmark = pytest.mark.timeout(180)
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(180)]
 HEARTBEAT_LOST = 10
 FREEZE_S = 6.5
 RING = 512

@@ -12,7 +12,7 @@ import pytest
 
 from benchmarks.soak import markdown, run
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
 
 def test_two_minutes_at_100_hz() -> None:

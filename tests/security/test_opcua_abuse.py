@@ -45,7 +45,7 @@ from tools.opcua_pki import (
     production_config_file,
 )
 
-pytestmark = [pytest.mark.asyncio(loop_scope="module"), pytest.mark.timeout(120)]
+pytestmark = [pytest.mark.slow, pytest.mark.asyncio(loop_scope="module"), pytest.mark.timeout(120)]
 
 _ADDRESSES = addresses.cycle(185, 194)
 TIGHT = {"max_sessions": 4, "max_subscriptions_per_session": 2,

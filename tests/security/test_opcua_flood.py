@@ -25,7 +25,7 @@ from gateway.status import DetectorState, RobotStatus
 from tools import REPO
 from tools.opcua_pki import VIEWER_PASSWORD, Production, connected, detector_node, namespace
 
-pytestmark = [pytest.mark.asyncio(loop_scope="module"), pytest.mark.timeout(90)]
+pytestmark = [pytest.mark.slow, pytest.mark.asyncio(loop_scope="module"), pytest.mark.timeout(90)]
 
 FLOOD_SCRIPT = REPO / "tools" / "opcua_flood.py"
 PERIOD_S = 0.01

@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 from gateway.status import DetectorState, RobotStatus
 from tools.opcua_pki import VIEWER_PASSWORD, Production, connected, detector_node, namespace
 
-pytestmark = [pytest.mark.asyncio(loop_scope="module"), pytest.mark.timeout(120)]
+pytestmark = [pytest.mark.slow, pytest.mark.asyncio(loop_scope="module"), pytest.mark.timeout(120)]
 
 
 def chunk(message_type: bytes, body: bytes, *, chunk_type: bytes = b"F",

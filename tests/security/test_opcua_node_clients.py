@@ -36,7 +36,7 @@ from tools.opcua_pki import (
     production_config_file,
 )
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
 REPO = Path(__file__).resolve().parents[2]
 _ADDRESSES = addresses.cycle(185, 194)

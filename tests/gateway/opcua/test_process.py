@@ -40,7 +40,7 @@ from tools.opcua_pki import (
 )
 from tools.waiting import wait_until, wait_until_async
 
-pytestmark = pytest.mark.timeout(180)
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(180)]
 
 _ADDRESSES = addresses.cycle(80, 89)
 STALE_S = 0.6

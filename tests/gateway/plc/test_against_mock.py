@@ -32,7 +32,7 @@ from gateway.status import DetectorState, RobotStatus
 
 plc_mock_process = pytest.importorskip("plc_mock.process")
 
-pytestmark = pytest.mark.timeout(90)
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(90)]
 
 IP = "127.0.0.77"
 OPCUA = f"opc.tcp://{IP}:4877"

@@ -24,6 +24,8 @@ from asyncua import Client
 from plc_mock.process import start_mock
 from tools.plc_watcher import PlcView, read_gateway_status
 
+pytestmark = pytest.mark.slow  # real time against subprocesses and servers
+
 SPEED = 3  # heartbeat timeout 300 ms of PLC time = 100 ms of wall time
 OFFLINE, CALIBRATING, MONITORING = 0, 1, 2
 ANOMALY_REASON = 4  # E_GateReason.ANOMALY

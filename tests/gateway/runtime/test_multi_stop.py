@@ -16,6 +16,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 from pyads import constants
 from pyads.testserver import AdsTestServer, AdvancedHandler, PLCVariable
 from pyads.testserver.handler import AmsResponseData
@@ -32,6 +33,8 @@ from gateway.plc.layout import (
 )
 from gateway.runtime import model_path, run_gateway
 from gateway.status import DetectorState
+
+pytestmark = pytest.mark.slow  # real time against subprocesses and servers
 
 SPEED = 4
 CALIBRATION_S = 4.0

@@ -8,10 +8,13 @@ reads what reaches the PLC.
 from __future__ import annotations
 
 import pyads
+import pytest
 
 from plc_mock.process import start_mock
 from tools.plc_watcher import press_reset, read_gateway_status
 from tools.waiting import wait_until
+
+pytestmark = pytest.mark.slow  # real time against subprocesses and servers
 
 SPEED = 3
 MONITORING, OFFLINE = 2, 0

@@ -37,6 +37,8 @@ from plc_mock.simulator import FanInterval, simulate_schedule
 from tools.gateway_process import GatewayProcess
 from tools.plc_watcher import PlcView, PlcWatcher
 
+pytestmark = pytest.mark.slow  # real time against subprocesses and servers
+
 SPEED = 3
 RATE = 100.0
 # The fan spins up over its first second, so a gust is due to be flagged within 2 s of

@@ -13,6 +13,8 @@ from click.testing import CliRunner
 
 from gateway.cli import main
 
+pytestmark = pytest.mark.slow  # real time against subprocesses and servers
+
 
 def run(*args: str):
     return CliRunner().invoke(main, ["run", *args])

@@ -29,6 +29,8 @@ from plc_mock.process import start_mock
 from plc_mock.simulator import FanInterval, simulate_schedule
 from tools.plc_watcher import read_gateway_status
 
+pytestmark = pytest.mark.slow  # real time against subprocesses and servers
+
 SPEED = 3
 GUST = FanInterval(start_s=26.0, end_s=37.0, level=3)
 DURATION_S = 110.0

@@ -11,6 +11,8 @@ import pytest
 
 from tools import REPO
 
+pytestmark = pytest.mark.slow  # real time against subprocesses and servers
+
 TWINCAT_ST = REPO / "twincat_st"
 SAMPLER_TEST = "CDPR/Tests/FB_TorqueSampler_Test.TcPOU"
 SAMPLER = "CDPR/POUs/FB_TorqueSampler.TcPOU"

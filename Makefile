@@ -56,7 +56,7 @@ soak: install
 
 # ruff, then mypy on the two packages (settings in pyproject.toml [tool.mypy]).
 lint: install
-	$(BIN)/ruff check gateway plc_mock tests benchmarks tools
+	$(BIN)/ruff check gateway plc_mock tests benchmarks studies tools
 	$(BIN)/mypy gateway plc_mock
 
 clean:

@@ -38,7 +38,6 @@ deleted before each run, so it parses the text every time, as we do with
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import resource
 import shutil
@@ -48,6 +47,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from benchmarks import report
 
 BIN = Path(sys.executable).parent
 METHODS = ("adaptive", "paper", "no-update", "power")
@@ -300,16 +301,9 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     result = measure(args.hours, args.authors_script, args.authors_python, args.runs,
                      args.authors_runs)
-    from benchmarks.__main__ import DOC, RESULTS, machine, replace_section
-
-    result["machine"] = machine()
-    result["measured_on"] = time.strftime("%Y-%m-%d")
-    result["bench_wall_s"] = round(time.perf_counter() - started, 1)
     if args.write:  # as `python -m benchmarks evaluate_speed` stores them
-        results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
-        results["evaluate_speed"] = result
-        RESULTS.write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
-        DOC.write_text(replace_section(DOC.read_text(), "evaluate_speed", markdown(result)))
+        report.store("evaluate_speed", sys.modules[__name__], result,
+                     time.perf_counter() - started)
     print(markdown(result))
     return 0
 

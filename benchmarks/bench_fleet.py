@@ -10,7 +10,7 @@ gateway (OPC-UA None read-only, metrics endpoint) binds 127.0.0.200. The
 gateway's models live in ``build/bench-fleet/models`` and are kept between
 runs, so later runs reload them (probation) instead of calibrating.
 
-One measurement at N robots (:func:`measure`): start the mocks, start the
+One measurement at N robots (:func:`tools.fleet.measure`): start the mocks, start the
 gateway, wait until every robot is MONITORING, then for ``window_s``:
 
 - CPU seconds of the gateway process (``/proc/<pid>/stat`` utime + stime),
@@ -19,7 +19,7 @@ gateway, wait until every robot is MONITORING, then for ``window_s``:
   samples processed and lost per robot, the ``cdpr_sample_to_write_seconds``
   and ``cdpr_verdict_change_latency_seconds`` histograms (quantiles are
   given as the upper bound of the bucket that holds them: honest, coarse);
-- an independent check (:class:`Watcher`, its own pyads connections; the status
+- an independent check (:class:`tools.fleet.Watcher`, its own pyads connections; the status
   bytes taken apart with the layout's raw struct): a thread reads ``stGateway``
   then ``nSampleCount`` of a few robots every ~2 ms; at each new heartbeat, the written verdict's
   age is ``(nSampleCount - 1 - nEvaluatedSeq) x 10 ms``: how far the newest
@@ -37,8 +37,8 @@ point: N is raised (``BREAK_NS``) until a robot loses samples, falls behind
 the gateway at ``--speed 2`` (every poll, write and sample twice as often:
 a robot at 2x loads the gateway like two at 1x).
 
-The fleet itself (:class:`tools.fleet.Fleet`, :func:`tools.fleet.scrape`) is shared
-with ``tests/gateway/test_fleet.py``.
+The fleet and its measurement (:mod:`tools.fleet`) are shared with
+``tests/gateway/test_fleet.py`` and ``bench_refit``.
 """
 
 from __future__ import annotations
@@ -47,23 +47,9 @@ import os
 import statistics
 import subprocess
 import sys
-import threading
-import time
-from collections.abc import Sequence
-from pathlib import Path
 
-from tools import REPO
-from tools.fleet import Fleet, Metrics
-from tools.gateway_log import verdict_change_ms
-from tools.plc_watcher import read_gateway_status
-from tools.process_usage import cpu_s
-
-__all__ = ["Watcher", "measure"]
-
-WORK_DIR = REPO / "build" / "bench-fleet"
-GATEWAY_IP = "127.0.0.200"
-MOCK_IPS = tuple(f"127.0.0.{x}" for x in range(201, 231))
-SAMPLE_PERIOD_S = 0.01
+from tools.fleet import WORK_DIR, measure, verdict_changes_text
+from tools.recordings import switching_recording
 
 CPU_NS = (1, 8, 16)
 RUNS = 3
@@ -74,184 +60,16 @@ LATENCY_TARGET_S = 0.075
 CORE_SHARE_TARGET = 0.05
 
 
-# ----------------------------------------------------------------------------- /proc
-
-def loop_thread_schedstat_s(pid: int) -> tuple[float, float]:
-    """(seconds on a CPU, seconds runnable but waiting for one) of the main thread of
-    ``pid`` (the asyncio loop's), from ``/proc/<pid>/task/<pid>/schedstat``."""
-    on_cpu_ns, waiting_ns, _ = Path(f"/proc/{pid}/task/{pid}/schedstat").read_text().split()
-    return int(on_cpu_ns) / 1e9, int(waiting_ns) / 1e9
-
-
-# --------------------------------------------------------------------------- metrics
-
-def histogram_delta(before: Metrics, after: Metrics, name: str) -> list[tuple[float, float]]:
-    """Cumulative (le, count) of ``name`` between two scrapes, summed over robots."""
-    total: dict[float, float] = {}
-    for robot, rows in after.buckets.get(name, {}).items():
-        old = dict(before.buckets.get(name, {}).get(robot, []))
-        for le, count in rows:
-            total[le] = total.get(le, 0.0) + count - old.get(le, 0.0)
-    return sorted(total.items())
-
-
-def bucket_quantile(cumulative: list[tuple[float, float]], q: float) -> float | None:
-    """Upper bound of the bucket holding quantile ``q`` (inf past the last bound)."""
-    if not cumulative or cumulative[-1][1] <= 0:
-        return None
-    rank = q * cumulative[-1][1]
-    return next(le for le, count in cumulative if count >= rank)
-
-
-# --------------------------------------------------------------------------- watcher
-
-class Watcher:
-    """Independent pyads client: age of each newly written verdict, in PLC samples.
-
-    Reads ``GVL_CDPR.stGateway`` then ``GVL_CDPR.nSampleCount`` of each robot in
-    turn, every ``period_s``; at a new heartbeat records
-    ``nSampleCount - 1 - nEvaluatedSeq`` (see the module docstring).
-    """
-
-    def __init__(self, targets: Sequence[tuple[str, str]], period_s: float = 0.002) -> None:
-        self.targets = list(targets)  # (ams_net_id, ip)
-        self.period_s = period_s
-        self.lags_samples: list[int] = []
-        self.heartbeats_seen: dict[str, int] = {}
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="fleet-watcher", daemon=True)
-
-    def __enter__(self) -> Watcher:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._thread.join(10)
-
-    def _run(self) -> None:
-        import pyads
-
-        plcs = []
-        for ams_net_id, ip in self.targets:
-            plc = pyads.Connection(ams_net_id, 851, ip)
-            plc.open()
-            plcs.append((ip, plc))
-        last: dict[str, int] = {}
-        try:
-            while not self._stop.wait(self.period_s):
-                for ip, plc in plcs:
-                    heartbeat, evaluated_seq = read_gateway_status(plc)[:2]
-                    count = plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT)
-                    if heartbeat and heartbeat != last.get(ip):
-                        if ip in last:  # the first one seen may have been written long ago
-                            self.lags_samples.append((count - 1 - evaluated_seq) % 2**32)
-                        last[ip] = heartbeat
-                        self.heartbeats_seen[ip] = self.heartbeats_seen.get(ip, 0) + 1
-        finally:
-            for _, plc in plcs:
-                plc.close()
-
-
-# ------------------------------------------------------------------------- measuring
-
-def _count_warnings(log: str, since_line: int) -> dict[str, int]:
-    lines = log.splitlines()[since_line:]
-    return {event: sum(f"event={event} " in line for line in lines)
-            for event in ("write_late", "slow_step", "stale_verdict", "gap", "link_down")}
-
-
-def measure(n_robots: int, *, window_s: float = WINDOW_S, speed: float = 1.0,
-            watch: int = 2, run_label: str = "", detector_extra: str = "",
-            models_dir: Path | None = None, gateway_argv: tuple[str, ...] = (),
-            recording: Path | None = None) -> dict:
-    """One fleet of ``n_robots`` measured over ``window_s`` (see the module docstring)."""
-    ips = MOCK_IPS[:n_robots]
-    folder = WORK_DIR / f"n{n_robots}{run_label}"
-    fleet = Fleet(ips, folder, GATEWAY_IP, models_dir or WORK_DIR / "models", speed=speed,
-                  detector_extra=detector_extra, gateway_argv=gateway_argv,
-                  recording=recording)
-    started_s = time.monotonic()
-    with fleet:
-        fleet.wait_until(fleet.all_monitoring, timeout_s=60 + 10 * n_robots,
-                         what="every robot MONITORING")
-        ready_s = time.monotonic() - started_s
-        pids = fleet.fit_worker_pids()
-        mock_pids = [m.process.pid for m in fleet.mocks]
-        log_lines = len(fleet.log().splitlines())
-        targets = [(f"{ip}.1.1", ip) for ip in ips[:: max(1, n_robots // watch)][:watch]]
-        load_before = os.getloadavg()[0]
-        before = fleet.scrape()
-        t0 = time.monotonic()
-        cpu0 = cpu_s(fleet.gateway.pid)
-        sched0 = loop_thread_schedstat_s(fleet.gateway.pid)
-        fit0 = sum(cpu_s(p) for p in pids)
-        mocks0 = sum(cpu_s(p) for p in mock_pids)
-        with Watcher(targets) as watcher:
-            time.sleep(window_s)
-        after = fleet.scrape()
-        wall_s = time.monotonic() - t0
-        gateway_cpu_s = cpu_s(fleet.gateway.pid) - cpu0
-        sched1 = loop_thread_schedstat_s(fleet.gateway.pid)
-        fit_s = sum(cpu_s(p) for p in pids) - fit0
-        mocks_s = sum(cpu_s(p) for p in mock_pids) - mocks0
-        load_after = os.getloadavg()[0]
-        warnings = _count_warnings(fleet.log(), log_lines)
-        changes_ms = verdict_change_ms(fleet.log(), log_lines)
-    processed = {r: after.counter("cdpr_samples_processed", r)
-                 - before.counter("cdpr_samples_processed", r) for r in fleet.robots}
-    lost = {r: after.counter("cdpr_samples_lost", r) - before.counter("cdpr_samples_lost", r)
-            for r in fleet.robots}
-    expected = wall_s * speed / SAMPLE_PERIOD_S
-    s2w = histogram_delta(before, after, "cdpr_sample_to_write_seconds")
-    change = histogram_delta(before, after, "cdpr_verdict_change_latency_seconds")
-    lags_ms = sorted(1000 * SAMPLE_PERIOD_S * lag for lag in watcher.lags_samples)
-
-    def pct(values: list[float], q: float) -> float | None:
-        return values[min(len(values) - 1, int(q * len(values)))] if values else None
-
-    return {
-        "robots": n_robots, "speed": speed, "window_s": round(wall_s, 2),
-        "ready_s": round(ready_s, 1),
-        "load_average_1min": [round(load_before, 2), round(load_after, 2)],
-        "gateway_core_share": gateway_cpu_s / wall_s,
-        "per_robot_core_share": gateway_cpu_s / wall_s / n_robots / speed,
-        "fit_worker_core_share": fit_s / wall_s,
-        "loop_on_cpu_share": (sched1[0] - sched0[0]) / wall_s,
-        "loop_runqueue_wait_share": (sched1[1] - sched0[1]) / wall_s,
-        "mocks_core_share": mocks_s / wall_s,
-        "processed_min_share": min(processed.values()) / expected,
-        "processed_total": sum(processed.values()),
-        "lost_total": sum(lost.values()),
-        "model_updates": sum(after.counter("cdpr_model_updates", r)
-                             - before.counter("cdpr_model_updates", r) for r in fleet.robots),
-        "log_path": str(fleet.log_path), "log_window_from_line": log_lines,
-        "sample_to_write_s": {q: bucket_quantile(s2w, v) for q, v in
-                              (("p50", 0.5), ("p99", 0.99), ("p999", 0.999), ("max", 1.0))},
-        "sample_to_write_count": s2w[-1][1] if s2w else 0,
-        "verdict_change_s": {q: bucket_quantile(change, v) for q, v in
-                             (("p50", 0.5), ("p99", 0.99), ("max", 1.0))},
-        "verdict_changes": change[-1][1] if change else 0,
-        "verdict_change_ms": changes_ms,
-        "watcher_robots": len(targets),
-        "watcher_writes": len(lags_ms),
-        "watcher_age_ms": {"p50": pct(lags_ms, 0.5), "p99": pct(lags_ms, 0.99),
-                           "p999": pct(lags_ms, 0.999), "max": lags_ms[-1] if lags_ms else None},
-        "warnings": warnings,
-    }
-
-
 def switching_latency(n_robots: int = SWITCHING_ROBOTS, window_s: float = 40.0) -> dict:
-    """N robots whose verdict flips every second: the torques of ``bench_runtime`` (calm,
-    then a +-0.06 N·m tension shift switched every 1 s from 50 s on), method
-    ``no-update`` (so the verdict follows the torques), looped on every mock."""
-    from benchmarks.bench_runtime import _recording
-
+    """N robots whose verdict flips every 2 s: the torques of ``bench_runtime`` (130 s:
+    calm, then the tension shift of :data:`tools.recordings.TENSION_SHIFT_NM` switched on
+    and off every 2 s from 50 s on), method ``no-update`` (so the verdict follows the
+    torques), looped on every mock."""
     folder = WORK_DIR / "switching"
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / "switching.csv"
     if not path.exists():
-        path = _recording(folder)
+        path = switching_recording(folder, 130.0, switch_from_s=50.0, switch_period_s=4.0)
     return measure(n_robots, window_s=window_s, run_label="-switching",
                    detector_extra='method = "no-update"', recording=path,
                    models_dir=WORK_DIR / "models-no-update")
@@ -330,7 +148,7 @@ def _brief(row: dict) -> str:
             f"lost {row['lost_total']:.0f}, "
             f"s2w p50/p99/max <= {_ms(s2w['p50'])}/{_ms(s2w['p99'])}/{_ms(s2w['max'])} ms, "
             f"watcher age p50/p99/max {age['p50']}/{age['p99']}/{age['max']} ms, "
-            f"changes {_changes(row)}, "
+            f"changes {verdict_changes_text(row)}, "
             f"warnings {row['warnings']}, load {row['load_average_1min']}")
 
 
@@ -357,7 +175,7 @@ def markdown(result: dict) -> str:
                 f"{r['lost_total']:.0f} | {_ms(s2w['p50'])} / {_ms(s2w['p99'])} / "
                 f"{_ms(s2w['p999'])} / {_ms(s2w['max'])} | "
                 f"{_fmt(age['p50'])} / {_fmt(age['p99'])} / {_fmt(age['p999'])} / "
-                f"{_fmt(age['max'])} | {_changes(r)} | "
+                f"{_fmt(age['max'])} | {verdict_changes_text(r)} | "
                 f"{sum(r['warnings'][k] for k in ('write_late', 'slow_step'))} | {load} |"
                 + (f" {_pct(r.get('loop_on_cpu_share'))} / "
                    f"{_pct(r.get('loop_runqueue_wait_share'))} |" if with_sched else ""))
@@ -384,7 +202,7 @@ def markdown(result: dict) -> str:
         verdict = (f"At 16 robots: {100 * sixteen['per_robot_core_share']:.2f} % of one core per "
                    f"robot (target at most 5 %), {sixteen['lost_total']:.0f} samples lost over "
                    f"{runs} runs; verdict changes (count: p50 / p99 / max ms) "
-                   f"{_changes(sixteen)} (target p99 <= 75 ms).")
+                   f"{verdict_changes_text(sixteen)} (target p99 <= 75 ms).")
     return f"""## Fleet: one gateway process, N robots at 100 Hz (`bench_fleet`)
 
 One `cdpr-gateway run` with N `[[robots]]`, each a `cdpr-plc-mock serve --scenario
@@ -422,22 +240,13 @@ def _switching_md(row: dict | None, more: list[dict]) -> str:
     if row is None:
         return "Verdict changes under load: not measured."
     runs = "; ".join(
-        f"{_changes(r)} ms, gateway {_pct(r['gateway_core_share'])} of one core, "
+        f"{verdict_changes_text(r)} ms, gateway {_pct(r['gateway_core_share'])} of one core, "
         f"{r['lost_total']:.0f} lost, load average {r['load_average_1min'][0]:.0f}-"
         f"{r['load_average_1min'][1]:.0f}" for r in (row, *more))
     return (f"**Verdict changes at {row['robots']} robots, every robot's verdict flipping "
             f"every second** (the torques of `bench_runtime`, method `no-update`, looped; "
             f"{row['window_s']:.0f} s runs), count: p50 / p99 / max of `written_after_ms` "
             f"(target p99 <= 75 ms): {runs}.")
-
-
-def _changes(row: dict) -> str:
-    """Verdict changes: count and p50 / p99 / max of written_after_ms (pooled over runs)."""
-    values = sorted(row.get("verdict_change_ms") or [])
-    if not values:
-        return "0"
-    p99 = values[min(len(values) - 1, int(0.99 * len(values)))]
-    return f"{len(values)}: {statistics.median(values):.0f} / {p99:.0f} / {values[-1]:.0f}"
 
 
 def _fmt(value: float | None) -> str:

@@ -44,7 +44,6 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.bench_runtime import SHIFT_NM
 from tools import REPO
 from tools.gateway_log import verdict_change_ms
 from tools.gateway_process import (
@@ -84,7 +83,7 @@ app.FlagServerProcess = InProcess
 
 def _recording(folder: Path) -> Path:
     return switching_recording(folder, DURATION_S, switch_from_s=SWITCH_FROM_S,
-                               switch_period_s=SWITCH_PERIOD_S, shift_nm=SHIFT_NM)
+                               switch_period_s=SWITCH_PERIOD_S)
 
 
 _GATEWAY_LINE = re.compile(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3} level=")

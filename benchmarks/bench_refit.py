@@ -11,7 +11,7 @@
    spawned worker process like the gateway's fit pool. Timed inside the
    worker (``perf_counter`` and ``process_time`` around ``request.fit()``)
    and as the round trip seen by the caller (pickling both ways included).
-2. **Effect on the 100 Hz path**: the fleet harness of ``bench_fleet``
+2. **Effect on the 100 Hz path**: the fleet harness of ``tools.fleet``
    (``FLEET_ROBOTS`` mock PLCs, one gateway process), measured once as
    configured by default (refits are rare: none in minutes of simulated
    drift) and once with refits forced: ``gamma = 0.95`` (the update band
@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.bench_fleet import WORK_DIR, _changes, measure
+from tools.fleet import WORK_DIR, measure, verdict_changes_text
 
 REFITS = 20
 SPACING_S = 15.0
@@ -165,7 +165,7 @@ def markdown(result: dict) -> str:
                 f"{_ms(s2w['p50'])} / {_ms(s2w['p99'])} / {_ms(s2w['p999'])} / "
                 f"{_ms(s2w['max'])} | "
                 f"{age['p50']:.0f} / {age['p99']:.0f} / {age['max']:.0f} | "
-                f"{_changes(r)} | {r['lost_total']:.0f} | "
+                f"{verdict_changes_text(r)} | {r['lost_total']:.0f} | "
                 f"{r['load_average_1min'][0]:.1f} |")
     table = "\n".join(rows)
     durations = "\n".join(

@@ -44,14 +44,14 @@ from tools.addresses import free_port
 from tools.gateway_log import verdict_change_ms
 from tools.gateway_process import GatewayProcess, write_gateway_config
 from tools.process_usage import cpu_s
-from tools.recordings import switching_recording
+from tools.recordings import TENSION_SHIFT_NM, switching_recording
 
 IP = "127.0.0.129"
 RUNS = 2
 DURATION_S = 130.0
 SWITCH_FROM_S = 50.0
 SWITCH_PERIOD_S = 4.0
-SHIFT_NM = np.array([0.02, 0.0, -0.02, 0.0])
+SHIFT_NM = TENSION_SHIFT_NM
 CPU_WINDOW_S = (15.0, 45.0)  # PLC seconds after the start: calm monitoring
 TARGET_P99_MS = 75.0
 TARGET_CPU_PCT = 5.0

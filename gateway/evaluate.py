@@ -1,7 +1,7 @@
 """``cdpr-gateway evaluate``: run detector methods over a recording and score them.
 
 This module owns the offline evaluation: :func:`evaluate_recording` (used by
-the CLI, the benchmarks and ``benchmarks/results_table.py``), the JSON
+the CLI, the benchmarks and ``studies/results_table.py``), the JSON
 document of docs/INTERFACES.md section 2, the stdout table and the ``--plot``
 figure. The numerics are :mod:`gateway.detector`, the scoring
 :mod:`gateway.scoring`, the file reading :mod:`gateway.recordings`.

@@ -7,6 +7,9 @@ gateway's Prometheus endpoint into :class:`Metrics`. Shared by
 
 from __future__ import annotations
 
+import os
+import statistics
+import threading
 import time
 import urllib.request
 from collections.abc import Callable, Sequence
@@ -16,12 +19,15 @@ from pathlib import Path
 
 from prometheus_client.parser import text_string_to_metric_families
 
+from tools import REPO
 from tools.addresses import free_port
+from tools.gateway_log import verdict_change_ms
 from tools.gateway_process import GatewayProcess
-from tools.plc_watcher import MONITORING
-from tools.process_usage import child_pids
+from tools.plc_watcher import MONITORING, read_gateway_status
+from tools.process_usage import child_pids, cpu_s
 
-__all__ = ["Fleet", "FleetStartError", "Metrics", "fleet_config", "robot_name", "scrape"]
+__all__ = ["Fleet", "FleetStartError", "Metrics", "Watcher", "bucket_quantile", "fleet_config",
+           "histogram_delta", "measure", "robot_name", "scrape", "verdict_changes_text"]
 
 
 class FleetStartError(RuntimeError):
@@ -220,3 +226,186 @@ class Fleet:
     def stop_gateway(self) -> int | None:
         """SIGTERM the gateway (it writes a last not-safe verdict); its exit code."""
         return self.gateway.terminate(30) if self.gateway is not None else None
+
+
+#: Where measured fleets keep their files (models are kept between runs: later runs reload them).
+WORK_DIR = REPO / "build" / "bench-fleet"
+GATEWAY_IP = "127.0.0.200"
+MOCK_IPS = tuple(f"127.0.0.{x}" for x in range(201, 231))
+SAMPLE_PERIOD_S = 0.01
+
+
+# ----------------------------------------------------------------------------- /proc
+
+def loop_thread_schedstat_s(pid: int) -> tuple[float, float]:
+    """(seconds on a CPU, seconds runnable but waiting for one) of the main thread of
+    ``pid`` (the asyncio loop's), from ``/proc/<pid>/task/<pid>/schedstat``."""
+    on_cpu_ns, waiting_ns, _ = Path(f"/proc/{pid}/task/{pid}/schedstat").read_text().split()
+    return int(on_cpu_ns) / 1e9, int(waiting_ns) / 1e9
+
+
+# --------------------------------------------------------------------------- metrics
+
+def histogram_delta(before: Metrics, after: Metrics, name: str) -> list[tuple[float, float]]:
+    """Cumulative (le, count) of ``name`` between two scrapes, summed over robots."""
+    total: dict[float, float] = {}
+    for robot, rows in after.buckets.get(name, {}).items():
+        old = dict(before.buckets.get(name, {}).get(robot, []))
+        for le, count in rows:
+            total[le] = total.get(le, 0.0) + count - old.get(le, 0.0)
+    return sorted(total.items())
+
+
+def bucket_quantile(cumulative: list[tuple[float, float]], q: float) -> float | None:
+    """Upper bound of the bucket holding quantile ``q`` (inf past the last bound)."""
+    if not cumulative or cumulative[-1][1] <= 0:
+        return None
+    rank = q * cumulative[-1][1]
+    return next(le for le, count in cumulative if count >= rank)
+
+
+# --------------------------------------------------------------------------- watcher
+
+class Watcher:
+    """Independent pyads client: age of each newly written verdict, in PLC samples.
+
+    Reads ``GVL_CDPR.stGateway`` then ``GVL_CDPR.nSampleCount`` of each robot in
+    turn, every ``period_s``; at a new heartbeat records
+    ``nSampleCount - 1 - nEvaluatedSeq`` (see the module docstring).
+    """
+
+    def __init__(self, targets: Sequence[tuple[str, str]], period_s: float = 0.002) -> None:
+        self.targets = list(targets)  # (ams_net_id, ip)
+        self.period_s = period_s
+        self.lags_samples: list[int] = []
+        self.heartbeats_seen: dict[str, int] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="fleet-watcher", daemon=True)
+
+    def __enter__(self) -> Watcher:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(10)
+
+    def _run(self) -> None:
+        import pyads
+
+        plcs = []
+        for ams_net_id, ip in self.targets:
+            plc = pyads.Connection(ams_net_id, 851, ip)
+            plc.open()
+            plcs.append((ip, plc))
+        last: dict[str, int] = {}
+        try:
+            while not self._stop.wait(self.period_s):
+                for ip, plc in plcs:
+                    heartbeat, evaluated_seq = read_gateway_status(plc)[:2]
+                    count = plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT)
+                    if heartbeat and heartbeat != last.get(ip):
+                        if ip in last:  # the first one seen may have been written long ago
+                            self.lags_samples.append((count - 1 - evaluated_seq) % 2**32)
+                        last[ip] = heartbeat
+                        self.heartbeats_seen[ip] = self.heartbeats_seen.get(ip, 0) + 1
+        finally:
+            for _, plc in plcs:
+                plc.close()
+
+
+# ------------------------------------------------------------------------- measuring
+
+def _count_warnings(log: str, since_line: int) -> dict[str, int]:
+    lines = log.splitlines()[since_line:]
+    return {event: sum(f"event={event} " in line for line in lines)
+            for event in ("write_late", "slow_step", "stale_verdict", "gap", "link_down")}
+
+
+def measure(n_robots: int, *, window_s: float = 20.0, speed: float = 1.0,
+            watch: int = 2, run_label: str = "", detector_extra: str = "",
+            models_dir: Path | None = None, gateway_argv: tuple[str, ...] = (),
+            recording: Path | None = None) -> dict:
+    """One fleet of ``n_robots`` measured over ``window_s`` (see the module docstring)."""
+    ips = MOCK_IPS[:n_robots]
+    folder = WORK_DIR / f"n{n_robots}{run_label}"
+    fleet = Fleet(ips, folder, GATEWAY_IP, models_dir or WORK_DIR / "models", speed=speed,
+                  detector_extra=detector_extra, gateway_argv=gateway_argv,
+                  recording=recording)
+    started_s = time.monotonic()
+    with fleet:
+        fleet.wait_until(fleet.all_monitoring, timeout_s=60 + 10 * n_robots,
+                         what="every robot MONITORING")
+        ready_s = time.monotonic() - started_s
+        pids = fleet.fit_worker_pids()
+        mock_pids = [m.process.pid for m in fleet.mocks]
+        log_lines = len(fleet.log().splitlines())
+        targets = [(f"{ip}.1.1", ip) for ip in ips[:: max(1, n_robots // watch)][:watch]]
+        load_before = os.getloadavg()[0]
+        before = fleet.scrape()
+        t0 = time.monotonic()
+        cpu0 = cpu_s(fleet.gateway.pid)
+        sched0 = loop_thread_schedstat_s(fleet.gateway.pid)
+        fit0 = sum(cpu_s(p) for p in pids)
+        mocks0 = sum(cpu_s(p) for p in mock_pids)
+        with Watcher(targets) as watcher:
+            time.sleep(window_s)
+        after = fleet.scrape()
+        wall_s = time.monotonic() - t0
+        gateway_cpu_s = cpu_s(fleet.gateway.pid) - cpu0
+        sched1 = loop_thread_schedstat_s(fleet.gateway.pid)
+        fit_s = sum(cpu_s(p) for p in pids) - fit0
+        mocks_s = sum(cpu_s(p) for p in mock_pids) - mocks0
+        load_after = os.getloadavg()[0]
+        warnings = _count_warnings(fleet.log(), log_lines)
+        changes_ms = verdict_change_ms(fleet.log(), log_lines)
+    processed = {r: after.counter("cdpr_samples_processed", r)
+                 - before.counter("cdpr_samples_processed", r) for r in fleet.robots}
+    lost = {r: after.counter("cdpr_samples_lost", r) - before.counter("cdpr_samples_lost", r)
+            for r in fleet.robots}
+    expected = wall_s * speed / SAMPLE_PERIOD_S
+    s2w = histogram_delta(before, after, "cdpr_sample_to_write_seconds")
+    change = histogram_delta(before, after, "cdpr_verdict_change_latency_seconds")
+    lags_ms = sorted(1000 * SAMPLE_PERIOD_S * lag for lag in watcher.lags_samples)
+
+    def pct(values: list[float], q: float) -> float | None:
+        return values[min(len(values) - 1, int(q * len(values)))] if values else None
+
+    return {
+        "robots": n_robots, "speed": speed, "window_s": round(wall_s, 2),
+        "ready_s": round(ready_s, 1),
+        "load_average_1min": [round(load_before, 2), round(load_after, 2)],
+        "gateway_core_share": gateway_cpu_s / wall_s,
+        "per_robot_core_share": gateway_cpu_s / wall_s / n_robots / speed,
+        "fit_worker_core_share": fit_s / wall_s,
+        "loop_on_cpu_share": (sched1[0] - sched0[0]) / wall_s,
+        "loop_runqueue_wait_share": (sched1[1] - sched0[1]) / wall_s,
+        "mocks_core_share": mocks_s / wall_s,
+        "processed_min_share": min(processed.values()) / expected,
+        "processed_total": sum(processed.values()),
+        "lost_total": sum(lost.values()),
+        "model_updates": sum(after.counter("cdpr_model_updates", r)
+                             - before.counter("cdpr_model_updates", r) for r in fleet.robots),
+        "log_path": str(fleet.log_path), "log_window_from_line": log_lines,
+        "sample_to_write_s": {q: bucket_quantile(s2w, v) for q, v in
+                              (("p50", 0.5), ("p99", 0.99), ("p999", 0.999), ("max", 1.0))},
+        "sample_to_write_count": s2w[-1][1] if s2w else 0,
+        "verdict_change_s": {q: bucket_quantile(change, v) for q, v in
+                             (("p50", 0.5), ("p99", 0.99), ("max", 1.0))},
+        "verdict_changes": change[-1][1] if change else 0,
+        "verdict_change_ms": changes_ms,
+        "watcher_robots": len(targets),
+        "watcher_writes": len(lags_ms),
+        "watcher_age_ms": {"p50": pct(lags_ms, 0.5), "p99": pct(lags_ms, 0.99),
+                           "p999": pct(lags_ms, 0.999), "max": lags_ms[-1] if lags_ms else None},
+        "warnings": warnings,
+    }
+
+
+def verdict_changes_text(row: dict) -> str:
+    """Verdict changes: count and p50 / p99 / max of written_after_ms (pooled over runs)."""
+    values = sorted(row.get("verdict_change_ms") or [])
+    if not values:
+        return "0"
+    p99 = values[min(len(values) - 1, int(0.99 * len(values)))]
+    return f"{len(values)}: {statistics.median(values):.0f} / {p99:.0f} / {values[-1]:.0f}"

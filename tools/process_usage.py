@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 
 __all__ = ["child_pids", "cpu_s", "rss_kib"]
@@ -49,3 +50,12 @@ def rss_kib(pid: int) -> int:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1])
     raise ProcessLookupError(pid)
+
+
+def cpu_share_pct(pid: int, warm_up_s: float, window_s: float) -> float:
+    """Sleep through ``warm_up_s``, then return the CPU share (% of one core) of ``pid``
+    and its children over the next ``window_s`` of wall time."""
+    time.sleep(warm_up_s)
+    cpu0, wall0 = cpu_s(pid, with_children=True), time.monotonic()
+    time.sleep(window_s)
+    return 100.0 * (cpu_s(pid, with_children=True) - cpu0) / (time.monotonic() - wall0)

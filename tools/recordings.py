@@ -38,8 +38,13 @@ def calm_recording(folder: Path, seconds: float, *, seed: int = 3,
     return path
 
 
+#: The benchmarks' tension shift: +-0.02 N·m on the motors of one diagonal.
+TENSION_SHIFT_NM = np.array([0.02, 0.0, -0.02, 0.0])
+
+
 def switching_recording(folder: Path, duration_s: float, *, switch_from_s: float,
-                        switch_period_s: float, shift_nm: np.ndarray, seed: int = 11) -> Path:
+                        switch_period_s: float, shift_nm: np.ndarray = TENSION_SHIFT_NM,
+                        seed: int = 11) -> Path:
     """The robot at rest (``calm``, 10 s calibration) with, from ``switch_from_s`` on, a
     tension shift ``shift_nm`` switched on and off every ``switch_period_s / 2``: every
     switch flips the verdict of a detector that does not follow it."""

@@ -129,7 +129,7 @@ def test_a_damaged_member_is_refused_naming_file_member_and_reason(damage, good_
 
 def test_the_threshold_bound_sits_far_above_calm_data_and_far_below_1e6_times_it(
         good_members):
-    """benchmarks/model_bounds.py measured at most 2.1 x calm_gmm_threshold on calm data."""
+    """studies/model_bounds.py measured at most 2.1 x calm_gmm_threshold on calm data."""
     a = arrays_of(good_members)
     ratio = float(a["model.threshold"]) / calm_gmm_threshold(PARAMS)
     assert 0.5 < ratio < 2.5 < PLAUSIBLE / 5 < PLAUSIBLE < 1e6 * ratio

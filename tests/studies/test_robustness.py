@@ -1,4 +1,4 @@
-"""benchmarks.robustness on a tiny grid: one row per cell and method, sane fields, the
+"""studies.robustness on a tiny grid: one row per cell and method, sane fields, the
 docs section rewritten in place (no detector performance figures asserted)."""
 
 from __future__ import annotations
@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks import robustness
 from gateway.detector import METHODS
+from studies import robustness
 
 HOURS = 0.05  # 3 min: paper-09 compressed to two gusts, each followed by calm
 

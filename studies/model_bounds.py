@@ -17,7 +17,7 @@ for a held-out threshold) - and prints, over all of them, the largest
 docs/DETECTOR.md "Model file" quotes the result; the bounds in
 gateway/detector/modelfile.py sit far above it. Run (about two minutes)::
 
-    .venv/bin/python -m benchmarks.model_bounds
+    .venv/bin/python -m studies.model_bounds
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ noise added), for each seed: calibrate a detector on the first 10 s, then at off
   offsets), the same three figures on calm data after the gust: what the checks
   cannot catch.
 
-Run: ``python -m benchmarks.model_trust_spread [--seeds N]`` (10 seeds: ~2 min).
+Run: ``python -m studies.model_trust_spread [--seeds N]`` (10 seeds: ~2 min).
 """
 
 from __future__ import annotations

@@ -1,12 +1,12 @@
 """The paper's hyperparameter study (section 5: M = 1..20, gamma) with ``cdpr-gateway sweep``.
 
-    .venv/bin/python -m benchmarks.paper_study [--hours 2] [--workers 2] [--method paper]
+    .venv/bin/python -m studies.paper_study [--hours 2] [--workers 2] [--method paper]
                                                [--M 1,2,...] [--gamma 0.5,...] [--plot-only]
 
 Simulates the presets in ``PRESETS`` (seed 1, cut to ``--hours``), runs
 ``cdpr-gateway sweep`` over them in a fresh process (the command itself, on
 its local Dask cluster) with the grid ``M`` x ``gamma`` below, writes the
-rows' scores to ``benchmarks/paper_study_<method>.json`` and the figures
+rows' scores to ``studies/paper_study_<method>.json`` and the figures
 ``docs/figures/sweep_<method>_{tn_vs_M,tn_vs_gamma,refits_vs_M}.png``.
 The discussion lives in docs/RESULTS.md (section "sweep-study").
 """
@@ -170,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         rows, hours = stored["rows"], stored["hours"]
         m_values, gamma_values = tuple(stored["M"]), tuple(stored["gamma"])
     else:
-        from benchmarks.results_table import simulator_version
+        from studies.results_table import simulator_version
 
         versions = {"simulator": simulator_version(), "commit": subprocess.run(
             ["git", "-C", str(HERE.parent), "describe", "--always", "--dirty"],

@@ -1,14 +1,15 @@
 """A/B of one robot's CPU share: ``cdpr-gateway run`` from two source trees, interleaved.
 
     git worktree add ../before <commit>
-    .venv/bin/python -m benchmarks.ab_gateway_cpu ../before . [--runs 3]
+    .venv/bin/python -m tools.ab_gateway_cpu ../before . [--runs 3]
 
 Each run starts the gateway of one tree (that tree first on ``sys.path``, the
 editable install's finder dropped, so its ``gateway`` package is the one
 imported, also in the fit worker) with the default method, then a fresh
 ``cdpr-plc-mock serve`` (ST program, 1x, robot at rest), and measures the
-gateway's and its fit worker's CPU over 25 s after 15 s of monitoring, as
-``bench_poll_paths`` does. Runs alternate between the trees, so a machine that
+gateway's and its fit worker's CPU over 25 s after 15 s of monitoring. The mock
+replays the recording of ``bench_runtime`` (calm, then a tension shift switched every
+2 s from 50 s on). Runs alternate between the trees, so a machine that
 slows down during the comparison slows both. Prints each run and the medians.
 Not part of ``make bench``: it compares versions, it does not measure one.
 """
@@ -21,9 +22,13 @@ import sys
 import tempfile
 from pathlib import Path
 
-from benchmarks import bench_poll_paths, bench_runtime
 from tools.addresses import free_port
-from tools.gateway_process import GATEWAY_MAIN, GatewayProcess
+from tools.gateway_process import GATEWAY_MAIN, GatewayProcess, write_gateway_config
+from tools.process_usage import cpu_share_pct
+from tools.recordings import switching_recording
+
+IP = "127.0.0.129"
+WARM_UP_S, WINDOW_S = 15.0, 25.0
 
 
 def _one_run(tree: Path, config: Path, recording: Path, folder: Path) -> float:
@@ -39,8 +44,8 @@ def _one_run(tree: Path, config: Path, recording: Path, folder: Path) -> float:
     with GatewayProcess("--config", str(config), command=(sys.executable, "-c", main_code),
                         log_path=folder / "gateway.log") as gateway:
         gateway.wait_for_line("event=robot_start", timeout_s=90)
-        with start_mock(["--recording", str(recording), "--ip", bench_runtime.IP]):
-            share = bench_poll_paths._window(gateway.pid)
+        with start_mock(["--recording", str(recording), "--ip", IP]):
+            share = cpu_share_pct(gateway.pid, WARM_UP_S, WINDOW_S)
     if "state=MONITORING" not in gateway.log:
         raise RuntimeError(f"{tree}: the gateway did not reach MONITORING")
     return share
@@ -56,8 +61,11 @@ def main(argv: list[str] | None = None) -> None:
     shares: dict[str, list[float]] = {name: [] for name in trees}
     with tempfile.TemporaryDirectory(prefix="ab-gateway-cpu-") as tmp:
         folder = Path(tmp)
-        recording = bench_runtime._recording(folder)
-        config = bench_runtime._config(folder, free_port(bench_runtime.IP), "adaptive")
+        recording = switching_recording(folder, 130.0, switch_from_s=50.0,
+                                        switch_period_s=4.0)
+        config = write_gateway_config(folder, plc_ip=IP, opcua_ip=IP,
+                                      metrics_port=free_port(IP), calibration_s=None,
+                                      detector_extra='method = "adaptive"')
         for _ in range(args.runs):
             for name, tree in trees.items():
                 shares[name].append(_one_run(tree, config, recording, folder))

@@ -1,6 +1,6 @@
 """Robustness matrix: every detector method on simulator families x paper presets x seeds.
 
-    .venv/bin/python -m benchmarks.robustness --seeds tune|report [--hours H]
+    .venv/bin/python -m studies.robustness --seeds tune|report [--hours H]
         [--families A,B] [--presets paper-02,...] [--methods adaptive,...]
         [--set NAME=VALUE ...] [--workers N] [--json OUT] [--write-docs]
 
@@ -213,7 +213,7 @@ def source_versions() -> dict[str, str]:
     """The git commit and digests of the simulator and detector sources (they
     may differ from the commit in a work tree). The docs quote the digests,
     the JSON also the commit."""
-    from benchmarks.results_table import simulator_version
+    from studies.results_table import simulator_version
 
     digest = hashlib.sha256()
     for path in sorted((ROOT / "gateway" / "detector").glob("*.py")) + [
@@ -246,7 +246,7 @@ def _f(value: float | None, digits: int = 1) -> str:
 
 
 def command_line(result: dict) -> str:
-    parts = [".venv/bin/python -m benchmarks.robustness", f"--seeds {result['seed_set']}",
+    parts = [".venv/bin/python -m studies.robustness", f"--seeds {result['seed_set']}",
              f"--hours {result['hours']:g}"]
     for option, key, default in (("--families", "families", None),
                                  ("--presets", "presets", list(DEFAULT_PRESETS)),
@@ -347,10 +347,10 @@ def _names(option: str, text: str, known: Sequence[str]) -> list[str]:
 
 
 def main(argv: list[str]) -> int:
-    from benchmarks.__main__ import machine
     from gateway.detector import METHODS, params_for, parse_assignment
     from plc_mock.scenarios import SCENARIOS
     from plc_mock.simulator import FAMILIES
+    from tools.machine import machine
 
     parser = argparse.ArgumentParser(
         description=__doc__.splitlines()[0],

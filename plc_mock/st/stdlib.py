@@ -59,8 +59,8 @@ def _new_slots(base: type[_Fb], names: Iterable[str]) -> tuple[str, ...]:
 
 
 # --- timers and triggers --------------------------------------------------------------
-class TON(_Fb):
-    """On-delay: Q rises once IN has been TRUE for PT; ET counts up to PT."""
+class _Timer(_Fb):
+    """IN, PT -> Q, ET of Tc2_Standard's timers; ``_start`` is when the running period began."""
 
     ST_VARS = {"IN": ("in", "BOOL"), "PT": ("in", "TIME"), "Q": ("out", "BOOL"),
                "ET": ("out", "TIME")}
@@ -73,6 +73,12 @@ class TON(_Fb):
         self.Q = False
         self.ET = 0
         self._start: int | None = None
+
+
+class TON(_Timer):
+    """On-delay: Q rises once IN has been TRUE for PT; ET counts up to PT."""
+
+    __slots__ = ()
 
     def __call__(self) -> None:
         if not self.IN:
@@ -92,19 +98,10 @@ class TON(_Fb):
             self.ET = elapsed
 
 
-class TOF(_Fb):
+class TOF(_Timer):
     """Off-delay: Q follows IN up, and falls once IN has been FALSE for PT."""
 
-    ST_VARS = TON.ST_VARS
-    __slots__ = ("IN", "PT", "Q", "ET", "_start")
-
-    def __init__(self, rt: Any) -> None:
-        super().__init__(rt)
-        self.IN = False
-        self.PT = 0
-        self.Q = False
-        self.ET = 0
-        self._start: int | None = None
+    __slots__ = ()
 
     def __call__(self) -> None:
         if self.IN:
@@ -126,19 +123,13 @@ class TOF(_Fb):
             self.ET = elapsed
 
 
-class TP(_Fb):
+class TP(_Timer):
     """Pulse: a rising edge of IN gives Q = TRUE for exactly PT (not retriggerable)."""
 
-    ST_VARS = TON.ST_VARS
-    __slots__ = ("IN", "PT", "Q", "ET", "_start", "_last_in")
+    __slots__ = ("_last_in",)
 
     def __init__(self, rt: Any) -> None:
         super().__init__(rt)
-        self.IN = False
-        self.PT = 0
-        self.Q = False
-        self.ET = 0
-        self._start: int | None = None
         self._last_in = False
 
     def __call__(self) -> None:
@@ -162,8 +153,8 @@ class TP(_Fb):
             self.ET = 0
 
 
-class R_TRIG(_Fb):
-    """Rising edge: Q is TRUE for the one call where CLK went FALSE -> TRUE."""
+class _Trigger(_Fb):
+    """CLK -> Q of Tc2_Standard's edge detectors; M is the previous CLK."""
 
     ST_VARS = {"CLK": ("in", "BOOL"), "Q": ("out", "BOOL")}
     __slots__ = ("CLK", "Q", "M")
@@ -172,24 +163,23 @@ class R_TRIG(_Fb):
         super().__init__(rt)
         self.CLK = False
         self.Q = False
-        self.M = False
+        self.M = False   # no edge on a first call with CLK = FALSE
+
+
+class R_TRIG(_Trigger):
+    """Rising edge: Q is TRUE for the one call where CLK went FALSE -> TRUE."""
+
+    __slots__ = ()
 
     def __call__(self) -> None:
         self.Q = self.CLK and not self.M
         self.M = self.CLK
 
 
-class F_TRIG(_Fb):
+class F_TRIG(_Trigger):
     """Falling edge: Q is TRUE for the one call where CLK went TRUE -> FALSE."""
 
-    ST_VARS = R_TRIG.ST_VARS
-    __slots__ = ("CLK", "Q", "M")
-
-    def __init__(self, rt: Any) -> None:
-        super().__init__(rt)
-        self.CLK = False
-        self.Q = False
-        self.M = False   # previous CLK; no edge on the first call with CLK = FALSE
+    __slots__ = ()
 
     def __call__(self) -> None:
         self.Q = self.M and not self.CLK

@@ -32,14 +32,15 @@ $(NODE_STAMP): $(NODE_DIR)/package.json $(NODE_DIR)/package-lock.json
 	else echo "node-clients: npm not found; the interop tests will skip"; fi
 
 # Two workers, whole files each (a file's servers and fixtures stay on one worker;
-# tools/addresses.py gives each worker its own loopback addresses). The real-time
-# files (marker `slow`) are handed out first, so the long ones do not come last.
+# tools/addresses.py gives each worker its own loopback addresses). Files are handed
+# out in collection order (xdist would sort them by test count), and tests/conftest.py
+# puts the real-time files (marker `slow`) first, so a long one never comes last.
 test: install node-clients
-	$(BIN)/python -m pytest -n 2 --dist loadfile
+	$(BIN)/python -m pytest -n 2 --dist loadfile --no-loadscope-reorder
 
 # The same without the real-time files: the quick loop while editing (not what CI runs).
 test-quick: install
-	$(BIN)/python -m pytest -n 2 --dist loadfile -m "not slow"
+	$(BIN)/python -m pytest -n 2 --dist loadfile --no-loadscope-reorder -m "not slow"
 
 fuzz: install
 	CDPR_FUZZ_RANDOM=1 $(BIN)/python -m pytest tests/fuzz tests/gateway/detector

@@ -4,9 +4,9 @@ Each client runs with its own defaults (what it does at connect: TwinCAT
 system state, PLC state and symbol version notifications, upload info) and
 connects directly to the mock's AMS/TCP port as to a router, with its own
 AMS address given (``localAmsNetId`` / ``localAdsPort``, as for any client
-without a local router). Scripts: ``tests/node/ads_client_v2.js`` and
-``ads_client_v1.js``. Expected values come from the recording the mock
-replays and the ST sources' own types, and are read back with pyads.
+without a local router). Script: ``tests/node/ads_client.js`` (the major given).
+Expected values come from the recording the mock replays and the ST sources' own
+types, and are read back with pyads.
 Addresses 127.0.0.170..184.
 """
 
@@ -23,7 +23,7 @@ from tools import addresses, node_clients
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
 _ADDRESSES = addresses.cycle(170, 184)
-SCRIPTS = {"ads-client 2.1": "ads_client_v2.js", "ads-client 1.14": "ads_client_v1.js"}
+MAJORS = {"ads-client 2.1": 2, "ads-client 1.14": 1}
 ROWS = 60_000  # 10 min of replay: the mock outlives every test
 GATEWAY = {"nHeartbeat": 7, "nEvaluatedSeq": 123, "bAnomaly": True, "bSafeToProceed": False,
            "eState": 2, "fRelDistance": 0.75}
@@ -48,11 +48,13 @@ def running(mock_plc_recording, mock_plc_start, mock_plc_connect):
     return recording, mock, mock_plc_connect(mock)
 
 
-def run_client(script: str, mock, step: str, timeout: float = 90.0, **args) -> dict:
-    """Run one client script; its JSON result (after checking its default connect)."""
-    out = node_clients.run(script, {"ip": mock.ip, "amsNetId": mock.ams_net_id,
-                                    "localAmsNetId": "127.0.0.1.1.1", "localAdsPort": 32750,
-                                    "step": step, **args}, timeout=timeout)
+def run_client(major: int, mock, step: str, timeout: float = 90.0, **args) -> dict:
+    """Run the client script with ads-client ``major``; its JSON result (after checking
+    its default connect)."""
+    out = node_clients.run("ads_client.js", {
+        "major": major, "ip": mock.ip, "amsNetId": mock.ams_net_id,
+        "localAmsNetId": "127.0.0.1.1.1", "localAdsPort": 32750, "step": step, **args,
+    }, timeout=timeout)
     # What the client set up at connect, with no setting switched off.
     assert out["connected"] is True
     assert out["plcRuntimeState"] == "Run"      # from its 0xF100 read / notification
@@ -61,11 +63,11 @@ def run_client(script: str, mock, step: str, timeout: float = 90.0, **args) -> d
     return out
 
 
-@pytest.mark.parametrize("script", SCRIPTS.values(), ids=SCRIPTS.keys())
-def test_reads_writes_and_decodes_by_name(script, running, st_types, mock_plc_as_reported):
+@pytest.mark.parametrize("major", MAJORS.values(), ids=MAJORS.keys())
+def test_reads_writes_and_decodes_by_name(major, running, st_types, mock_plc_as_reported):
     recording, mock, plc = running
     slot = 3
-    out = run_client(script, mock, "access", slot=slot, gateway=GATEWAY)
+    out = run_client(major, mock, "access", slot=slot, gateway=GATEWAY)
     result = out["result"]
 
     symbols = plc.get_all_symbols()
@@ -101,10 +103,10 @@ def test_reads_writes_and_decodes_by_name(script, running, st_types, mock_plc_as
     assert plc.read_by_name("GVL_CDPR.bMayProceed", pyads.PLCTYPE_BOOL) is False
 
 
-@pytest.mark.parametrize("script", SCRIPTS.values(), ids=SCRIPTS.keys())
-def test_write_control_stops_and_restarts_the_plc(script, running):
+@pytest.mark.parametrize("major", MAJORS.values(), ids=MAJORS.keys())
+def test_write_control_stops_and_restarts_the_plc(major, running):
     _recording, mock, plc = running
-    out = run_client(script, mock, "control", stoppedMs=500)
+    out = run_client(major, mock, "control", stoppedMs=500)
     result = out["result"]
     assert result["afterStop"] == "Stop"
     assert result["stoppedAdvance"] == 0          # no cycle ran while stopped
@@ -115,14 +117,14 @@ def test_write_control_stops_and_restarts_the_plc(script, running):
     assert plc.read_state() == (pyads.ADSSTATE_RUN, 0)
 
 
-@pytest.mark.parametrize("script", SCRIPTS.values(), ids=SCRIPTS.keys())
-def test_on_change_notifications_of_the_sample_count(script, running):
+@pytest.mark.parametrize("major", MAJORS.values(), ids=MAJORS.keys())
+def test_on_change_notifications_of_the_sample_count(major, running):
     _recording, mock, _plc = running
-    out = run_client(script, mock, "notify", seconds=10, timeout=120)
+    out = run_client(major, mock, "notify", seconds=10, timeout=120)
     values = out["result"]["values"]
     # every cycle's new count, in order, none lost or repeated
     assert values == list(range(values[0], values[0] + len(values)))
     rate = len(values) / out["result"]["elapsed"]
-    print(f"{script}: {len(values)} notifications in {out['result']['elapsed']:.1f} s"
+    print(f"ads-client {major}: {len(values)} notifications in {out['result']['elapsed']:.1f} s"
           f" = {rate:.1f}/s")
     assert rate >= 95, f"{rate:.1f} notifications/s (the mock cycles at 100 Hz)"

@@ -19,6 +19,8 @@ from tools.waiting import wait_until
 
 from .conftest import TORQUE_ATOL_NM
 
+pytestmark = pytest.mark.slow  # real time against subprocesses and servers
+
 SAMPLE = struct.Struct("<IQ4f")  # ST_TorqueSample, docs/INTERFACES.md section 3
 RING = 512
 RING_TYPE = pyads.PLCTYPE_BYTE * (RING * SAMPLE.size)
@@ -224,8 +226,6 @@ def test_two_mocks_serve_side_by_side(mock_plc_recording, mock_plc_start, mock_p
 
 _OTHER_CLIENT = """
 import sys, pyads
-
-pytestmark = pytest.mark.slow  # real time against subprocesses and servers
 plc = pyads.Connection(sys.argv[1], 851, sys.argv[2])
 plc.open()
 counts = [plc.read_by_name("GVL_CDPR.nSampleCount", pyads.PLCTYPE_UDINT) for _ in range(200)]

@@ -122,7 +122,7 @@ def _one(hours: float, workdir: Path) -> dict:
         "parse_s": round(parse_s, 3),
         "parse_cached_s": round(cached_s, 4),
         "methods": methods,
-        "adaptive_with_motor_share_s": round(share_s, 4),
+        "adaptive_with_motor_contribution_s": round(share_s, 4),
         "evaluate_all_cold_wall_s": round(_median([c[0] for c in cold]), 3),
         "evaluate_all_warm_wall_s": round(_median([w[0] for w in warm]), 3),
         "evaluate_all_imports_s": round(_median([w[1] for w in warm]), 3),
@@ -173,7 +173,7 @@ def markdown(result: dict) -> str:
             f"- parse the text: {rec['parse_s']:.2f} s; from the binary cache: "
             f"{rec['parse_cached_s']:.3f} s",
             f"- adaptive with per-motor shares (the live configuration): "
-            f"{rec['adaptive_with_motor_share_s']:.3f} s",
+            f"{rec['adaptive_with_motor_contribution_s']:.3f} s",
             f"- `cdpr-gateway evaluate REC --method all`, whole process: "
             f"{rec['evaluate_all_cold_wall_s']:.2f} s with `--no-cache`, "
             f"{rec['evaluate_all_warm_wall_s']:.2f} s with the cached parse; of which "

@@ -35,14 +35,16 @@ def limit_blas_threads_for_process() -> None:
     """Limit BLAS to one thread in this whole process, for good (idempotent).
 
     Only for a process that owns its thread settings (the gateway, its fit
-    worker). The BLAS libraries numpy, scipy and scikit-learn load are
-    imported first, so the limit covers every one the detector calls.
+    worker). numpy and scipy, which load the BLAS libraries the detector calls,
+    are imported first, so the limit covers each of them. scikit-learn adds no
+    BLAS of its own (only OpenMP, checked with ``threadpoolctl.threadpool_info``),
+    so it need not be loaded here: the gateway's main process, which only
+    scores, never loads it.
     """
     global _process_limit
     if _process_limit is not None:
         return
-    import scipy.linalg  # noqa: F401  (loads scipy's OpenBLAS)
-    import sklearn.mixture  # noqa: F401  (and whatever scikit-learn links)
+    import scipy.linalg  # noqa: F401  (loads scipy's OpenBLAS; numpy's is loaded already)
 
     _process_limit = ThreadpoolController().limit(limits=1, user_api="blas")
 

@@ -3,7 +3,9 @@ the roughness (calm test) and onset test of the adaptive method.
 
 Pure numpy / scikit-learn. Every model is a frozen dataclass of arrays so it
 can be built in a worker thread, handed over whole (an atomic swap), saved
-to an ``.npz`` file and compared.
+to an ``.npz`` file and compared. scikit-learn is imported by the first fit, not
+with this module: the gateway fits in its worker process, so its main process
+(which only scores) does not load it.
 
 Coordinates: torques are first standardised per motor with the calibration
 mean and standard deviation (``center``, ``scale``), so the covariance
@@ -22,14 +24,16 @@ import math
 import warnings
 from collections import OrderedDict
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy import linalg, special
-from sklearn.exceptions import ConvergenceWarning
-from sklearn.mixture import GaussianMixture
 
 from gateway.detector._threads import one_blas_thread
 from gateway.detector.errors import CalibrationError
+
+if TYPE_CHECKING:  # scikit-learn is imported where a model is fitted (module docstring)
+    from sklearn.mixture import GaussianMixture
 
 __all__ = [
     "GmmModel",
@@ -217,6 +221,9 @@ def _gmm_fit(x: np.ndarray, k: int, max_iter: int, reg_covar: float, seed: int) 
     if cached is not None:
         _FIT_CACHE.move_to_end(key)
         return cached
+    from sklearn.exceptions import ConvergenceWarning
+    from sklearn.mixture import GaussianMixture
+
     gmm = GaussianMixture(
         n_components=k,
         covariance_type="full",

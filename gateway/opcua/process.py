@@ -54,10 +54,10 @@ from typing import TYPE_CHECKING, Any
 
 from gateway.config import OpcUaConfig
 from gateway.errors import FlagServerError, RecalibrationRefused
-from gateway.opcua.server import FlagServer
 from gateway.status import RobotStatus
 
-if TYPE_CHECKING:  # the child process must not import the runtime (scikit-learn)
+if TYPE_CHECKING:  # names only: the child never imports the runtime, the gateway never asyncua
+    from gateway.opcua.server import FlagServer
     from gateway.runtime.metrics import GatewayMetrics
 
 __all__ = ["FlagServerProcess"]
@@ -455,6 +455,7 @@ async def _serve_child(out_fd: int, answers_fd: int) -> int:
     if setup is None:
         return 1
     from gateway.logs import configure_logging
+    from gateway.opcua.server import FlagServer  # asyncua: loaded in the child only
 
     configure_logging(setup.log_level)
     server = FlagServer(setup.config, setup.robot_names,

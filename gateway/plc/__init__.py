@@ -14,6 +14,8 @@ Data flows PLC -> source -> detector -> sinks. Modules:
 See docs/PLC_LINK.md.
 """
 
+from typing import TYPE_CHECKING
+
 from gateway.plc.ads_link import AdsLink, AdsSink, AdsSource, Backoff
 from gateway.plc.errors import (
     PlcLinkError,
@@ -23,7 +25,6 @@ from gateway.plc.errors import (
     WriteNotAllowed,
 )
 from gateway.plc.layout import GatewayStatusRecord
-from gateway.plc.opcua_source import OpcUaSource
 from gateway.plc.stream import Gap, LinkDown, LinkUp, SampleBatch, SourceEvent
 from gateway.plc.wiring import RobotLink, robot_link
 
@@ -47,3 +48,17 @@ __all__ = [
     "WriteNotAllowed",
     "robot_link",
 ]
+
+
+def __getattr__(name: str) -> object:
+    # OpcUaSource loads asyncua: only a robot whose source is "opcua" needs it, so the
+    # gateway process of ADS-only robots never imports it.
+    if name == "OpcUaSource":
+        from gateway.plc.opcua_source import OpcUaSource
+
+        return OpcUaSource
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+if TYPE_CHECKING:
+    from gateway.plc.opcua_source import OpcUaSource

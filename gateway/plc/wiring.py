@@ -9,10 +9,13 @@ says. With ``source = "ads"`` both share one :class:`~gateway.plc.ads_link.AdsLi
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from gateway.config import RobotConfig
 from gateway.plc.ads_link import AdsLink, AdsSink, AdsSource
-from gateway.plc.opcua_source import OpcUaSource
+
+if TYPE_CHECKING:  # asyncua is loaded only for a robot whose source is "opcua"
+    from gateway.plc.opcua_source import OpcUaSource
 
 __all__ = ["RobotLink", "robot_link"]
 
@@ -28,7 +31,7 @@ class RobotLink:
 
     async def aclose(self) -> None:
         """Close the source and the ADS link (write the final verdict first)."""
-        if isinstance(self.source, OpcUaSource):
+        if not isinstance(self.source, AdsSource):  # the OPC-UA source has its own client
             await self.source.aclose()
         await self.ads.aclose()
 
@@ -38,6 +41,8 @@ def robot_link(robot: RobotConfig) -> RobotLink:
     assert robot.ams_net_id is not None  # RobotConfig fills it in (ip.1.1)
     ads = AdsLink(robot.ams_net_id, robot.ip, robot.ams_port)
     if robot.source == "opcua":
+        from gateway.plc.opcua_source import OpcUaSource
+
         assert robot.opcua_endpoint is not None  # RobotConfig requires it for source opcua
         source: AdsSource | OpcUaSource = OpcUaSource(robot.opcua_endpoint, robot.poll_interval_s)
     else:

@@ -10,13 +10,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pytest
 from click.testing import CliRunner
 
 from gateway.cli import main
 from gateway.demo import _flags_per_sample, _Timeline, _View
-
-pytestmark = pytest.mark.slow  # real time against subprocesses and servers
 
 
 def view(plc_s, *, seq=None, state=2, anomaly=False, safe=True, may=False, reason=5, hb=1):

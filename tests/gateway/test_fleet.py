@@ -9,7 +9,7 @@ sees each ``stGateway`` heartbeat rise about ten times a second, a fresh
 ``nEvaluatedSeq`` and a MONITORING verdict. On SIGTERM every PLC gets a
 last not-safe verdict.
 
-Addresses 127.0.0.170..199 belong to this file (gateway 170, mocks 171..);
+Addresses 127.0.0.195..199 belong to this file (gateway 195, mocks 196..199);
 the fleet harness is ``tools/fleet.py`` (``benchmarks/bench_fleet.py`` measures
 the same fleet at 1..30 robots).
 """
@@ -26,8 +26,8 @@ from tools.plc_watcher import read_gateway_status
 
 pytestmark = pytest.mark.slow  # real time against subprocesses and servers
 
-GATEWAY_IP = "127.0.0.170"
-MOCK_IPS = ("127.0.0.171", "127.0.0.172", "127.0.0.173", "127.0.0.174")
+GATEWAY_IP = "127.0.0.195"
+MOCK_IPS = ("127.0.0.196", "127.0.0.197", "127.0.0.198", "127.0.0.199")
 RUN_SAMPLES = 2000  # 20 s at 100 samples/s
 OFFLINE, MONITORING = 0, 2
 MAX_SEQ_LAG = 50  # FB_AnomalyGate.nMaxSeqLag: an older verdict trips the gate

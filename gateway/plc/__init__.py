@@ -14,7 +14,7 @@ Data flows PLC -> source -> detector -> sinks. Modules:
 See docs/PLC_LINK.md.
 """
 
-from typing import TYPE_CHECKING
+import typing as _typing
 
 from gateway.plc.ads_link import AdsLink, AdsSink, AdsSource, Backoff
 from gateway.plc.errors import (
@@ -56,9 +56,10 @@ def __getattr__(name: str) -> object:
     if name == "OpcUaSource":
         from gateway.plc.opcua_source import OpcUaSource
 
+        globals()[name] = OpcUaSource
         return OpcUaSource
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-if TYPE_CHECKING:
+if _typing.TYPE_CHECKING:
     from gateway.plc.opcua_source import OpcUaSource

@@ -351,3 +351,17 @@ def test_local_ams_net_id_is_optional_and_checked(tmp_path):
     with pytest.raises(ConfigError) as caught:
         load_config(bad)
     assert "bad.toml" in str(caught.value) and "runtime.local_ams_net_id" in str(caught.value)
+
+
+def test_hash_password_command_asks_twice_and_prints_a_hash_the_server_accepts() -> None:
+    from click.testing import CliRunner
+
+    from gateway.config import config_command
+
+    # a mismatch asks again; then the line printed is a hash of the password given
+    result = CliRunner().invoke(config_command, ["hash-password"],
+                                input="s3cret-one\nother\ns3cret-one\ns3cret-one\n")
+    assert result.exit_code == 0, result.output
+    line = result.stdout.strip().splitlines()[-1]
+    assert line.startswith("pbkdf2_sha256$")
+    assert verify_password("s3cret-one", line) and not verify_password("other", line)

@@ -188,7 +188,7 @@ def markdown(result: dict) -> str:
 
 
 def _against_targets(recordings: list[dict]) -> list[str]:
-    """Issue 3's speed figures: 100 x the authors' 87 s per recorded hour
+    """The speed targets: 100 x the authors' 87 s per recorded hour
     (0.87 s), and detector + scoring at >= 5,000 x real time."""
     one = next(r for r in recordings if r["hours"] == 1.0)
     slowest = min(m["x_real_time"] for r in recordings for m in r["methods"].values())

@@ -29,7 +29,7 @@ gateway, wait until every robot is MONITORING, then for ``window_s``:
 - the gateway's warnings about its own lateness (``write_late``,
   ``slow_step``) in its log, and the 1-minute load average.
 
-Figures (issue 8): at most 5 % of one core per robot, 16 robots with
+Targets: at most 5 % of one core per robot, 16 robots with
 nothing lost, a verdict change written within 75 ms p99. The breaking
 point: N is raised (``BREAK_NS``) until a robot loses samples, falls behind
 (processed < 97 % of what its PLC produced) or the latencies' p99 passes

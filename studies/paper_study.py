@@ -28,7 +28,7 @@ BIN = Path(sys.executable).parent
 PRESETS = ("paper-04", "paper-09", "paper-12")
 SEED = 1
 M_VALUES = (1, 2, 3, 5, 8, 10, 15, 20)
-#: The issue's range 0.5-0.95, plus the nominal 0.25 and 0.05: the paper's
+#: The range 0.5-0.95 asked of the study, plus the nominal 0.25 and 0.05: the paper's
 #: sentence ("the model updating threshold 1 - gamma ... between 0.5 and
 #: 0.95") can also be read as gamma = 0.05-0.5.
 GAMMA_VALUES = (0.05, 0.25, 0.5, 0.65, 0.8, 0.95)

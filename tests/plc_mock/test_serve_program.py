@@ -1,9 +1,9 @@
-"""The issue's "done when": an independent ADS client against the mock running the ST program.
+"""An independent ADS client against the mock running the ST program.
 
 The client below knows only docs/INTERFACES.md section 3 (symbol names, the two
 struct layouts, the ring rule ``nSeq MOD 512``) and pyads; nothing of
-``plc_mock`` but how to start it. It is the only slow test of the mock (a
-10 s window at --speed 1, as the issue asks for the 100 Hz check).
+``plc_mock`` but how to start it. It watches a 10 s window at --speed 1: the
+100 Hz check runs in real time.
 """
 
 from __future__ import annotations

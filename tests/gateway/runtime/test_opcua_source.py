@@ -1,5 +1,5 @@
 """``source = "opcua"``: the gateway reads the torques from the PLC's TF6100-style
-OPC-UA server and still writes its verdict over ADS (issue 6).
+OPC-UA server and still writes its verdict over ADS.
 
 The mock PLC serves both; ``cdpr-gateway run --speed 3`` reads the ring over
 OPC-UA (the asyncio path of RobotRuntime: reader, judge and writer tasks), and an

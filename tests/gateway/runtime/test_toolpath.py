@@ -1,4 +1,4 @@
-"""The ST toolpath stalls at its stop during a gust and moves on after it (issue 6).
+"""The ST toolpath stalls at its stop during a gust and moves on after it.
 
 The mock PLC runs the project's ST program with ``--toolpath``: FB_CdprToolpath
 travels its stops, each move gated by FB_AnomalyGate, which is fed by

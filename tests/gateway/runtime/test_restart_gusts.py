@@ -129,7 +129,11 @@ def test_a_gateway_restarted_on_its_own_saved_models_flags_every_gust(
 # ------------------------------------------------------------------------------ Recalibrate
 
 OPERATOR, PASSWORD = "shift-lead", "op-secret"
-CALL_GUST, NEXT_GUST = FanInterval(20.0, 45.0, 2), FanInterval(110.0, 135.0, 2)
+# Between the gusts the stop must be calm long enough for the deferred Recalibrate to
+# fit (10 s of calm by every test, after the platform's sway) and for its new model to
+# pass its check, and for a second attempt if the first model flags on its first seconds
+# (the pipeline allows three): 125 s of PLC time.
+CALL_GUST, NEXT_GUST = FanInterval(20.0, 45.0, 2), FanInterval(170.0, 195.0, 2)
 
 
 def make_client_certificate(folder: Path) -> tuple[str, Path, Path]:
@@ -196,7 +200,7 @@ async def call_recalibrate(endpoint: str, uri: str, cert: Path, key: Path) -> st
 def test_a_recalibrate_sent_in_a_gust_never_leads_to_a_gust_read_as_safe(
         tmp_path, start_gateway, addresses):
     next_address, free_port = addresses
-    recording = write_gust_recording(tmp_path, "gusts", [CALL_GUST, NEXT_GUST], 140.0, 81)
+    recording = write_gust_recording(tmp_path, "gusts", [CALL_GUST, NEXT_GUST], 200.0, 81)
     ip = next_address()
     opcua_port = free_port(ip)
     uri, cert, key = make_client_certificate(tmp_path)

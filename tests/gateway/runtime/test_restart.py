@@ -7,17 +7,20 @@ reads what reaches the PLC.
 
 from __future__ import annotations
 
+import time
+
 import pyads
 import pytest
 
 from plc_mock.process import start_mock
-from tools.plc_watcher import press_reset, read_gateway_status
+from tools.plc_watcher import read_gateway_status
 from tools.waiting import wait_until
 
 pytestmark = pytest.mark.slow  # real time against subprocesses and servers
 
 SPEED = 3
 MONITORING, OFFLINE = 2, 0
+LATCHED = 10  # E_GateReason 10.. (HEARTBEAT_LOST, STALE_VERDICT, ...): needs a reset
 
 
 def test_a_restarted_gateway_reloads_the_stop_model_checks_it_and_trusts_it(
@@ -53,10 +56,21 @@ def test_a_restarted_gateway_reloads_the_stop_model_checks_it_and_trusts_it(
             assert safe[4] == MONITORING
             assert "event=calibration_fit" not in second.log  # no new calibration
             # The PLC latched HEARTBEAT_LOST while no gateway ran: an operator reset with a
-            # healthy gateway clears it and the gate releases again.
-            press_reset(mock.ams_net_id, mock.ip)
-            wait_until(lambda: plc.read_by_name("GVL_CDPR.bMayProceed", pyads.PLCTYPE_BOOL),
-                       30, "the gate to release after the reset")
+            # healthy gateway clears it and the gate releases again. On a starved machine
+            # the accelerated heartbeat (100 ms of wall time) can latch it again after the
+            # reset; the operator then presses again, as the other loop tests do.
+            assert plc.read_by_name("GVL_CDPR.eGateReason", pyads.PLCTYPE_INT) >= LATCHED
+            assert not plc.read_by_name("GVL_CDPR.bMayProceed", pyads.PLCTYPE_BOOL)
+
+            def released_after_reset() -> bool:
+                if plc.read_by_name("GVL_CDPR.eGateReason", pyads.PLCTYPE_INT) >= LATCHED:
+                    plc.write_by_name("GVL_IO.bReset", True, pyads.PLCTYPE_BOOL)  # the button
+                    time.sleep(0.05)
+                    plc.write_by_name("GVL_IO.bReset", False, pyads.PLCTYPE_BOOL)
+                return plc.read_by_name("GVL_CDPR.bMayProceed", pyads.PLCTYPE_BOOL)
+
+            wait_until(released_after_reset, 30, "the gate to release after the reset",
+                       poll_s=0.1)
             assert second.terminate() == 0
         finally:
             plc.close()

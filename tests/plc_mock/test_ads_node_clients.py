@@ -122,9 +122,10 @@ def test_on_change_notifications_of_the_sample_count(major, running):
     _recording, mock, _plc = running
     out = run_client(major, mock, "notify", seconds=10, timeout=120)
     values = out["result"]["values"]
-    # every cycle's new count, in order, none lost or repeated
+    # every cycle's new count, in order, none lost, repeated or merged (on change, cycle
+    # time 0: one notification per PLC cycle); at least a second's worth of cycles
+    assert len(values) >= 100, values
     assert values == list(range(values[0], values[0] + len(values)))
-    rate = len(values) / out["result"]["elapsed"]
+    rate = len(values) / out["result"]["elapsed"]  # reported, not judged: it is a timing
     print(f"ads-client {major}: {len(values)} notifications in {out['result']['elapsed']:.1f} s"
           f" = {rate:.1f}/s")
-    assert rate >= 95, f"{rate:.1f} notifications/s (the mock cycles at 100 Hz)"

@@ -15,8 +15,8 @@ Variants, each timed per call with ``time.perf_counter`` in the calling thread:
   read really needs.
 - ``read_state``: the ADS ReadState liveness check (the gateway asks it only
   after a poll whose count did not move).
-- ``poll``: ``AdsSource.poll()`` end to end (asyncio -> worker thread ->
-  sum read by handle -> decode -> gap accounting).
+- ``poll``: ``AdsSource.poll()`` end to end (sum read by handle -> decode ->
+  gap accounting).
 - ``write``: ``AdsSink.write()`` of ST_GatewayStatus by handle.
 - ``cpu``: process CPU share while one robot's source and sink run as the
   runtime drives them (the mock PLC, another process, is not counted).
@@ -26,7 +26,6 @@ Variants, each timed per call with ``time.perf_counter`` in the calling thread:
 
 from __future__ import annotations
 
-import asyncio
 import ctypes
 import statistics
 import subprocess
@@ -166,7 +165,7 @@ def _raw_variants() -> dict:
         connection.close()
 
 
-async def _gateway_calls() -> dict:
+def _gateway_calls() -> dict:
     from gateway.plc import AdsLink, AdsSink, AdsSource
     from gateway.status import DetectorState, RobotStatus
 
@@ -175,7 +174,7 @@ async def _gateway_calls() -> dict:
     status = RobotStatus(anomaly=False, safe_to_proceed=False, relative_distance=0.5,
                          state=DetectorState.CALIBRATING)
     try:
-        await source.poll()
+        source.poll()
         result = {}
         for name, call in (("poll", source.poll),
                            ("write", lambda: sink.write(status, evaluated_seq=1))):
@@ -184,45 +183,42 @@ async def _gateway_calls() -> dict:
                 times = []
                 for _ in range(CALLS_PER_RUN):
                     started = time.perf_counter()
-                    await call()
+                    call()
                     times.append(time.perf_counter() - started)
                 runs.append(times)
             result[name] = _summary(runs)
         return result
     finally:
-        await link.aclose()
+        link.close()
 
 
-async def _link_cpu(duration_s: float = CPU_WINDOW_S) -> dict:
-    """CPU share of this process while one robot's link runs as the runtime drives it:
-    AdsSource.batches() at 50 ms and an AdsSink.write() every 100 ms."""
-    from gateway.plc import AdsLink, AdsSink, AdsSource, SampleBatch
+def _link_cpu(duration_s: float = CPU_WINDOW_S) -> dict:
+    """CPU share of this process while one robot's link runs as the runtime's job drives
+    it: a poll every 50 ms (PollSchedule) and an AdsSink.write() after every second one."""
+    from gateway.plc import AdsLink, AdsSink, AdsSource, PollSchedule, SampleBatch
     from gateway.status import RobotStatus
 
     link = AdsLink(f"{IP}.1.1", IP, request_timeout_s=2.0)
-    source, sink = AdsSource(link), AdsSink(link)
-    samples = 0
+    schedule, sink = PollSchedule(AdsSource(link), 0.05), AdsSink(link)
+    samples = polls = 0
 
-    async def read() -> None:
-        nonlocal samples
-        async for event in source.batches():
-            if isinstance(event, SampleBatch):
-                samples += len(event)
+    def drive(for_s: float) -> None:
+        nonlocal samples, polls
+        end_s = time.monotonic() + for_s
+        while time.monotonic() < end_s:
+            time.sleep(max(0.0, schedule.next_poll_s - time.monotonic()))
+            samples += sum(len(e) for e in schedule.poll() if isinstance(e, SampleBatch))
+            polls += 1
+            if polls % 2 == 0:
+                sink.write(RobotStatus(), evaluated_seq=samples)
 
-    async def write() -> None:
-        while True:
-            await sink.write(RobotStatus(), evaluated_seq=samples)
-            await asyncio.sleep(0.1)
-
-    tasks = [asyncio.create_task(read()), asyncio.create_task(write())]
-    await asyncio.sleep(1.0)  # connected and settled
-    wall0, cpu0, samples0 = time.perf_counter(), time.process_time(), samples
-    await asyncio.sleep(duration_s)
-    wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
-    for task in tasks:
-        task.cancel()
-    await asyncio.gather(*tasks, return_exceptions=True)
-    await link.aclose()
+    try:
+        drive(1.0)  # connected and settled
+        wall0, cpu0, samples0 = time.perf_counter(), time.process_time(), samples
+        drive(duration_s)
+        wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    finally:
+        link.close()
     return {"cpu_pct_of_one_core": round(100 * cpu / wall, 2), "window_s": round(wall, 1),
             "samples_per_s": round((samples - samples0) / wall, 1)}
 
@@ -230,8 +226,8 @@ async def _link_cpu(duration_s: float = CPU_WINDOW_S) -> dict:
 def run() -> dict:
     with _Target() as target:
         figures = _raw_variants()
-        figures.update(asyncio.run(_gateway_calls()))
-        cpu = asyncio.run(_link_cpu())
+        figures.update(_gateway_calls())
+        cpu = _link_cpu()
     return {"target": target.description, "latency": figures, "cpu": cpu}
 
 
@@ -254,7 +250,7 @@ Median over {RUNS} runs of {CALLS_PER_RUN} calls of each run's median and p99.
 bAtStop, nStopId; `two_reads` = nSampleCount then aTorqueBuffer; `four_reads` = the same
 plus bAtStop and nStopId; `poll` = `AdsSource.poll()` (the sum read by handle, plus
 ReadState here since the count does not move between back-to-back calls, + decode + gap
-accounting, through the worker thread);
+accounting);
 `write` = `AdsSink.write()` of ST_GatewayStatus (16 B, by handle).
 
 One robot's link as the runtime drives it (batches every 50 ms, a write every

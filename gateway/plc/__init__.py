@@ -7,7 +7,7 @@ Data flows PLC -> source -> detector -> sinks. Modules:
   accounting, LinkDown/LinkUp) and the sequence tracker behind it.
 - :mod:`gateway.plc.ads_link`: ADS via pyads (AdsLink, AdsSource, AdsSink).
 - :mod:`gateway.plc.opcua_source`: the same batches from TF6100-style OPC-UA nodes.
-- :mod:`gateway.plc.polling`: the poll loop shared by the sources.
+- :mod:`gateway.plc.polling`: the Source protocol and the poll schedule.
 - :mod:`gateway.plc.wiring`: one robot's source and sink from its config.
 - :mod:`gateway.plc.errors`: the exception tree.
 
@@ -25,6 +25,7 @@ from gateway.plc.errors import (
     WriteNotAllowed,
 )
 from gateway.plc.layout import GatewayStatusRecord
+from gateway.plc.polling import PollSchedule, Source
 from gateway.plc.stream import Gap, LinkDown, LinkUp, SampleBatch, SourceEvent
 from gateway.plc.wiring import RobotLink, robot_link
 
@@ -42,8 +43,10 @@ __all__ = [
     "PlcNotRunning",
     "PlcProtocolError",
     "PlcUnreachable",
+    "PollSchedule",
     "RobotLink",
     "SampleBatch",
+    "Source",
     "SourceEvent",
     "WriteNotAllowed",
     "robot_link",

@@ -1,11 +1,11 @@
 """The ADS link to one TwinCAT PLC: ring-buffer source and verdict sink (pyads).
 
-One :class:`AdsLink` per PLC owns the pyads ``Connection``, a single worker
-thread that runs every blocking pyads call (one AMS port has one pending
-request at a time, so calls are serialised there), the resolved symbols and
-the reconnect backoff. The blocking methods (``*_blocking``) are the core and
-run in that worker; the asyncio methods run them there, one hop per call, and
-``in_worker`` runs any function there (the runtime's per-poll job). On top of it:
+One :class:`AdsLink` per PLC owns the pyads ``Connection``, the resolved
+symbols and the reconnect backoff. Its calls block (each ADS request is
+bounded by ``request_timeout_s``) and take the link's lock, so one AMS port
+has one pending request at a time whichever thread calls; the runtime makes
+them from its robot's job thread, and asyncio code from ``asyncio.to_thread``.
+On top of it:
 
 - :class:`AdsSource` polls every ``poll_interval_s`` with ONE ADS request
   while the PLC runs: a sum read, by handle, of ``nSampleCount``,
@@ -33,14 +33,11 @@ byte is sent.
 
 from __future__ import annotations
 
-import asyncio
 import ctypes
-import functools
 import logging
 import random
+import threading
 import time
-from collections.abc import AsyncIterator
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -69,8 +66,7 @@ from gateway.plc.layout import (
     decode_ring,
     encode_gateway_status,
 )
-from gateway.plc.polling import poll_events
-from gateway.plc.stream import SampleBatch, SequenceTracker, SourceEvent
+from gateway.plc.stream import SampleBatch, SequenceTracker
 from gateway.status import DetectorState, RobotStatus
 
 __all__ = ["AdsLink", "AdsSink", "AdsSource", "Backoff"]
@@ -118,7 +114,7 @@ class _Snapshot:
 
 
 class _Session:
-    """One open pyads connection with its resolved symbols; lives in the worker thread."""
+    """One open pyads connection with its resolved symbols; used under the link's lock."""
 
     def __init__(self, link: AdsLink) -> None:
         self.connection = pyads.Connection(link.ams_net_id, link.ams_port, link.ip)
@@ -317,7 +313,7 @@ class AdsLink:
         self.local_ams_net_id = local_ams_net_id
         self.backoff = backoff or Backoff()
         self.reconnects = 0  # successful connects after the first
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"ads-{ip}")
+        self.lock = threading.RLock()  # held for each call: one pending request per port
         self._session: _Session | None = None
         self._retry_at_s = 0.0  # time.monotonic() before which no reconnect is tried
         self._last_error: PlcLinkError | None = None
@@ -334,35 +330,35 @@ class AdsLink:
     def seconds_until_retry(self) -> float:
         return max(0.0, self._retry_at_s - time.monotonic())
 
-    # Blocking calls: made by one thread at a time, the link's worker (the async methods
-    # below and in_worker()), so one AMS port has one pending request at a time.
-    def connect_blocking(self, *, ignore_backoff: bool = False) -> None:
+    def connect(self, *, ignore_backoff: bool = False) -> None:
         """Connect if not connected, unless the backoff says not yet.
 
         Raises PlcUnreachable immediately while waiting out the backoff (with
         the last error as cause), or the error of the connect attempt.
         """
-        if self._session is not None:
-            return
-        if not ignore_backoff and time.monotonic() < self._retry_at_s:
-            raise PlcUnreachable(
-                f"{self}: link down, next reconnect in {self.seconds_until_retry():.2f} s"
-            ) from self._last_error
-        try:
-            self._session = _converted(f"{self}: connect", self._open_session)
-        except PlcLinkError as error:
-            self._note_failure(error)
-            raise
-        if self._ever_connected:
-            self.reconnects += 1
-        self._ever_connected = True
+        with self.lock:
+            if self._session is not None:
+                return
+            if not ignore_backoff and time.monotonic() < self._retry_at_s:
+                raise PlcUnreachable(
+                    f"{self}: link down, next reconnect in {self.seconds_until_retry():.2f} s"
+                ) from self._last_error
+            try:
+                self._session = _converted(f"{self}: connect", self._open_session)
+            except PlcLinkError as error:
+                self._note_failure(error)
+                raise
+            if self._ever_connected:
+                self.reconnects += 1
+            self._ever_connected = True
 
-    def read_snapshot_blocking(self) -> _Snapshot:
+    def read_snapshot(self) -> _Snapshot:
         """One sum read of the polled symbols (ReadState too if the count stood still)."""
-        session = self._require_session()
-        return self._checked(f"{self}: read", session, session.read_snapshot)
+        with self.lock:
+            session = self._require_session()
+            return self._checked(f"{self}: read", session, session.read_snapshot)
 
-    def write_symbol_blocking(self, name: str, data: bytes) -> None:
+    def write_symbol(self, name: str, data: bytes) -> None:
         """Write ``data`` to a whitelisted symbol in one ADS write by handle.
 
         Raises WriteNotAllowed (nothing sent) for any other symbol, ValueError
@@ -374,41 +370,16 @@ class AdsLink:
             )
         if len(data) != SYMBOL_SIZES[name]:
             raise ValueError(f"{name}: {len(data)} bytes given, symbol has {SYMBOL_SIZES[name]}")
-        session = self._require_session()
-        self._checked(f"{self}: write {name}", session, session.write, name, data)
+        with self.lock:
+            session = self._require_session()
+            self._checked(f"{self}: write {name}", session, session.write, name, data)
 
-    def close_blocking(self) -> None:
-        """Close the connection (the link can connect again later)."""
-        session, self._session = self._session, None
-        if session is not None:
-            session.close()
-
-    # The same from the event loop, each one hop to the worker thread.
-    async def in_worker(self, fn, *args):
-        """``fn(*args)`` in the link's worker thread, the one that makes its ADS calls."""
-        return await asyncio.get_running_loop().run_in_executor(self._executor, fn, *args)
-
-    async def ensure_connected(self, *, ignore_backoff: bool = False) -> None:
-        """:meth:`connect_blocking`, in the worker."""
-        await self.in_worker(functools.partial(self.connect_blocking,
-                                               ignore_backoff=ignore_backoff))
-
-    async def read_snapshot(self) -> _Snapshot:
-        """:meth:`read_snapshot_blocking`, in the worker."""
-        return await self.in_worker(self.read_snapshot_blocking)
-
-    async def write_symbol(self, name: str, data: bytes) -> None:
-        """:meth:`write_symbol_blocking`, in the worker."""
-        await self.in_worker(self.write_symbol_blocking, name, data)
-
-    async def close(self) -> None:
-        """:meth:`close_blocking`, in the worker."""
-        await self.in_worker(self.close_blocking)
-
-    async def aclose(self) -> None:
-        """Close the connection and stop the worker thread for good."""
-        await self.close()
-        self._executor.shutdown(wait=False)  # close() above drained the queue
+    def close(self) -> None:
+        """Close the connection (the next call connects again, as the backoff allows)."""
+        with self.lock:
+            session, self._session = self._session, None
+            if session is not None:
+                session.close()
 
     def _open_session(self) -> _Session:
         if self.local_ams_net_id is not None:
@@ -458,15 +429,22 @@ class AdsSource:
         self.poll_interval_s = poll_interval_s
         self._tracker = SequenceTracker()
 
-    def poll_blocking(self) -> SampleBatch:
+    @property
+    def reconnects(self) -> int:
+        return self.link.reconnects
+
+    def seconds_until_retry(self) -> float:
+        return self.link.seconds_until_retry()
+
+    def poll(self) -> SampleBatch:
         """Connect if needed (subject to backoff), read once, return the new samples.
 
         Raises a PlcLinkError if the PLC cannot be read; the batch of the next
-        successful poll then accounts for whatever was lost meanwhile. Call it
-        from the link's worker thread (as :meth:`poll` does).
+        successful poll then accounts for whatever was lost meanwhile.
         """
-        self.link.connect_blocking()
-        snapshot = self.link.read_snapshot_blocking()
+        with self.link.lock:  # connect and read with no write in between
+            self.link.connect()
+            snapshot = self.link.read_snapshot()
         return self._tracker.take(
             snapshot.sample_count,
             snapshot.ring,
@@ -475,19 +453,9 @@ class AdsSource:
             read_monotonic_s=time.monotonic(),
         )
 
-    async def poll(self) -> SampleBatch:
-        """:meth:`poll_blocking`, in the link's worker."""
-        return await self.link.in_worker(self.poll_blocking)
-
-    def batches(self) -> AsyncIterator[SourceEvent]:
-        """Poll forever: a SampleBatch per poll (possibly empty), LinkDown once per
-        outage and LinkUp when it ends. Never raises a PlcLinkError."""
-        return poll_events(
-            self.poll,
-            poll_interval_s=self.poll_interval_s,
-            retry_in_s=self.link.seconds_until_retry,
-            reconnects=lambda: self.link.reconnects,
-        )
+    def close(self) -> None:
+        """Close the link (shared with the sink, which connects again if it writes)."""
+        self.link.close()
 
 
 class AdsSink:
@@ -511,7 +479,7 @@ class AdsSink:
         self.heartbeat = self.heartbeat % (UDINT_MODULUS - 1) + 1
         return self.heartbeat
 
-    def write_blocking(
+    def write(
         self, status: RobotStatus, evaluated_seq: int, *, ignore_backoff: bool = False
     ) -> GatewayStatusRecord:
         """One ADS write of ST_GatewayStatus; returns what was written.
@@ -519,31 +487,24 @@ class AdsSink:
         ``evaluated_seq`` is the nSeq of the newest sample the verdict covers.
         The status's own ``heartbeat`` is ignored: the sink owns the counter.
         Connects first if needed (subject to backoff unless ``ignore_backoff``).
-        Raises a PlcLinkError if the write did not succeed. Call it from the
-        link's worker thread (as :meth:`write` does).
+        Raises a PlcLinkError if the write did not succeed.
         """
-        record = GatewayStatusRecord(
-            heartbeat=self._next_heartbeat(),
-            evaluated_seq=int(evaluated_seq) % UDINT_MODULUS,
-            anomaly=status.anomaly,
-            safe_to_proceed=status.safe_to_proceed,
-            state=status.state,
-            relative_distance=status.relative_distance,
-        )
-        self.link.connect_blocking(ignore_backoff=ignore_backoff)
-        self.link.write_symbol_blocking(GATEWAY_STATUS, encode_gateway_status(record))
-        self.writes += 1
-        self.last_written = record
+        with self.link.lock:  # one writer at a time: heartbeats go out in order
+            record = GatewayStatusRecord(
+                heartbeat=self._next_heartbeat(),
+                evaluated_seq=int(evaluated_seq) % UDINT_MODULUS,
+                anomaly=status.anomaly,
+                safe_to_proceed=status.safe_to_proceed,
+                state=status.state,
+                relative_distance=status.relative_distance,
+            )
+            self.link.connect(ignore_backoff=ignore_backoff)
+            self.link.write_symbol(GATEWAY_STATUS, encode_gateway_status(record))
+            self.writes += 1
+            self.last_written = record
         return record
 
-    async def write(
-        self, status: RobotStatus, evaluated_seq: int, *, ignore_backoff: bool = False
-    ) -> GatewayStatusRecord:
-        """:meth:`write_blocking`, in the link's worker."""
-        return await self.link.in_worker(functools.partial(
-            self.write_blocking, status, evaluated_seq, ignore_backoff=ignore_backoff))
-
-    async def write_final_unsafe(
+    def write_final_unsafe(
         self, state: DetectorState = DetectorState.OFFLINE
     ) -> GatewayStatusRecord:
         """Write a last not-safe verdict (OFFLINE, or FAULT) before shutdown.
@@ -552,4 +513,4 @@ class AdsSink:
         """
         evaluated_seq = self.last_written.evaluated_seq if self.last_written else 0
         status = RobotStatus(anomaly=False, safe_to_proceed=False, state=state)
-        return await self.write(status, evaluated_seq, ignore_backoff=True)
+        return self.write(status, evaluated_seq, ignore_backoff=True)

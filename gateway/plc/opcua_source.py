@@ -23,14 +23,21 @@ How a poll works:
 Errors are mapped onto :mod:`gateway.plc.errors`; after one the client is
 closed and the next poll reconnects when the backoff allows. Read only:
 nothing is ever written over OPC-UA (the verdict goes back over ADS).
+
+asyncua runs on an event loop; this source keeps its own, in a thread of its
+own, so that :meth:`OpcUaSource.poll` blocks like the ADS source's (the
+runtime's one job per robot calls either the same way) and no OPC-UA work
+ever waits on the gateway's main loop, nor delays it.
 """
 
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
+import threading
 import time
-from collections.abc import AsyncIterator
-from typing import Any
+from collections.abc import Coroutine
+from typing import Any, TypeVar
 
 import numpy as np
 from asyncua import Client, ua
@@ -47,8 +54,7 @@ from gateway.plc.layout import (
     TORQUE_BUFFER,
     UDINT_MODULUS,
 )
-from gateway.plc.polling import poll_events
-from gateway.plc.stream import SampleBatch, SequenceTracker, SourceEvent
+from gateway.plc.stream import SampleBatch, SequenceTracker
 
 __all__ = ["TF6100_NAMESPACE_URI", "OpcUaSource"]
 
@@ -58,6 +64,9 @@ TF6100_NAMESPACE_URI = "urn:BeckhoffAutomation:Ua:PLC1"
 _HALF_RANGE = UDINT_MODULUS // 2
 _SLOT_FIELDS = ("nSeq", "nDcTime", "afTorque")
 _SESSION_TIMEOUT_MS = 60_000  # the server drops our session this long after we vanish
+#: A poll makes at most a connect (a few requests of 2 timeouts each) and one Read.
+_POLL_TIMEOUTS = 8
+_T = TypeVar("_T")
 
 
 class _LatestValues:
@@ -106,6 +115,8 @@ class OpcUaSource:
         self._retry_at_s = 0.0
         self._last_error: PlcLinkError | None = None
         self._ever_connected = False
+        self._loop: asyncio.AbstractEventLoop | None = None  # our own, in its own thread
+        self._loop_thread: threading.Thread | None = None
 
     def __repr__(self) -> str:
         return f"OpcUaSource({self.endpoint})"
@@ -173,11 +184,55 @@ class OpcUaSource:
             self.reconnects += 1
         self._ever_connected = True
 
-    async def poll(self) -> SampleBatch:
+    def poll(self) -> SampleBatch:
         """Connect if needed (subject to backoff), read the new slots once, return them.
 
-        Raises a PlcLinkError if the server cannot be read.
+        Raises a PlcLinkError if the server cannot be read. Blocks for at most a
+        few request timeouts (the work runs on this source's own event loop).
         """
+        return self._run(self._poll(), f"{self}: poll",
+                         timeout_s=_POLL_TIMEOUTS * self.request_timeout_s)
+
+    def close(self) -> None:
+        """Disconnect and stop this source's event loop (a later poll starts it again)."""
+        loop, thread = self._loop, self._loop_thread
+        if loop is None or thread is None:
+            return
+        try:
+            self._run(self._aclose(), f"{self}: close", timeout_s=2 * self.request_timeout_s)
+        except PlcLinkError:
+            pass  # the server is gone; the socket closes with the loop
+        finally:
+            self._loop = self._loop_thread = None
+            loop.call_soon_threadsafe(loop.stop)
+            thread.join(timeout=2 * self.request_timeout_s)
+            if not thread.is_alive():
+                loop.close()
+
+    def _run(self, work: Coroutine[Any, Any, _T], doing: str, *, timeout_s: float) -> _T:
+        """Run ``work`` on this source's loop (started on first use) and wait for it."""
+        loop = self._loop
+        if loop is None:
+            loop = asyncio.new_event_loop()
+            thread = threading.Thread(target=loop.run_forever, name=f"opcua-{self.endpoint}",
+                                      daemon=True)
+            thread.start()
+            self._loop, self._loop_thread = loop, thread
+        future = asyncio.run_coroutine_threadsafe(work, loop)
+        try:
+            return future.result(timeout_s)
+        except concurrent.futures.TimeoutError as error:
+            future.cancel()
+            mapped = PlcUnreachable(f"{doing}: no answer within {timeout_s:g} s")
+            # Start afresh (and back off) rather than reuse a client left half-way.
+            dropped = asyncio.run_coroutine_threadsafe(self._drop(mapped), loop)
+            try:
+                dropped.result(2 * self.request_timeout_s)
+            except concurrent.futures.TimeoutError:
+                dropped.cancel()
+            raise mapped from error
+
+    async def _poll(self) -> SampleBatch:
         await self._connect()
         assert self._client is not None and self._latest is not None
         values = dict(self._latest.values)
@@ -227,22 +282,13 @@ class OpcUaSource:
             first, n = next_seq - 1, new + 1
         return [(first + k) % UDINT_MODULUS % RING_LENGTH for k in range(n)]
 
-    def batches(self) -> AsyncIterator[SourceEvent]:
-        """Poll forever; see :func:`gateway.plc.polling.poll_events`."""
-        return poll_events(
-            self.poll,
-            poll_interval_s=self.poll_interval_s,
-            retry_in_s=self.seconds_until_retry,
-            reconnects=lambda: self.reconnects,
-        )
-
-    async def aclose(self) -> None:
+    async def _aclose(self) -> None:
         client, self._client = self._client, None
         if client is not None:
             await self._disconnect_quietly(client)
 
     async def _drop(self, error: PlcLinkError) -> None:
-        await self.aclose()
+        await self._aclose()
         self._note_failure(error)
 
     def _note_failure(self, error: PlcLinkError) -> None:

@@ -1,78 +1,81 @@
-"""The one poll loop every source runs: fixed-rate polls, link events, backoff waits.
+"""What the runtime polls, and when: the :class:`Source` protocol and the :class:`PollSchedule`.
 
-A source supplies ``poll()`` (one read; raises a PlcLinkError when the PLC
-cannot be read, reconnecting inside when its backoff allows).
-:class:`PollSchedule` says when to poll next and which link events a poll's
-outcome means: a SampleBatch per successful poll (possibly empty, which itself
-says "the PLC answered"), LinkDown once per outage, LinkUp when it ends.
-:func:`poll_events` runs it on the event loop as a stream of
-:class:`~gateway.plc.stream.SourceEvent`; the runtime's ADS job runs the same
-schedule in the link's worker thread (gateway.runtime.robot).
+A source's ``poll()`` makes one read and blocks until it is done; it raises
+a PlcLinkError when the PLC cannot be read, reconnecting inside when its
+backoff allows. :class:`~gateway.plc.ads_link.AdsSource` and
+:class:`~gateway.plc.opcua_source.OpcUaSource` are the two. The schedule
+says when to poll next and which link events a poll's outcome means: a
+SampleBatch per successful poll (possibly empty, which itself says "the PLC
+answered"), LinkDown once per outage, LinkUp when it ends. The runtime's one
+job per robot (:mod:`gateway.runtime.robot`) runs it.
 """
 
 from __future__ import annotations
 
-import asyncio
-import time
-from collections.abc import AsyncIterator, Awaitable, Callable
+from typing import Protocol
 
+from gateway.clock import MONOTONIC, Clock
 from gateway.plc.errors import PlcLinkError
 from gateway.plc.stream import LinkDown, LinkUp, SampleBatch, SourceEvent
 
-__all__ = ["PollSchedule", "poll_events"]
+__all__ = ["PollSchedule", "Source"]
 
 _MIN_RETRY_WAIT_S = 0.01
 
 
+class Source(Protocol):
+    """Where a robot's samples come from."""
+
+    @property
+    def reconnects(self) -> int:
+        """Successful connects after the first."""
+        ...
+
+    def poll(self) -> SampleBatch:
+        """One read of the new samples (blocking); a PlcLinkError if the PLC cannot be read."""
+        ...
+
+    def seconds_until_retry(self) -> float:
+        """How long the backoff wants to wait before the next connect attempt."""
+        ...
+
+    def close(self) -> None:
+        """Disconnect (a later poll connects again)."""
+        ...
+
+
 class PollSchedule:
-    """When to poll next, and the events a poll's outcome means.
+    """When to poll ``source`` next, and the events a poll's outcome means."""
 
-    ``retry_in_s()`` says how long the source's backoff wants to wait before
-    the next attempt; ``reconnects()`` how many reconnects it has made.
-    """
-
-    def __init__(self, poll_interval_s: float, retry_in_s: Callable[[], float],
-                 reconnects: Callable[[], int]) -> None:
+    def __init__(self, source: Source, poll_interval_s: float, clock: Clock = MONOTONIC) -> None:
+        self.source = source
         self.poll_interval_s = poll_interval_s
-        self._retry_in_s = retry_in_s
-        self._reconnects = reconnects
-        self.next_poll_s = time.monotonic()
+        self.clock = clock
+        self.next_poll_s = clock.now()
         self.down = False
 
-    def succeeded(self, batch: SampleBatch) -> list[SourceEvent]:
-        """The events of a successful poll: LinkUp first if the link was down."""
+    def poll(self) -> list[SourceEvent]:
+        """Poll the source once; the events its outcome means (never raises a PlcLinkError)."""
+        try:
+            batch = self.source.poll()
+        except PlcLinkError as error:
+            return self._failed(error)
+        return self._succeeded(batch)
+
+    def _succeeded(self, batch: SampleBatch) -> list[SourceEvent]:
         events: list[SourceEvent] = []
         if self.down:
             self.down = False
-            events.append(LinkUp(time.monotonic(), self._reconnects()))
+            events.append(LinkUp(self.clock.now(), self.source.reconnects))
         events.append(batch)
         # Fixed-rate schedule; after a stall, start afresh instead of bursting.
-        self.next_poll_s = max(self.next_poll_s + self.poll_interval_s, time.monotonic())
+        self.next_poll_s = max(self.next_poll_s + self.poll_interval_s, self.clock.now())
         return events
 
-    def failed(self, error: PlcLinkError) -> list[SourceEvent]:
-        """The events of a failed poll: LinkDown once per outage; next try after the backoff."""
-        self.next_poll_s = time.monotonic() + max(self._retry_in_s(), _MIN_RETRY_WAIT_S)
+    def _failed(self, error: PlcLinkError) -> list[SourceEvent]:
+        self.next_poll_s = self.clock.now() + max(self.source.seconds_until_retry(),
+                                                  _MIN_RETRY_WAIT_S)
         if self.down:
             return []
         self.down = True
-        return [LinkDown(error, time.monotonic())]
-
-
-async def poll_events(
-    poll: Callable[[], Awaitable[SampleBatch]],
-    *,
-    poll_interval_s: float,
-    retry_in_s: Callable[[], float],
-    reconnects: Callable[[], int],
-) -> AsyncIterator[SourceEvent]:
-    """Poll forever on a :class:`PollSchedule`; never raises a PlcLinkError."""
-    schedule = PollSchedule(poll_interval_s, retry_in_s, reconnects)
-    while True:
-        try:
-            events = schedule.succeeded(await poll())
-        except PlcLinkError as error:
-            events = schedule.failed(error)
-        for event in events:
-            yield event
-        await asyncio.sleep(max(0.0, schedule.next_poll_s - time.monotonic()))
+        return [LinkDown(error, self.clock.now())]

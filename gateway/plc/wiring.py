@@ -3,37 +3,33 @@
 The sink always writes over ADS (docs/INTERFACES.md: one ADS write of
 ST_GatewayStatus); the source reads over ADS or OPC-UA as ``robot.source``
 says. With ``source = "ads"`` both share one :class:`~gateway.plc.ads_link.AdsLink`
-(one connection, one worker thread, one reconnect backoff).
+(one connection, one lock, one reconnect backoff).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 from gateway.config import RobotConfig
 from gateway.plc.ads_link import AdsLink, AdsSink, AdsSource
-
-if TYPE_CHECKING:  # asyncua is loaded only for a robot whose source is "opcua"
-    from gateway.plc.opcua_source import OpcUaSource
+from gateway.plc.polling import Source
 
 __all__ = ["RobotLink", "robot_link"]
 
 
 @dataclass(frozen=True)
 class RobotLink:
-    """``source.batches()`` feeds the detector; ``sink.write(...)`` answers the PLC."""
+    """``source.poll()`` feeds the detector; ``sink.write(...)`` answers the PLC."""
 
     name: str
-    source: AdsSource | OpcUaSource
+    source: Source
     sink: AdsSink
     ads: AdsLink
 
-    async def aclose(self) -> None:
+    def close(self) -> None:
         """Close the source and the ADS link (write the final verdict first)."""
-        if not isinstance(self.source, AdsSource):  # the OPC-UA source has its own client
-            await self.source.aclose()
-        await self.ads.aclose()
+        self.source.close()
+        self.ads.close()
 
 
 def robot_link(robot: RobotConfig) -> RobotLink:
@@ -44,7 +40,7 @@ def robot_link(robot: RobotConfig) -> RobotLink:
         from gateway.plc.opcua_source import OpcUaSource
 
         assert robot.opcua_endpoint is not None  # RobotConfig requires it for source opcua
-        source: AdsSource | OpcUaSource = OpcUaSource(robot.opcua_endpoint, robot.poll_interval_s)
+        source: Source = OpcUaSource(robot.opcua_endpoint, robot.poll_interval_s)
     else:
         source = AdsSource(ads, robot.poll_interval_s)
     return RobotLink(robot.name, source, AdsSink(ads), ads)

@@ -4,7 +4,7 @@ Data flows PLC -> source -> pipeline -> sinks:
 
 - :mod:`gateway.runtime.pipeline`: per-robot, per-stop detectors and the rules
   for a safe verdict (pure: no network, only model files);
-- :mod:`gateway.runtime.robot`: one robot's asyncio tasks (read, judge, write);
+- :mod:`gateway.runtime.robot`: one robot's job (poll, judge, write) and publisher;
 - :mod:`gateway.runtime.metrics`: the Prometheus metrics;
 - :mod:`gateway.runtime.app`: the whole process (config, robots, the OPC-UA
   server's process, metrics endpoint, signals): :func:`run_gateway`.

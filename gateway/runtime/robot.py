@@ -1,27 +1,32 @@
 """One robot's task: PLC source -> detector pipeline -> PLC sink and OPC-UA flags.
 
-With ``source = "ads"`` (the default) one job in the ADS link's worker
-thread does the whole per-poll path, every ``poll_interval_s``: the sum read
-of the ring, the detector pipeline (:class:`~gateway.runtime.pipeline.RobotPipeline`;
-every fit runs in the pipeline's worker process) and, when the verdict
-changed or the periodic write falls due, the ADS write of ST_GatewayStatus.
-It writes every ``write_interval_s`` and at once on a verdict change; the
-periodic write follows right after a poll (when it is due within half a
-poll), so it carries the newest verdict and shares the poll's wake-up; only
-when no poll comes (link down) does its own timer write. Doing all of it in
-one pass while the code is warm costs about a third less CPU than handing each
-step between the event loop and a thread (docs/RUNTIME.md).
+One job per robot, in a thread of its own, does the whole per-poll path every
+``poll_interval_s``, whichever the source (ADS or OPC-UA: both are a
+:class:`~gateway.plc.polling.Source` whose ``poll()`` blocks): the poll, the
+detector pipeline (:class:`~gateway.runtime.pipeline.RobotPipeline`; every
+fit runs in the pipeline's worker process) and, when the verdict changed or
+the periodic write falls due, the ADS write of ST_GatewayStatus. It writes
+every ``write_interval_s`` and at once on a verdict change; the periodic
+write follows right after a poll (when it is due within half a poll), so it
+carries the newest verdict and shares the poll's wake-up; only when no poll
+comes (link down) does its own timer write. Doing all of it in one pass
+while the code is warm costs about a third less CPU than handing each step
+between the event loop and a thread (docs/RUNTIME.md).
 
-With ``source = "opcua"`` (asyncua, event-loop only) three asyncio tasks do
-the same: a reader iterating the source's events into a queue, a judge
-running the pipeline, and a writer doing the writes on the same schedule.
+The event loop publishes every written status (with the heartbeat just
+written) to the metrics and the OPC-UA flag server (in its own process,
+:mod:`gateway.opcua.process`), in write order, and a watchdog there
+publishes "not safe" when no write has finished for three write periods
+(FB_AnomalyGate's heartbeat timeout: the PLC's gate holds by then), so HMIs
+never keep showing a "safe" the PLC no longer has.
 
-Either way the event loop publishes every written status (with the heartbeat
-just written) to the metrics and the OPC-UA flag server (in its own process,
-:mod:`gateway.opcua.process`), in write order, and a
-watchdog there publishes "not safe" when no write has finished for three write
-periods (FB_AnomalyGate's heartbeat timeout: the PLC's gate holds by then), so
-HMIs never keep showing a "safe" the PLC no longer has.
+Who owns what: the job owns the poll schedule, the current output, the
+write schedule and the last record written; the loop owns the publisher's
+queue and the watchdog's "writes are slow" state. The loop only reads what
+the job replaces whole (``output``, ``last_record``, the last write's start
+and end), never changes it. Every reading of time and every wait goes
+through one injected :class:`~gateway.clock.Clock`, so a test can run the
+job in simulated time (:meth:`RobotRuntime.run_job`).
 
 :meth:`RobotRuntime.finish` (shutdown) writes a last not-safe verdict
 (OFFLINE) to the PLC.
@@ -34,28 +39,21 @@ import dataclasses
 import logging
 import math
 import threading
-import time
 from collections.abc import Callable
-from typing import Protocol
+from concurrent.futures import ThreadPoolExecutor
+from typing import NamedTuple, Protocol
 
+from gateway.clock import MONOTONIC, Clock
 from gateway.config import RobotConfig
 from gateway.errors import FlagServerError
-from gateway.plc import (
-    AdsSource,
-    LinkDown,
-    LinkUp,
-    PlcLinkError,
-    RobotLink,
-    SampleBatch,
-    SourceEvent,
-)
+from gateway.plc import LinkDown, LinkUp, PlcLinkError, RobotLink, SampleBatch, SourceEvent
 from gateway.plc.layout import GatewayStatusRecord
 from gateway.plc.polling import PollSchedule
 from gateway.runtime.metrics import GatewayMetrics
 from gateway.runtime.pipeline import PipelineOutput, RobotPipeline
 from gateway.status import DetectorState, RobotStatus
 
-__all__ = ["SLOW_WRITE_PERIODS", "FlagPublisher", "RobotRuntime", "WriteObserver"]
+__all__ = ["SLOW_WRITE_PERIODS", "Deliver", "FlagPublisher", "RobotRuntime", "WriteObserver"]
 
 _log = logging.getLogger("gateway.runtime")
 
@@ -66,12 +64,23 @@ _MAX_EVIDENCE_SAMPLES = 50
 #: timeout (tHeartbeatTimeout 300 ms = 3 writes of 100 ms): the gate holds; say so.
 SLOW_WRITE_PERIODS = 3
 
-#: On shutdown, wait this long for the poll job's current step (an ADS request times
+#: On shutdown, wait this long for the job's current step (an ADS request times
 #: out after 0.5 s; a connect makes several).
 _JOB_END_WAIT_S = 2.0
 
 #: Called after every successful write with (robot, record written, status published).
 WriteObserver = Callable[[str, GatewayStatusRecord, RobotStatus], None]
+
+#: Where the job hands each status to publish, with the record written (None: none was).
+Deliver = Callable[[RobotStatus, GatewayStatusRecord | None], None]
+
+
+class _WriteAttempt(NamedTuple):
+    """When the job's last write began and ended, and whether it was written."""
+
+    started_s: float
+    ended_s: float
+    written: bool
 
 
 class FlagPublisher(Protocol):
@@ -84,8 +93,9 @@ class RobotRuntime:
     """Source, pipeline and sinks of one robot (see the module docstring).
 
     ``sample_period_s`` is the PLC's sample period in wall-clock seconds
-    (10 ms; less against a mock PLC run with ``--speed``), used only for the
-    latency estimate.
+    (10 ms; less against a mock PLC run with ``--speed``), used for the
+    latency estimate and the age limit of a "safe". ``clock`` is what the
+    schedule reads and waits on (real time unless a test injects its own).
     """
 
     def __init__(
@@ -98,6 +108,7 @@ class RobotRuntime:
         *,
         sample_period_s: float = 0.01,
         on_write: WriteObserver | None = None,
+        clock: Clock = MONOTONIC,
     ) -> None:
         self.config = config
         self.name = config.name
@@ -107,22 +118,22 @@ class RobotRuntime:
         self.flags = flags
         self.sample_period_s = sample_period_s
         self.on_write = on_write
+        self.clock = clock
+        # Owned by the job (the loop only reads what is replaced whole):
         self.output: PipelineOutput = pipeline.output
         self.last_record: GatewayStatusRecord | None = None
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._outbox: asyncio.Queue[tuple[RobotStatus, GatewayStatusRecord | None]] | None = None
+        self._last_write = _WriteAttempt(clock.now(), clock.now(), written=False)
         self._change: PipelineOutput | None = None  # a verdict change not yet written
-        self._write_due_s = -math.inf  # time.monotonic() when the next periodic write is due
-        self._write_ended_s = time.monotonic()  # the last write attempt finished then
+        self._write_due_s = -math.inf  # clock time when the next periodic write is due
         self._observed: PipelineOutput | None = None  # output whose latency was observed
         self._write_failing = False
         self._stale_logged: PipelineOutput | None = None  # stale "safe" already logged
-        self._write_slow = False  # set by the watchdog, cleared by the next prompt write
-        self._slow_write_limit_s = SLOW_WRITE_PERIODS * config.write_interval_s
         self._reconnects = 0
-        # OPC-UA source only: the reader's queue and the judge's wake-up of the writer.
-        self._queue: asyncio.Queue[SourceEvent] = asyncio.Queue()
-        self._write_now = asyncio.Event()
+        self._deliver: Deliver = _not_running
+        # Owned by the loop's watchdog:
+        self._write_slow = False
+        self._slow_write_limit_s = SLOW_WRITE_PERIODS * config.write_interval_s
+        self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"robot-{self.name}")
         for counter in (metrics.samples_processed, metrics.samples_lost, metrics.model_updates,
                         metrics.reconnects, metrics.link_outages, metrics.write_failures):
             counter.labels(self.name)  # scraped as 0 before the first event, not missing
@@ -137,19 +148,20 @@ class RobotRuntime:
         return result
 
     async def run(self) -> None:
-        """Run until cancelled; an unexpected error in one part ends the others."""
-        self._loop = asyncio.get_running_loop()
-        self._outbox = asyncio.Queue()
-        self._write_ended_s = time.monotonic()
+        """Run the job and the publisher until cancelled; an unexpected error in one
+        ends the other."""
+        loop = asyncio.get_running_loop()
+        outbox: asyncio.Queue[tuple[RobotStatus, GatewayStatusRecord | None]] = asyncio.Queue()
+
+        def deliver(status: RobotStatus, record: GatewayStatusRecord | None) -> None:
+            loop.call_soon_threadsafe(outbox.put_nowait, (status, record))
+
+        now = self.clock.now()
+        self._last_write = _WriteAttempt(now, now, written=False)
         async with asyncio.TaskGroup() as group:
-            group.create_task(self._publisher(), name=f"publish-{self.name}")
-            group.create_task(self._watch_writes(), name=f"watchdog-{self.name}")
-            if isinstance(self.link.source, AdsSource):
-                group.create_task(self._run_poll_job(), name=f"poll-{self.name}")
-            else:
-                group.create_task(self._read(), name=f"read-{self.name}")
-                group.create_task(self._judge(), name=f"judge-{self.name}")
-                group.create_task(self._write_loop(), name=f"write-{self.name}")
+            group.create_task(self._publisher(outbox), name=f"publish-{self.name}")
+            group.create_task(self._watch_writes(deliver), name=f"watchdog-{self.name}")
+            group.create_task(self._job_task(deliver), name=f"job-{self.name}")
 
     async def finish(self) -> None:
         """Write a last not-safe verdict (OFFLINE) and close the link."""
@@ -158,7 +170,8 @@ class RobotRuntime:
                             samples_lost=self.output.status.samples_lost,
                             model_updates=self.output.status.model_updates)
         try:
-            record = await asyncio.wait_for(self.link.sink.write_final_unsafe(), timeout=2.0)
+            record = await asyncio.wait_for(
+                asyncio.to_thread(self.link.sink.write_final_unsafe), timeout=2.0)
         except (PlcLinkError, TimeoutError) as error:
             _log.error("event=final_write_failed robot=%s error=%r", self.name, str(error))
         else:
@@ -167,110 +180,64 @@ class RobotRuntime:
                       self.name, record.heartbeat)
             await self._publish(dataclasses.replace(final, heartbeat=record.heartbeat), record)
         try:
-            await asyncio.wait_for(self.link.aclose(), timeout=2.0)
+            await asyncio.wait_for(asyncio.to_thread(self.link.close), timeout=2.0)
         except (PlcLinkError, TimeoutError, OSError) as error:
             _log.warning("event=link_close_failed robot=%s error=%r", self.name, str(error))
+        self._thread.shutdown(wait=False)
         self.pipeline.close()
 
-    # -------------------------------------------------- ADS: one job per poll period
-    async def _run_poll_job(self) -> None:
-        """Run :meth:`_poll_judge_write` in the ADS link's worker until cancelled."""
+    def run_job(self, stop: threading.Event, deliver: Deliver) -> None:
+        """Poll, judge and write on schedule until ``stop`` is set (blocks: :meth:`run`
+        runs it in the robot's thread). ``deliver`` gets every status to publish."""
+        self._deliver = deliver
+        schedule = PollSchedule(self.link.source, self.config.poll_interval_s, self.clock)
+        while True:
+            # While polls come the periodic write waits half a poll longer than due,
+            # so a poll that is a little late still goes first and the write follows it.
+            write_at_s = self._write_due_s + (
+                0.0 if schedule.down else self.config.poll_interval_s / 2)
+            if self.clock.wait(stop, min(schedule.next_poll_s, write_at_s)):
+                return
+            changed = False
+            if self.clock.now() >= schedule.next_poll_s:
+                events = schedule.poll()
+                for event in events:
+                    self._note_link_event(event)
+                if events:
+                    changed = self._take(self._handle(events))
+            if changed or self._periodic_write_due():
+                self._write()
+
+    # ------------------------------------------------------------------ the job
+    async def _job_task(self, deliver: Deliver) -> None:
+        """Run :meth:`run_job` in the robot's thread until cancelled."""
         stop = threading.Event()
-        job = asyncio.ensure_future(self.link.ads.in_worker(self._poll_judge_write, stop))
+        job = asyncio.get_running_loop().run_in_executor(self._thread, self.run_job, stop,
+                                                         deliver)
         try:
             await asyncio.shield(job)
         finally:
             stop.set()  # cancelled: the job ends after its current step
             _, pending = await asyncio.wait([job], timeout=_JOB_END_WAIT_S)
             if pending:  # a hung call; finish() still tries its final write behind it
-                _log.error("event=poll_job_stuck robot=%s waited_s=%g", self.name,
-                           _JOB_END_WAIT_S)
+                _log.error("event=job_stuck robot=%s waited_s=%g", self.name, _JOB_END_WAIT_S)
 
-    def _poll_judge_write(self, stop: threading.Event) -> None:
-        """Poll, judge and write on schedule until ``stop`` is set (the link's worker)."""
-        source, ads = self.link.source, self.link.ads
-        assert isinstance(source, AdsSource)  # the ADS job runs for an ADS source only
-        schedule = PollSchedule(self.config.poll_interval_s, ads.seconds_until_retry,
-                                lambda: ads.reconnects)
-        while True:
-            # While polls come the periodic write waits half a poll longer than due,
-            # so a poll that is a little late still goes first and the write follows it.
-            write_at_s = self._write_due_s + (
-                0.0 if schedule.down else self.config.poll_interval_s / 2)
-            if stop.wait(max(0.0, min(schedule.next_poll_s, write_at_s) - time.monotonic())):
-                return
-            changed = False
-            if time.monotonic() >= schedule.next_poll_s:
-                try:
-                    events = schedule.succeeded(source.poll_blocking())
-                except PlcLinkError as error:
-                    events = schedule.failed(error)
-                for event in events:
-                    self._note_link_event(event)
-                if events:
-                    changed = self._take(self._handle(events))
-            if changed or self._periodic_write_due():
-                self._write_blocking()
-
-    def _write_blocking(self) -> None:
+    def _write(self) -> None:
         output = self.output
-        status, started_s = self._status_to_write(output), time.monotonic()
+        status, started_s = self._status_to_write(output), self.clock.now()
         try:
-            record = self.link.sink.write_blocking(status, output.evaluated_seq or 0)
+            record = self.link.sink.write(status, output.evaluated_seq or 0)
         except PlcLinkError as error:
             self._write_failed(error, output)
+            written = False
         else:
-            self._written(output, status, record, started_s)
-        self._write_ended(started_s)
+            self._written(output, status, record)
+            written = True
+        ended_s = self.clock.now()
+        self._last_write = _WriteAttempt(started_s, ended_s, written)
+        # Fixed rate from this write; after a stall start afresh instead of bursting.
+        self._write_due_s = max(started_s + self.config.write_interval_s, ended_s)
 
-    # ------------------------------------------------------------- OPC-UA source
-    async def _read(self) -> None:
-        async for event in self.link.source.batches():
-            self._note_link_event(event)
-            self._queue.put_nowait(event)
-
-    async def _judge(self) -> None:
-        while True:
-            events = [await self._queue.get()]
-            while True:
-                await asyncio.sleep(0)  # let a due write go first
-                while not self._queue.empty():
-                    events.append(self._queue.get_nowait())
-                output = self._handle(events)
-                if self._queue.empty():
-                    break
-                # A slow step (a calibration fit) left a backlog: judge it before
-                # publishing, so no verdict goes out that is older than the PLC's
-                # stale limit (FB_AnomalyGate: nMaxSeqLag) while claiming MONITORING.
-                events = []
-            if self._take(output) or self._periodic_write_due():
-                self._write_now.set()
-
-    async def _write_loop(self) -> None:
-        # While polls come, the judge wakes the writer right after a poll (the phase
-        # follows the polls); the timer then waits half a poll longer, so a poll that is
-        # a little late still goes first. Without polls the timer keeps the exact period.
-        grace_s = 0.0
-        while True:
-            wait_s = self._write_due_s + grace_s - time.monotonic()
-            if wait_s > 0 and not self._write_now.is_set():
-                try:
-                    await asyncio.wait_for(self._write_now.wait(), wait_s)
-                except TimeoutError:
-                    pass
-            grace_s = self.config.poll_interval_s / 2 if self._write_now.is_set() else 0.0
-            self._write_now.clear()
-            output = self.output
-            status, started_s = self._status_to_write(output), time.monotonic()
-            try:
-                record = await self.link.sink.write(status, output.evaluated_seq or 0)
-            except PlcLinkError as error:
-                self._write_failed(error, output)
-            else:
-                self._written(output, status, record, started_s)
-            self._write_ended(started_s)
-
-    # ------------------------------------------------- shared by both (any thread)
     def _note_link_event(self, event: SourceEvent) -> None:
         if isinstance(event, LinkDown):
             self.metrics.link_outages.labels(self.name).inc()
@@ -285,9 +252,9 @@ class RobotRuntime:
 
     def _handle(self, events: list[SourceEvent]) -> PipelineOutput:
         """The pipeline's verdict on ``events`` (not yet taken as the current output)."""
-        started_s = time.monotonic()
+        started_s = self.clock.now()
         output = self.pipeline.handle(events)
-        took_s = time.monotonic() - started_s
+        took_s = self.clock.now() - started_s
         if took_s > self.config.write_interval_s:
             _log.warning("event=slow_step robot=%s events=%d took_ms=%.0f", self.name,
                          len(events), 1000 * took_s)
@@ -312,40 +279,36 @@ class RobotRuntime:
 
     def _periodic_write_due(self) -> bool:
         """The periodic write falls due before the next poll: do it now, after this one."""
-        return self._write_due_s - time.monotonic() <= self.config.poll_interval_s / 2
+        return self._write_due_s - self.clock.now() <= self.config.poll_interval_s / 2
 
     def _status_to_write(self, output: PipelineOutput) -> RobotStatus:
         """What to write for ``output``: its status, but never an old "safe" (a late
         write is logged here, as the write begins)."""
         status = output.status
-        if status.safe_to_proceed and not self._evidence_fresh(output):
+        now = self.clock.now()
+        if status.safe_to_proceed and not self._evidence_fresh(output, now):
             # After a stall (the process was stopped, the thread held up) the newest
             # verdict is old: never repeat an old "safe"; the next judged batch brings it back.
             status = dataclasses.replace(status, safe_to_proceed=False)
             if output is not self._stale_logged:
                 self._stale_logged = output
                 _log.warning("event=stale_verdict robot=%s age_s=%.3f action=write_not_safe",
-                             self.name, time.monotonic() - output.read_monotonic_s
+                             self.name, now - output.read_monotonic_s
                              if output.read_monotonic_s is not None else math.inf)
-        late_s = time.monotonic() - self._write_due_s
+        late_s = now - self._write_due_s
         if self.config.write_interval_s < late_s < math.inf:
             _log.warning("event=write_late robot=%s late_ms=%.0f", self.name, 1000 * late_s)
         return status
 
     def _written(self, output: PipelineOutput, status: RobotStatus,
-                 record: GatewayStatusRecord, started_s: float) -> None:
-        written_s = time.monotonic()
-        if self._write_slow and written_s - started_s <= self._slow_write_limit_s:
-            self._write_slow = False
-            _log.warning("event=write_fast_again robot=%s write_ms=%.0f", self.name,
-                         1000 * (written_s - started_s))
+                 record: GatewayStatusRecord) -> None:
         if self._write_failing:
             self._write_failing = False
             _log.warning("event=write_restored robot=%s heartbeat=%d", self.name,
                          record.heartbeat)
         self.last_record = record
-        self._observe_latency(output, written_s)
-        self._emit(dataclasses.replace(status, heartbeat=record.heartbeat), record)
+        self._observe_latency(output, self.clock.now())
+        self._deliver(dataclasses.replace(status, heartbeat=record.heartbeat), record)
 
     def _write_failed(self, error: PlcLinkError, output: PipelineOutput) -> None:
         self.metrics.write_failures.labels(self.name).inc()
@@ -354,30 +317,19 @@ class RobotRuntime:
             _log.error("event=write_failed robot=%s error=%r", self.name, str(error))
         self._emit_unwritten(output.status)
 
-    def _write_ended(self, started_s: float) -> None:
-        self._write_ended_s = time.monotonic()
-        # Fixed rate from this write; after a stall start afresh instead of bursting.
-        self._write_due_s = max(started_s + self.config.write_interval_s, self._write_ended_s)
-
-    def _emit_unwritten(self, status: RobotStatus) -> None:
+    def _emit_unwritten(self, status: RobotStatus, deliver: Deliver | None = None) -> None:
         """The PLC did not get a verdict: OPC-UA and metrics must not keep showing the last
         one written (possibly "safe"). The heartbeat stays, so it stops rising."""
         heartbeat = self.last_record.heartbeat if self.last_record is not None else 0
-        self._emit(dataclasses.replace(status, safe_to_proceed=False, heartbeat=heartbeat),
-                   None)
+        (deliver or self._deliver)(
+            dataclasses.replace(status, safe_to_proceed=False, heartbeat=heartbeat), None)
 
-    def _emit(self, status: RobotStatus, record: GatewayStatusRecord | None) -> None:
-        """Hand ``status`` to the event loop's publisher (from any thread, in order)."""
-        assert self._loop is not None and self._outbox is not None  # set by run()
-        self._loop.call_soon_threadsafe(self._outbox.put_nowait, (status, record))
-
-    def _evidence_fresh(self, output: PipelineOutput) -> bool:
+    def _evidence_fresh(self, output: PipelineOutput, now: float) -> bool:
         """The samples behind ``output`` were read less than the PLC's stale limit ago
         (FB_AnomalyGate nMaxSeqLag: 50 samples, 0.5 s at 1x)."""
         if output.read_monotonic_s is None:
             return False
-        return time.monotonic() - output.read_monotonic_s <= _MAX_EVIDENCE_SAMPLES * \
-            self.sample_period_s
+        return now - output.read_monotonic_s <= _MAX_EVIDENCE_SAMPLES * self.sample_period_s
 
     def _observe_latency(self, output: PipelineOutput, written_s: float) -> None:
         if (output.newest_seq is not None and output.read_monotonic_s is not None
@@ -402,30 +354,38 @@ class RobotRuntime:
                   status.relative_distance, change.cause_seq, age_ms)
 
     # ------------------------------------------------------------ the event loop
-    async def _publisher(self) -> None:
+    async def _publisher(
+        self, outbox: asyncio.Queue[tuple[RobotStatus, GatewayStatusRecord | None]]
+    ) -> None:
         while True:
-            assert self._outbox is not None  # set by run()
-            status, record = await self._outbox.get()
+            status, record = await outbox.get()
             await self._publish(status, record)
 
-    async def _watch_writes(self) -> None:
+    async def _watch_writes(self, deliver: Deliver) -> None:
         """Publish "not safe" once per stall in which no write finished for
         ``SLOW_WRITE_PERIODS`` write periods (logged once until writes are prompt again)."""
-        reported_s = None  # _write_ended_s of the stall already reported
+        reported = None  # the last write before the stall already reported
         while True:
-            ended_s = self._write_ended_s
-            overdue_s = time.monotonic() - ended_s - self._slow_write_limit_s
+            last = self._last_write
+            started_s, ended_s = last.started_s, last.ended_s
+            if self._write_slow and last is not reported and last.written and \
+                    ended_s - started_s <= self._slow_write_limit_s:
+                self._write_slow = False
+                _log.warning("event=write_fast_again robot=%s write_ms=%.0f", self.name,
+                             1000 * (ended_s - started_s))
+            overdue_s = self.clock.now() - ended_s - self._slow_write_limit_s
             if overdue_s < 0:
-                await asyncio.sleep(-overdue_s)
+                await asyncio.sleep(min(-overdue_s, self.config.write_interval_s)
+                                    if self._write_slow else -overdue_s)
                 continue
-            if ended_s != reported_s:
-                reported_s = ended_s
+            if last is not reported:
+                reported = last
                 if not self._write_slow:
                     self._write_slow = True
                     _log.error("event=write_slow robot=%s limit_ms=%.0f (no write finished for "
                                "the PLC's heartbeat timeout: its gate holds)", self.name,
                                1000 * self._slow_write_limit_s)
-                self._emit_unwritten(self.output.status)
+                self._emit_unwritten(self.output.status, deliver)
             await asyncio.sleep(self.config.write_interval_s)
 
     async def _publish(self, status: RobotStatus, record: GatewayStatusRecord | None) -> None:
@@ -442,3 +402,7 @@ class RobotRuntime:
                 _log.error("event=opcua_publish_failed robot=%s error=%r", self.name, str(error))
         if self.on_write is not None and record is not None:
             self.on_write(self.name, record, status)
+
+
+def _not_running(status: RobotStatus, record: GatewayStatusRecord | None) -> None:
+    raise RuntimeError("the robot's job is not running: nothing to publish to")

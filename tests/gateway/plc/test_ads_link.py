@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import time
 
 import numpy as np
@@ -30,6 +29,7 @@ from gateway.plc.layout import (
     encode_gateway_status,
 )
 from gateway.status import DetectorState, RobotStatus
+from tools.source_events import events_of, next_event
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -43,25 +43,17 @@ def make_link(plc, **kwargs) -> AdsLink:
 
 
 @pytest.fixture
-async def link(fake_plc):
+def link(fake_plc):
     link = make_link(fake_plc)
     yield link
-    await link.aclose()
+    link.close()
 
 
-async def next_batch(events, timeout_s: float = 5.0) -> SampleBatch:
-    async def _next():
-        async for event in events:
-            if isinstance(event, SampleBatch) and len(event):
-                return event
-    return await asyncio.wait_for(_next(), timeout_s)
-
-
-async def test_poll_returns_the_samples_the_plc_wrote(fake_plc, link):
+def test_poll_returns_the_samples_the_plc_wrote(fake_plc, link):
     fake_plc.set_stop(True, 4)
     fake_plc.produce(37)
     source = AdsSource(link)
-    batch = await source.poll()
+    batch = source.poll()
     assert batch.seq.tolist() == list(range(37))
     assert batch.gaps == Gap.START
     expected_nm = fake_plc.torque_for(np.arange(37)).astype(np.float64)
@@ -70,35 +62,35 @@ async def test_poll_returns_the_samples_the_plc_wrote(fake_plc, link):
     assert batch.at_stop is True and batch.stop_id == 4
     fake_plc.set_stop(False, 0)
     fake_plc.produce(5)
-    batch = await source.poll()
+    batch = source.poll()
     assert batch.seq.tolist() == list(range(37, 42)) and batch.gaps == Gap.NONE
     assert batch.at_stop is False and batch.stop_id == 0
 
 
-async def test_overrun_over_ads_counts_exact_losses(fake_plc, link):
+def test_overrun_over_ads_counts_exact_losses(fake_plc, link):
     source = AdsSource(link)
     fake_plc.produce(20)
-    await source.poll()
+    source.poll()
     fake_plc.produce(512 + 77)
-    batch = await source.poll()
+    batch = source.poll()
     assert batch.gaps == Gap.OVERRUN and batch.lost == 77
     assert batch.seq[0] == 20 + 77 and batch.seq[-1] == 20 + 512 + 77 - 1
 
 
-async def test_plc_restart_under_a_live_link_is_a_discontinuity(fake_plc, link):
+def test_plc_restart_under_a_live_link_is_a_discontinuity(fake_plc, link):
     source = AdsSource(link)
     fake_plc.produce(200)
-    await source.poll()
+    source.poll()
     fake_plc.restart()
     fake_plc.produce(30)
-    batch = await source.poll()
+    batch = source.poll()
     assert batch.gaps == Gap.RESTART and batch.seq.tolist() == list(range(30))
 
 
-async def test_sink_writes_one_status_with_a_rising_heartbeat(fake_plc, link):
+def test_sink_writes_one_status_with_a_rising_heartbeat(fake_plc, link):
     sink = AdsSink(link)
-    first = await sink.write(SAFE, evaluated_seq=1234)
-    second = await sink.write(SAFE, evaluated_seq=1239)
+    first = sink.write(SAFE, evaluated_seq=1234)
+    second = sink.write(SAFE, evaluated_seq=1239)
     assert (first.heartbeat, second.heartbeat) == (1, 2)
     on_plc = decode_gateway_status(fake_plc.value(GATEWAY_STATUS))
     assert on_plc == second
@@ -107,128 +99,128 @@ async def test_sink_writes_one_status_with_a_rising_heartbeat(fake_plc, link):
     assert fake_plc.value(GATEWAY_STATUS) == GATEWAY_STATUS_STRUCT.pack(2, 1239, 0, 1, 2, 0.25)
 
 
-async def test_heartbeat_skips_zero_on_wrap(fake_plc, link):
+def test_heartbeat_skips_zero_on_wrap(fake_plc, link):
     sink = AdsSink(link, last_heartbeat=2**32 - 2)
-    written = [(await sink.write(SAFE, evaluated_seq=k)).heartbeat for k in range(3)]
+    written = [(sink.write(SAFE, evaluated_seq=k)).heartbeat for k in range(3)]
     assert written == [2**32 - 1, 1, 2]
     assert decode_gateway_status(fake_plc.value(GATEWAY_STATUS)).heartbeat == 2
 
 
-async def test_only_whitelisted_symbols_can_be_written(fake_plc, link):
-    await link.ensure_connected()
+def test_only_whitelisted_symbols_can_be_written(fake_plc, link):
+    link.connect()
     before = fake_plc.value("GVL_CDPR.bMayProceed")
     with pytest.raises(WriteNotAllowed, match="GVL_CDPR.bMayProceed is not writable"):
-        await link.write_symbol("GVL_CDPR.bMayProceed", b"\x01")
+        link.write_symbol("GVL_CDPR.bMayProceed", b"\x01")
     with pytest.raises(WriteNotAllowed):
-        await link.write_symbol("GVL_CDPR.nSampleCount", bytes(4))
+        link.write_symbol("GVL_CDPR.nSampleCount", bytes(4))
     assert fake_plc.value("GVL_CDPR.bMayProceed") == before
     assert link.connected  # a refused write is not a link failure
 
 
-async def test_final_verdict_is_not_safe(fake_plc, link):
+def test_final_verdict_is_not_safe(fake_plc, link):
     sink = AdsSink(link)
-    await sink.write(SAFE, evaluated_seq=50)
-    final = await sink.write_final_unsafe()
+    sink.write(SAFE, evaluated_seq=50)
+    final = sink.write_final_unsafe()
     assert fake_plc.value(GATEWAY_STATUS) == encode_gateway_status(final)
     on_plc = decode_gateway_status(fake_plc.value(GATEWAY_STATUS))
     assert on_plc.safe_to_proceed is False and on_plc.state == DetectorState.OFFLINE
     assert on_plc.evaluated_seq == 50 and on_plc.heartbeat == 2
 
 
-async def test_wrong_symbol_size_is_refused_at_connect(make_plc, plc_address):
+def test_wrong_symbol_size_is_refused_at_connect(make_plc, plc_address):
     plc = make_plc(plc_address, ring_size=511 * 28).start()
     link = make_link(plc)
     try:
         with pytest.raises(PlcProtocolError, match="aTorqueBuffer: PLC symbol is 14308 bytes"):
-            await link.ensure_connected()
+            link.connect()
         assert not link.connected
     finally:
-        await link.aclose()
+        link.close()
 
 
-async def test_plc_not_in_run_is_reported_and_recovered(fake_plc, link):
+def test_plc_not_in_run_is_reported_and_recovered(fake_plc, link):
     source = AdsSource(link)
     fake_plc.produce(3)
-    await source.poll()
+    source.poll()
     fake_plc.handler.ads_state = constants.ADSSTATE_STOP
     with pytest.raises(PlcNotRunning, match="not RUN"):
-        await source.poll()
+        source.poll()
     assert not link.connected
     fake_plc.handler.ads_state = constants.ADSSTATE_RUN
     fake_plc.produce(2)
-    await asyncio.sleep(link.seconds_until_retry())
-    batch = await source.poll()
+    time.sleep(link.seconds_until_retry())
+    batch = source.poll()
     assert batch.seq.tolist() == [3, 4] and batch.gaps == Gap.NONE
     assert link.reconnects == 1
 
 
-async def test_online_change_recreates_the_session(fake_plc, link):
+def test_online_change_recreates_the_session(fake_plc, link):
     source = AdsSource(link)
     fake_plc.produce(3)
-    await source.poll()
+    source.poll()
     fake_plc.online_change()
     with pytest.raises(PlcProtocolError, match="symbol version changed 1 -> 2"):
-        await source.poll()
-    await asyncio.sleep(link.seconds_until_retry())
+        source.poll()
+    time.sleep(link.seconds_until_retry())
     fake_plc.produce(1)
-    batch = await source.poll()
+    batch = source.poll()
     assert batch.seq.tolist() == [3] and link.reconnects == 1
 
 
-async def test_a_poll_with_new_samples_is_one_ads_request(fake_plc, link):
+def test_a_poll_with_new_samples_is_one_ads_request(fake_plc, link):
     source = AdsSource(link)
     fake_plc.produce(3)
-    await source.poll()
+    source.poll()
     fake_plc.handler.commands.clear()
     fake_plc.produce(5)
-    batch = await source.poll()
+    batch = source.poll()
     # the sum read carries the symbol version; no ReadState while the count advances
     assert batch.seq.tolist() == [3, 4, 5, 6, 7]
     assert dict(fake_plc.handler.commands) == {constants.ADSCOMMAND_READWRITE: 1}
 
 
-async def test_a_poll_without_new_samples_asks_the_ads_state(fake_plc, link):
+def test_a_poll_without_new_samples_asks_the_ads_state(fake_plc, link):
     source = AdsSource(link)
     fake_plc.produce(3)
-    await source.poll()
+    source.poll()
     fake_plc.handler.commands.clear()
-    batch = await source.poll()
+    batch = source.poll()
     assert len(batch) == 0
     assert dict(fake_plc.handler.commands) == {constants.ADSCOMMAND_READWRITE: 1,
                                                constants.ADSCOMMAND_READSTATE: 1}
 
 
-async def test_a_plc_stopping_is_caught_at_the_first_poll_its_count_stands(fake_plc, link):
+def test_a_plc_stopping_is_caught_at_the_first_poll_its_count_stands(fake_plc, link):
     source = AdsSource(link)
     fake_plc.produce(3)
-    await source.poll()
+    source.poll()
     fake_plc.produce(2)  # two more cycles, then the PLC leaves RUN: its count stops
     fake_plc.handler.ads_state = constants.ADSSTATE_STOP
-    batch = await source.poll()
+    batch = source.poll()
     assert batch.seq.tolist() == [3, 4]  # taken while it ran
     with pytest.raises(PlcNotRunning, match="not RUN"):
-        await source.poll()
+        source.poll()
     assert not link.connected
 
 
-async def test_an_online_change_is_caught_by_the_handles_it_invalidates(fake_plc, link):
+def test_an_online_change_is_caught_by_the_handles_it_invalidates(fake_plc, link):
     # TwinCAT's port 851 leaves the symbol version alone on an online change; the
     # polled symbols are read by handle, and a handle it invalidated answers an error.
     source = AdsSource(link)
     fake_plc.produce(3)
-    await source.poll()
+    source.poll()
     fake_plc.invalidate_handles()
     fake_plc.produce(1)
     with pytest.raises(PlcProtocolError, match=r"sum read refused: GVL_CDPR.nSampleCount"):
-        await source.poll()
+        source.poll()
     assert not link.connected
-    await asyncio.sleep(link.seconds_until_retry())
+    time.sleep(link.seconds_until_retry())
     fake_plc.produce(1)
-    batch = await source.poll()  # new session, new handles
+    batch = source.poll()  # new session, new handles
     assert batch.seq.tolist() == [3, 4] and batch.gaps == Gap.NONE
 
 
-async def test_version_outside_the_sum_read_is_read_apart_only_if_required(
+def test_version_outside_the_sum_read_is_read_apart_only_if_required(
         make_plc, plc_address):
     plc = make_plc(plc_address, version_in_sum_read=False).start()
     auto, strict = make_link(plc), make_link(plc, check_symbol_version=True)
@@ -238,52 +230,52 @@ async def test_version_outside_the_sum_read_is_read_apart_only_if_required(
                                          constants.ADSCOMMAND_READ: 1})):
             source = AdsSource(link)
             plc.produce(3)
-            await source.poll()
+            source.poll()
             plc.handler.commands.clear()
             plc.produce(1)
-            assert len(await source.poll()) == 1
+            assert len(source.poll()) == 1
             assert dict(plc.handler.commands) == requests
-            await link.close()
+            link.close()
         source = AdsSource(strict)
-        await source.poll()
+        source.poll()
         plc.online_change()
         plc.produce(1)
         with pytest.raises(PlcProtocolError, match="symbol version changed 1 -> 2"):
-            await source.poll()
+            source.poll()
     finally:
-        await auto.aclose()
-        await strict.aclose()
+        auto.close()
+        strict.close()
 
 
-async def test_symbol_version_is_optional_unless_required(make_plc, plc_address):
+def test_symbol_version_is_optional_unless_required(make_plc, plc_address):
     plc = make_plc(plc_address, serve_symbol_version=False).start()
     plc.produce(2)
     link = make_link(plc)
     try:
-        batch = await AdsSource(link).poll()  # auto: polls without it
+        batch = AdsSource(link).poll()  # auto: polls without it
         assert batch.seq.tolist() == [0, 1]
     finally:
-        await link.aclose()
+        link.close()
     strict = make_link(plc, check_symbol_version=True)
     try:
         with pytest.raises(PlcProtocolError, match="refused"):
-            await strict.ensure_connected()
+            strict.connect()
     finally:
-        await strict.aclose()
+        strict.close()
 
 
-async def test_backoff_refuses_fast_retries_without_touching_the_network(plc_address):
+def test_backoff_refuses_fast_retries_without_touching_the_network(plc_address):
     # Nothing listens at this address: the connect fails, then the backoff holds.
     link = AdsLink(f"{plc_address}.1.1", plc_address, backoff=Backoff(1.0, 2.0, seed=0))
     try:
         with pytest.raises(PlcUnreachable):
-            await link.ensure_connected()
+            link.connect()
         started = time.monotonic()
         with pytest.raises(PlcUnreachable, match="next reconnect in"):
-            await link.ensure_connected()
+            link.connect()
         assert time.monotonic() - started < 0.1
     finally:
-        await link.aclose()
+        link.close()
 
 
 def test_backoff_doubles_to_its_bound_with_jitter():
@@ -296,37 +288,28 @@ def test_backoff_doubles_to_its_bound_with_jitter():
     assert backoff.next_delay_s() <= 0.1
 
 
-async def test_dead_plc_is_unreachable_within_a_second_and_the_stream_resumes(
+def test_dead_plc_is_unreachable_within_a_second_and_the_stream_resumes(
     make_plc, plc_address
 ):
     plc = make_plc(plc_address).start()
     link = make_link(plc)
-    source = AdsSource(link, poll_interval_s=0.02)
-    events = source.batches()
+    events = events_of(AdsSource(link), poll_interval_s=0.02)
     try:
         plc.produce(10)
-        batch = await next_batch(events)
+        batch = next_event(events, SampleBatch)
         assert batch.seq.tolist() == list(range(10))
         plc.stop()
         stopped = time.monotonic()
-        async with asyncio.timeout(5):
-            async for event in events:
-                if isinstance(event, LinkDown):
-                    break
+        down = next_event(events, LinkDown, timeout_s=5)
         assert time.monotonic() - stopped < 1.0
-        assert isinstance(event.error, PlcUnreachable)
+        assert isinstance(down.error, PlcUnreachable)
         # The PLC comes back as a fresh run (counting from 0 again).
         plc = make_plc(plc_address)
         plc.dc_base += 12345
         plc.produce(4)
         plc.start()
-        async with asyncio.timeout(10):
-            async for event in events:
-                if isinstance(event, LinkUp):
-                    break
-        assert event.reconnects == 1
-        batch = await next_batch(events)
+        assert next_event(events, LinkUp).reconnects == 1
+        batch = next_event(events, SampleBatch)
         assert batch.gaps == Gap.RESTART and batch.seq.tolist() == [0, 1, 2, 3]
     finally:
-        await events.aclose()
-        await link.aclose()
+        link.close()

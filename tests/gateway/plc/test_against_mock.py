@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -29,6 +30,7 @@ from gateway.plc import (
 from gateway.plc.opcua_source import TF6100_NAMESPACE_URI, OpcUaSource
 from gateway.recordings import read_recording
 from gateway.status import DetectorState, RobotStatus
+from tools.source_events import collect_batches, events_of, next_event
 
 plc_mock_process = pytest.importorskip("plc_mock.process")
 
@@ -81,28 +83,17 @@ def assert_rows_match(batches: list[SampleBatch], recording) -> np.ndarray:
     return seq
 
 
-async def collect(events, until_s: float) -> list[SampleBatch]:
-    batches = []
-    deadline = time.monotonic() + until_s
-    async for event in events:
-        assert isinstance(event, SampleBatch), f"unexpected {event}"
-        batches.append(event)
-        if time.monotonic() > deadline:
-            return batches
-
-
-async def test_ads_and_opcua_read_every_row_and_the_verdict_reads_back(recording):
+def test_ads_and_opcua_read_every_row_and_the_verdict_reads_back(recording):
     with start(recording, "--opcua-endpoint", OPCUA) as mock:
         link = AdsLink(mock.ams_net_id, mock.ip, mock.ams_port)
         source, sink = AdsSource(link), AdsSink(link)
         ua_source = OpcUaSource(mock.opcua_endpoint, poll_interval_s=0.05)
-        events, ua_events = source.batches(), ua_source.batches()
         try:
             # Both sources at once: the mock serves several clients, as a CX does.
-            async with asyncio.TaskGroup() as group:  # one failing cancels the other
-                ads_task = group.create_task(collect(events, READ_S))
-                ua_task = group.create_task(collect(ua_events, READ_S))
-            batches, ua_batches = ads_task.result(), ua_task.result()
+            with ThreadPoolExecutor(2) as pool:
+                ads_read = pool.submit(collect_batches, events_of(source), READ_S)
+                ua_read = pool.submit(collect_batches, events_of(ua_source), READ_S)
+                batches, ua_batches = ads_read.result(), ua_read.result()
             for got in (batches, ua_batches):
                 seq = assert_rows_match(got, recording)
                 assert len(seq) > 100 * float(SPEED) * READ_S / 2
@@ -113,75 +104,67 @@ async def test_ads_and_opcua_read_every_row_and_the_verdict_reads_back(recording
             seq = np.concatenate([b.seq for b in batches])
             status = RobotStatus(anomaly=True, safe_to_proceed=False, relative_distance=1.75,
                                  state=DetectorState.MONITORING)
-            written = await sink.write(status, evaluated_seq=int(seq[-1]))
+            written = sink.write(status, evaluated_seq=int(seq[-1]))
 
             wrong_namespace = OpcUaSource(mock.opcua_endpoint, namespace_uri="urn:not-a-plc")
             with pytest.raises(PlcProtocolError, match="namespace 'urn:not-a-plc' not served"):
-                await wrong_namespace.poll()
+                wrong_namespace.poll()
             assert not wrong_namespace.connected
+            wrong_namespace.close()
         finally:
-            await events.aclose()
-            await ua_events.aclose()
-            await ua_source.aclose()
-            await link.aclose()
-        # Read back through the mock's other side, its TF6100-style OPC-UA nodes.
-        async with Client(mock.opcua_endpoint) as client:
-            ns = await client.get_namespace_index(TF6100_NAMESPACE_URI)
-            names = ["nHeartbeat", "nEvaluatedSeq", "bAnomaly", "bSafeToProceed", "eState",
-                     "fRelDistance"]
-            nodes = [client.get_node(f"ns={ns};s=GVL_CDPR.stGateway.{n}") for n in names]
-            deadline = time.monotonic() + 5
-            while (values := await client.read_values(nodes))[0] != written.heartbeat:
-                assert time.monotonic() < deadline, f"stGateway never showed the write: {values}"
-                await asyncio.sleep(0.02)
-        assert values == [1, int(seq[-1]), True, False, 2, 1.75]
+            ua_source.close()
+            link.close()
+        asyncio.run(_assert_written_reads_back(mock.opcua_endpoint, written, seq))
 
 
-async def test_killed_mock_is_unreachable_within_a_second_and_reconnect_counts_the_restart(
+async def _assert_written_reads_back(endpoint, written, seq) -> None:
+    # Read back through the mock's other side, its TF6100-style OPC-UA nodes.
+    async with Client(endpoint) as client:
+        ns = await client.get_namespace_index(TF6100_NAMESPACE_URI)
+        names = ["nHeartbeat", "nEvaluatedSeq", "bAnomaly", "bSafeToProceed", "eState",
+                 "fRelDistance"]
+        nodes = [client.get_node(f"ns={ns};s=GVL_CDPR.stGateway.{n}") for n in names]
+        deadline = time.monotonic() + 5
+        while (values := await client.read_values(nodes))[0] != written.heartbeat:
+            assert time.monotonic() < deadline, f"stGateway never showed the write: {values}"
+            await asyncio.sleep(0.02)
+    assert values == [1, int(seq[-1]), True, False, 2, 1.75]
+
+
+def test_killed_mock_is_unreachable_within_a_second_and_reconnect_counts_the_restart(
     recording,
 ):
     mock = start(recording)
     link = AdsLink(mock.ams_net_id, mock.ip, mock.ams_port, backoff=Backoff(0.1, 0.5))
-    events = AdsSource(link).batches()
+    events = events_of(AdsSource(link))
     try:
-        before = await collect(events, 1.0)
+        before = collect_batches(events, 1.0)
         last_seq_before = int(before[-1].seq[-1])
         mock.process.kill()  # SIGKILL: no goodbye on the socket beyond the kernel's
         killed = time.monotonic()
-        async with asyncio.timeout(5):
-            async for event in events:
-                if isinstance(event, LinkDown):
-                    break
+        down = next_event(events, LinkDown, timeout_s=5)
         assert time.monotonic() - killed < 1.0
-        assert isinstance(event.error, PlcUnreachable)
+        assert isinstance(down.error, PlcUnreachable)
         mock.process.wait(5)
 
         mock = start(recording)
-        async with asyncio.timeout(20):
-            async for event in events:
-                if isinstance(event, LinkUp):
-                    break
-        assert event.reconnects == 1
-        async with asyncio.timeout(10):
-            async for event in events:
-                if isinstance(event, SampleBatch) and (len(event) or event.gaps):
-                    break
+        assert next_event(events, LinkUp, timeout_s=20).reconnects == 1
+        batch = next_event(events, SampleBatch)
         # The fresh run counts from 0 again: seen as a restart, never as continuity.
-        assert event.gaps & Gap.RESTART, f"{event.gaps} after restart (last seq {last_seq_before})"
-        assert event.discontinuity
+        assert batch.gaps & Gap.RESTART, f"{batch.gaps} after restart (last seq {last_seq_before})"
+        assert batch.discontinuity
     finally:
-        await events.aclose()
-        await link.aclose()
+        link.close()
         mock.stop()
 
 
-async def test_opcua_source_without_a_server_is_unreachable_and_backs_off():
+def test_opcua_source_without_a_server_is_unreachable_and_backs_off():
     source = OpcUaSource("opc.tcp://127.0.0.78:4878", request_timeout_s=0.5,
                          backoff=Backoff(1.0, 2.0, seed=0))
     started = time.monotonic()
     with pytest.raises(PlcUnreachable, match="connect"):
-        await source.poll()
+        source.poll()
     assert time.monotonic() - started < 2.0
     with pytest.raises(PlcUnreachable, match="next reconnect in"):
-        await source.poll()
-    await source.aclose()
+        source.poll()
+    source.close()

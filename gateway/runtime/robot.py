@@ -169,9 +169,10 @@ class RobotRuntime:
                             samples_processed=self.output.status.samples_processed,
                             samples_lost=self.output.status.samples_lost,
                             model_updates=self.output.status.model_updates)
-        try:
+        loop = asyncio.get_running_loop()
+        try:  # in the robot's thread, behind a job step that may still be running
             record = await asyncio.wait_for(
-                asyncio.to_thread(self.link.sink.write_final_unsafe), timeout=2.0)
+                loop.run_in_executor(self._thread, self.link.sink.write_final_unsafe), 2.0)
         except (PlcLinkError, TimeoutError) as error:
             _log.error("event=final_write_failed robot=%s error=%r", self.name, str(error))
         else:
@@ -180,7 +181,7 @@ class RobotRuntime:
                       self.name, record.heartbeat)
             await self._publish(dataclasses.replace(final, heartbeat=record.heartbeat), record)
         try:
-            await asyncio.wait_for(asyncio.to_thread(self.link.close), timeout=2.0)
+            await asyncio.wait_for(loop.run_in_executor(self._thread, self.link.close), 2.0)
         except (PlcLinkError, TimeoutError, OSError) as error:
             _log.warning("event=link_close_failed robot=%s error=%r", self.name, str(error))
         self._thread.shutdown(wait=False)

@@ -62,18 +62,17 @@ class FbType(StType):
         self.py_class = f"_c_{name}"
 
     def lookup(self, name: str) -> VarDecl | None:
-        t: FbType | None = self
-        while t is not None:
-            found = t.vars.get(name.lower())
-            if found is not None:
-                return found
-            t = t.base
-        return None
+        """The variable ``name`` of this block or the nearest base it EXTENDS."""
+        return self._inherited("vars", name)
 
     def lookup_method(self, name: str) -> Any:
+        """The MethodInfo of ``name`` in this block or the nearest base it EXTENDS."""
+        return self._inherited("methods", name)
+
+    def _inherited(self, table: str, name: str) -> Any:
         t: FbType | None = self
         while t is not None:
-            found = t.methods.get(name.lower())
+            found = getattr(t, table).get(name.lower())
             if found is not None:
                 return found
             t = t.base

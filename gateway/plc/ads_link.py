@@ -292,6 +292,9 @@ class AdsLink:
 
     One AdsLink per PLC per process: the Linux AdsLib router keeps one route
     per AMS Net ID, and closing a second connection would drop the first's.
+
+    ``lock`` (reentrant) is held for every call; hold it to make several calls
+    with no other thread's in between (AdsSource.poll: connect, then read).
     """
 
     def __init__(

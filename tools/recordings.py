@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import re
-import subprocess
-import sys
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -12,11 +11,32 @@ import numpy as np
 __all__ = ["calm_recording", "simulate", "switching_recording"]
 
 
+#: (scenario, hours, seed) -> the recording this process simulated first for them.
+_SIMULATED: dict[tuple[str, float, int], Path] = {}
+
+
 def simulate(path: Path, scenario: str, hours: float, seed: int) -> Path:
-    """``cdpr-plc-mock simulate`` of ``scenario`` into ``path`` (its labels beside it)."""
-    subprocess.run([sys.executable, "-m", "plc_mock", "simulate", "--scenario", scenario,
-                    "--hours", str(hours), "--seed", str(seed), "--out", str(path)],
-                   check=True, capture_output=True, timeout=120)
+    """``cdpr-plc-mock simulate`` of ``scenario`` into ``path`` (its labels beside it).
+
+    The command runs in this process (a new interpreter would spend seconds of CPU
+    importing scipy), and a recording simulated before with the same arguments is
+    copied: the simulator is deterministic for a seed."""
+    from click.testing import CliRunner
+
+    from plc_mock.cli import main
+
+    key = (scenario, float(hours), seed)
+    earlier = _SIMULATED.get(key)
+    if earlier is not None and earlier.is_file() and earlier.with_suffix(".log").is_file():
+        shutil.copyfile(earlier, path)
+        shutil.copyfile(earlier.with_suffix(".log"), path.with_suffix(".log"))
+        return path
+    result = CliRunner().invoke(main, ["simulate", "--scenario", scenario, "--hours", str(hours),
+                                       "--seed", str(seed), "--out", str(path)])
+    if result.exit_code != 0:
+        raise RuntimeError(f"cdpr-plc-mock simulate {scenario} failed ({result.exit_code}):\n"
+                           f"{result.output}") from result.exception
+    _SIMULATED[key] = path
     return path
 
 

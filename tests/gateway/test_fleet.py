@@ -23,6 +23,7 @@ import pytest
 
 from tools.fleet import Fleet
 from tools.plc_watcher import read_gateway_status
+from tools.recordings import simulate
 
 pytestmark = pytest.mark.slow  # real time against subprocesses and servers
 
@@ -43,8 +44,11 @@ def _look(plc: pyads.Connection) -> tuple[int, tuple]:
 @pytest.fixture(scope="module")
 def fleet_run(tmp_path_factory):
     folder = tmp_path_factory.mktemp("fleet")
-    fleet = Fleet(MOCK_IPS, folder, GATEWAY_IP, folder / "models", scenario="calm",
-                  hours=0.1, calibration_s=4.0)
+    # One calm recording (simulated once) replayed by every mock: a mock given --scenario
+    # would spend seconds of CPU importing the simulator's scipy, four at once.
+    recording = simulate(folder / "calm.csv", "calm", 0.1, 1)
+    fleet = Fleet(MOCK_IPS, folder, GATEWAY_IP, folder / "models", recording=recording,
+                  calibration_s=4.0)
     plcs = []
     with fleet:
         for ip in MOCK_IPS:

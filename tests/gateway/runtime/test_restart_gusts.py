@@ -44,6 +44,9 @@ RATE = 100.0
 # The fan spins up over its first second, so a gust is due to be flagged within 2 s of
 # switch-on (as in the other loop tests); from then to switch-off no verdict may be safe.
 FLAG_WITHIN_S = 2.0
+# The watcher reads the PLC every 20 ms (6 PLC samples at 3x): the gusts and the windows
+# checked last seconds, and a finer poll costs the mock and this process CPU they share.
+WATCH_PERIOD_S = 0.02
 
 
 def write_gust_recording(folder: Path, name: str, gusts: list[FanInterval], duration_s: float,
@@ -75,7 +78,7 @@ def replay(recording: Path, ip: str, gateway: GatewayProcess) -> list[PlcView]:
     gateway.wait_for_line("event=robot_start", timeout_s=60)
     with start_mock(["--recording", str(recording), "--speed", str(SPEED), "--ip", ip,
                      "--linger", "1"], timeout_s=120) as mock:
-        with PlcWatcher(mock.ams_net_id, mock.ip) as watcher:
+        with PlcWatcher(mock.ams_net_id, mock.ip, WATCH_PERIOD_S) as watcher:
             mock.process.wait()
         return list(watcher.views)
 
@@ -210,7 +213,7 @@ def test_a_recalibrate_sent_in_a_gust_never_leads_to_a_gust_read_as_safe(
     endpoint = f"opc.tcp://{ip}:{opcua_port}/cdpr-gateway"
     with start_mock(["--recording", str(recording), "--speed", str(SPEED), "--ip", ip,
                      "--linger", "1"], timeout_s=120) as mock:
-        with PlcWatcher(mock.ams_net_id, mock.ip) as watcher:
+        with PlcWatcher(mock.ams_net_id, mock.ip, WATCH_PERIOD_S) as watcher:
             calibrated = watcher.wait_for(lambda v: v.state == 2, 60, "monitoring")
             assert plc_s(calibrated) < CALL_GUST.start_s, "monitoring began too late"
             watcher.wait_for(lambda v: plc_s(v) >= CALL_GUST.start_s + 3.0, 60,

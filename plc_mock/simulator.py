@@ -60,9 +60,10 @@ from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy import signal
 
 if TYPE_CHECKING:
+    from types import ModuleType
+
     from plc_mock.scenarios import Scenario
 
 __all__ = [
@@ -572,6 +573,15 @@ def _wind_directions(parameters: CdprParameters) -> tuple[np.ndarray, np.ndarray
 # ---------------------------------------------------------------- filters
 
 
+def _scipy_signal() -> ModuleType:
+    """scipy.signal, imported when a simulation first filters: the import costs ~2 s of
+    CPU, and a process that only looks up scenarios or families (a CLI checking its
+    arguments, a mock serving a recording) needs none of it."""
+    from scipy import signal
+
+    return signal
+
+
 class _Filter:
     """An IIR filter (b, a) applied chunk after chunk with carried state."""
 
@@ -581,14 +591,14 @@ class _Filter:
         self.state = np.zeros((order, channels)) if channels > 1 else np.zeros(order)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        y, self.state = signal.lfilter(self.b, self.a, x, axis=0, zi=self.state)
+        y, self.state = _scipy_signal().lfilter(self.b, self.a, x, axis=0, zi=self.state)
         return y
 
     def unit_variance_gain(self) -> float:
         """Gain that gives a unit-variance output for unit white input."""
         impulse = np.zeros(20000)
         impulse[0] = 1.0
-        h = signal.lfilter(self.b, self.a, impulse)
+        h = _scipy_signal().lfilter(self.b, self.a, impulse)
         return 1.0 / math.sqrt(float(np.sum(h * h)))
 
 
@@ -602,6 +612,7 @@ def _sway_mode(frequency_hz: float, damping: float, sample_rate_hz: float) -> tu
     """Discrete w0^2 / (s^2 + 2 zeta w0 s + w0^2) (bilinear, pre-warped at w0), unity DC gain."""
     # Pre-warp so the discrete resonance sits exactly at frequency_hz.
     w0 = 2.0 * sample_rate_hz * math.tan(math.pi * frequency_hz / sample_rate_hz)
+    signal = _scipy_signal()
     z, p, k = signal.bilinear_zpk([], np.roots([1.0, 2.0 * damping * w0, w0 * w0]), w0 * w0,
                                   sample_rate_hz)
     b, a = signal.zpk2tf(z, p, k)
@@ -617,13 +628,13 @@ class _SosFilter:
         self.state = np.zeros((self.sos.shape[0], 2, channels))
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        y, self.state = signal.sosfilt(self.sos, x, axis=0, zi=self.state)
+        y, self.state = _scipy_signal().sosfilt(self.sos, x, axis=0, zi=self.state)
         return y
 
     def unit_variance_gain(self) -> float:
         impulse = np.zeros(200_000)
         impulse[0] = 1.0
-        h = signal.sosfilt(self.sos, impulse)
+        h = _scipy_signal().sosfilt(self.sos, impulse)
         return 1.0 / math.sqrt(float(np.sum(h * h)))
 
 
@@ -742,7 +753,7 @@ def iter_chunks(
     amplitudes, omegas, phases = _drift_sinusoids(p, rng_drift)
     drift_start = np.sum(amplitudes * np.sin(phases), axis=1)
 
-    turbulence_b, turbulence_a = signal.butter(2, p.turbulence_cutoff_hz, fs=fs)
+    turbulence_b, turbulence_a = _scipy_signal().butter(2, p.turbulence_cutoff_hz, fs=fs)
     turbulence = _Filter(turbulence_b, turbulence_a, channels=2)
     turbulence_gain = turbulence.unit_variance_gain()
     sway_along = _Filter(*_sway_mode(p.sway_frequency_hz[0], p.sway_damping_ratio, fs))
@@ -768,8 +779,8 @@ def iter_chunks(
              else None)
     ambient = None
     if p.ambient_sway.force_n > 0:
-        ambient = _SosFilter(signal.butter(2, p.ambient_sway.band_hz, btype="bandpass", fs=fs,
-                                           output="sos"), channels=2)
+        ambient = _SosFilter(_scipy_signal().butter(2, p.ambient_sway.band_hz, btype="bandpass",
+                                                    fs=fs, output="sos"), channels=2)
         ambient_gain = ambient.unit_variance_gain()
 
     for start in range(0, total, chunk_samples):

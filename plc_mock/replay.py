@@ -117,6 +117,10 @@ def chunks_of_scenario(name: str, seed: int, hours: float | None,
     from plc_mock.simulator import iter_chunks
 
     run = get_scenario(name).build(seed=seed, hours=hours)
+    # The simulator imports scipy.signal when it first filters, here in the feed thread;
+    # that import would hold the interpreter for seconds while the PLC cycle runs. Now,
+    # before serving, it costs only start-up time.
+    import scipy.signal  # noqa: F401
 
     def make_chunks() -> Iterator[np.ndarray]:
         for chunk in iter_chunks(run.schedule, run.duration_s, seed=seed,

@@ -192,7 +192,7 @@ def test_while_the_source_is_down_the_writes_keep_their_period_and_never_say_saf
     down = (12.0, 15.0)
     with caplog.at_level(logging.WARNING, logger="gateway.runtime"):
         run = Run(calm, 20.0, tmp_path, down=down)
-    assert [t for t, _ in run.writes(down[0] - 1, down[0]) if not _.safe_to_proceed] == []
+    assert all(r.safe_to_proceed for _, r in run.writes(down[0] - 1, down[0]))  # safe before
     during = run.writes(down[0], down[1])
     np.testing.assert_allclose(np.diff([t for t, _ in during]), WRITE_S, atol=1e-9)
     # the last samples read get older: never a "safe" on samples older than the PLC allows

@@ -1,7 +1,7 @@
 """An independent pyads client of what reaches the PLC (GVL_CDPR and GVL_IO symbols).
 
 - :class:`PlcWatcher` samples the PLC every few ms in a thread, as :class:`PlcView` s;
-- :func:`press_reset`, :func:`proceed_after_reset`: the operator's reset button;
+- :meth:`PlcWatcher.press_reset`, :func:`proceed_after_reset`: the operator's reset button;
 - :func:`read_gateway_status`: one read of ``stGateway``, its raw fields;
 - :func:`lag_samples`: how far the verdict trails the newest sample.
 
@@ -13,6 +13,8 @@ of ``gateway`` is used.
 
 from __future__ import annotations
 
+import queue
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -24,7 +26,7 @@ from tools.background import BackgroundThread
 from tools.waiting import wait_for_item
 
 __all__ = ["CALIBRATING", "FAULT", "MONITORING", "OFFLINE", "UPDATING", "PlcView", "PlcWatcher",
-           "lag_samples", "press_reset", "proceed_after_reset", "read_gateway_status"]
+           "lag_samples", "proceed_after_reset", "read_gateway_status"]
 
 OFFLINE, CALIBRATING, MONITORING, UPDATING, FAULT = range(5)  # E_DetectorState
 
@@ -76,7 +78,7 @@ class PlcWatcher(BackgroundThread):
         self.errors = 0
         self.error_times: list[float] = []  # when this client's own reads failed
         super().__init__("plc-watcher")
-        self._plc: pyads.Connection | None = None
+        self._resets: queue.SimpleQueue[threading.Event] = queue.SimpleQueue()
 
     def _connect(self) -> pyads.Connection:
         plc = pyads.Connection(self.ams_net_id, 851, self.ip)
@@ -99,6 +101,12 @@ class PlcWatcher(BackgroundThread):
                 if plc is None:
                     plc = self._connect()
                 self.views.append(self.look(plc))
+                while not self._resets.empty():
+                    pressed = self._resets.get()
+                    plc.write_by_name("GVL_IO.bReset", True, pyads.PLCTYPE_BOOL)
+                    time.sleep(0.05)
+                    plc.write_by_name("GVL_IO.bReset", False, pyads.PLCTYPE_BOOL)
+                    pressed.set()
             except (pyads.ADSError, OSError, RuntimeError):
                 self.errors += 1
                 self.error_times.append(time.monotonic())
@@ -117,6 +125,16 @@ class PlcWatcher(BackgroundThread):
             except (pyads.ADSError, OSError, RuntimeError):
                 pass
 
+    def press_reset(self, timeout_s: float = 10.0) -> None:
+        """The operator's reset button (GVL_IO.bReset rising edge, held 50 ms), as an HMI
+        would press it, on this watcher's own connection: a second connection of this
+        process would delete the AdsLib route to the PLC when it closes (pyads on Linux),
+        under this one's reads."""
+        pressed = threading.Event()
+        self._resets.put(pressed)
+        if not pressed.wait(timeout_s):
+            raise AssertionError(f"reset not pressed within {timeout_s} s (PLC unreachable?)")
+
     def latest(self) -> PlcView | None:
         return self.views[-1] if self.views else None
 
@@ -130,19 +148,7 @@ class PlcWatcher(BackgroundThread):
                              timeout_s, what)
 
 
-def press_reset(ams_net_id: str, ip: str) -> None:
-    """The operator's reset button (GVL_IO.bReset rising edge), as an HMI would press it."""
-    plc = pyads.Connection(ams_net_id, 851, ip)
-    plc.open()
-    try:
-        plc.write_by_name("GVL_IO.bReset", True, pyads.PLCTYPE_BOOL)
-        time.sleep(0.05)
-        plc.write_by_name("GVL_IO.bReset", False, pyads.PLCTYPE_BOOL)
-    finally:
-        plc.close()
-
-
-def proceed_after_reset(plc: PlcWatcher, ams_net_id: str, ip: str, timeout_s: float) -> PlcView:
+def proceed_after_reset(plc: PlcWatcher, timeout_s: float) -> PlcView:
     """Wait for a safe verdict, press reset if a fault latched (start-up stalls on a loaded
     machine can trip the 300 ms heartbeat), and wait for bMayProceed."""
     deadline = time.monotonic() + timeout_s
@@ -152,6 +158,6 @@ def proceed_after_reset(plc: PlcWatcher, ams_net_id: str, ip: str, timeout_s: fl
         if view.may_proceed:
             return view
         if view.reason >= 10:
-            press_reset(ams_net_id, ip)
+            plc.press_reset()
         assert time.monotonic() < deadline, f"no bMayProceed: {view}"
         time.sleep(0.3)

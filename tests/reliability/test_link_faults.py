@@ -29,7 +29,7 @@ from plc_mock.process import start_mock
 from tools.fault_proxy import FaultProxy
 from tools.gateway_process import GatewayProcess, opcua_endpoint_of, write_gateway_config
 from tools.opcua_flags import FlagPoller
-from tools.plc_watcher import PlcWatcher, press_reset, proceed_after_reset
+from tools.plc_watcher import PlcWatcher, proceed_after_reset
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 FAULT_S = 2.0
@@ -70,7 +70,7 @@ def link_run(calm, tmp_path_factory, next_ip) -> LinkRun:
             GatewayProcess("--config", str(config)) as gateway, \
             PlcWatcher(mock.ams_net_id, mock_ip) as plc, \
             FlagPoller(opcua_endpoint_of(config)) as flags:
-        proceed_after_reset(plc, mock.ams_net_id, mock_ip, 90)
+        proceed_after_reset(plc, 90)
         for fault in FAULTS:
             record = FaultRecord()
             run.faults[fault] = record
@@ -101,7 +101,7 @@ def link_run(calm, tmp_path_factory, next_ip) -> LinkRun:
             record.recovered_after_s = fresh.wall_s - healed_s
             safe = plc.wait_for(lambda v: v.safe, 20, f"safe after {fault}", after_s=fresh.wall_s)
             record.first_safe_seq = safe.evaluated_seq
-            press_reset(mock.ams_net_id, mock_ip)
+            plc.press_reset()
             try:
                 plc.wait_for(lambda v: v.may_proceed, 10, f"proceed after {fault}",
                              after_s=time.monotonic())

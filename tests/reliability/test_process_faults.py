@@ -32,7 +32,7 @@ import pytest
 from plc_mock.process import start_mock
 from tools.gateway_process import GatewayProcess, opcua_endpoint_of, write_gateway_config
 from tools.opcua_flags import FlagPoller
-from tools.plc_watcher import CALIBRATING, PlcView, PlcWatcher, press_reset, proceed_after_reset
+from tools.plc_watcher import CALIBRATING, PlcView, PlcWatcher, proceed_after_reset
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(180)]
 HEARTBEAT_LOST = 10
@@ -89,7 +89,7 @@ def scenario(calm, tmp_path_factory, next_ip) -> Scenario:
         try:
             with PlcWatcher(mock.ams_net_id, ip) as plc, \
                     FlagPoller(opcua_endpoint_of(config)) as flags:
-                proceed_after_reset(plc, mock.ams_net_id, ip, 60)
+                proceed_after_reset(plc, 60)
                 flags.wait_for(lambda f: f["SafeToProceed"], 5, "OPC-UA safe before the fault")
 
                 # ---- 2. PLC killed, restarted
@@ -113,7 +113,7 @@ def scenario(calm, tmp_path_factory, next_ip) -> Scenario:
                 result.ready_to_safe_s = safe.wall_s - ready_s
                 result.restart_safe = safe
                 result.restart_views = [v for v in plc.since(ready_s) if v.wall_s <= safe.wall_s]
-                proceed_after_reset(plc, mock.ams_net_id, ip, 30)
+                proceed_after_reset(plc, 30)
 
                 # ---- 3./4. gateway frozen longer than the ring
                 time.sleep(1.0)  # some MONITORING flags to pair with
@@ -134,7 +134,7 @@ def scenario(calm, tmp_path_factory, next_ip) -> Scenario:
                 time.sleep(1.5)
                 result.after_freeze_views = plc.since(resumed_s)
                 result.after_freeze = _paired(plc, flags, resumed_s)
-                press_reset(mock.ams_net_id, ip)
+                plc.press_reset()
                 try:
                     plc.wait_for(lambda v: v.may_proceed, 10, "bMayProceed after the reset",
                                  after_s=time.monotonic())

@@ -117,7 +117,7 @@ def run(duration_s: float = 3600.0, interval_s: float = 60.0, ip: str = "127.0.0
                 start_mock(["--recording", str(recording), "--ip", ip, "--loop"]) as mock, \
                 PlcWatcher(mock.ams_net_id, ip, period_s=0.01) as plc, \
                 FlagPoller(opcua_endpoint_of(config), period_s=1.0) as flags:
-            proceed_after_reset(plc, mock.ams_net_id, ip, 120)
+            proceed_after_reset(plc, 120)
             started_s = time.monotonic()
             lost_at_start = flags.samples[-1][1]["SamplesLost"] if flags.samples else 0
             mock_pid = mock.process.pid

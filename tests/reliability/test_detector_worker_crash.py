@@ -59,7 +59,7 @@ def test_fit_worker_killed_idle_and_mid_fit(calm, tmp_path, next_ip) -> None:
                 os.kill(pid, signal.SIGKILL)
             gateway.wait_for_line("event=calibration_worker_failed .*action=fit_in_process", 30)
             gateway.wait_for_line("event=calibrated robot=cdpr1", 30)
-            safe = proceed_after_reset(plc, mock.ams_net_id, ip, 40)
+            safe = proceed_after_reset(plc, 40)
             calibrated_after_seq = int(fit_line.split("last_seq=")[1].split()[0])
             written = [v for v in plc.views if v.heartbeat != 0 and v.wall_s <= safe.wall_s]
             assert any(v.state == CALIBRATING for v in written)

@@ -49,7 +49,7 @@ def test_an_opcua_flood_does_not_trip_the_plc_gate(calm, tmp_path) -> None:
         server_pid = int(serving.rsplit("pid=", 1)[1].split()[0])
         with start_mock(["--recording", str(calm), "--ip", ip, "--loop"]) as mock, \
                 PlcWatcher(mock.ams_net_id, ip) as plc:
-            proceed_after_reset(plc, mock.ams_net_id, ip, 90)
+            proceed_after_reset(plc, 90)
             mark = len(gateway.lines)
             server_cpu_before = cpu_s(server_pid)
             flood_started_s = time.monotonic()

@@ -158,9 +158,10 @@ class RobotRuntime:
 
         now = self.clock.now()
         self._last_write = _WriteAttempt(now, now, written=False)
+        self._deliver = deliver  # the watchdog may publish before the job has started
         async with asyncio.TaskGroup() as group:
             group.create_task(self._publisher(outbox), name=f"publish-{self.name}")
-            group.create_task(self._watch_writes(deliver), name=f"watchdog-{self.name}")
+            group.create_task(self._watch_writes(), name=f"watchdog-{self.name}")
             group.create_task(self._job_task(deliver), name=f"job-{self.name}")
 
     async def finish(self) -> None:
@@ -318,12 +319,12 @@ class RobotRuntime:
             _log.error("event=write_failed robot=%s error=%r", self.name, str(error))
         self._emit_unwritten(output.status)
 
-    def _emit_unwritten(self, status: RobotStatus, deliver: Deliver | None = None) -> None:
+    def _emit_unwritten(self, status: RobotStatus) -> None:
         """The PLC did not get a verdict: OPC-UA and metrics must not keep showing the last
         one written (possibly "safe"). The heartbeat stays, so it stops rising."""
         heartbeat = self.last_record.heartbeat if self.last_record is not None else 0
-        (deliver or self._deliver)(
-            dataclasses.replace(status, safe_to_proceed=False, heartbeat=heartbeat), None)
+        self._deliver(dataclasses.replace(status, safe_to_proceed=False, heartbeat=heartbeat),
+                      None)
 
     def _evidence_fresh(self, output: PipelineOutput, now: float) -> bool:
         """The samples behind ``output`` were read less than the PLC's stale limit ago
@@ -362,7 +363,7 @@ class RobotRuntime:
             status, record = await outbox.get()
             await self._publish(status, record)
 
-    async def _watch_writes(self, deliver: Deliver) -> None:
+    async def _watch_writes(self) -> None:
         """Publish "not safe" once per stall in which no write finished for
         ``SLOW_WRITE_PERIODS`` write periods (logged once until writes are prompt again)."""
         reported = None  # the last write before the stall already reported
@@ -386,7 +387,7 @@ class RobotRuntime:
                     _log.error("event=write_slow robot=%s limit_ms=%.0f (no write finished for "
                                "the PLC's heartbeat timeout: its gate holds)", self.name,
                                1000 * self._slow_write_limit_s)
-                self._emit_unwritten(self.output.status, deliver)
+                self._emit_unwritten(self.output.status)
             await asyncio.sleep(self.config.write_interval_s)
 
     async def _publish(self, status: RobotStatus, record: GatewayStatusRecord | None) -> None:

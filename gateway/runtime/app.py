@@ -167,7 +167,10 @@ async def run_gateway(
     finally:
         await flags.stop()
         metrics.close()
-        fit_pool.shutdown(wait=False, cancel_futures=True)
+        # Wait for the worker (at most the fit or warm-up it is running): an exit with
+        # the pool's manager thread still closing races CPython's exit hook, which then
+        # prints a traceback (EBADF on its wake-up pipe) after a clean shutdown.
+        fit_pool.shutdown(wait=True, cancel_futures=True)
         for signum in (signal.SIGTERM, signal.SIGINT):
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
                 loop.remove_signal_handler(signum)

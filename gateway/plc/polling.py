@@ -47,11 +47,13 @@ class Source(Protocol):
 class PollSchedule:
     """When to poll ``source`` next, and the events a poll's outcome means."""
 
-    def __init__(self, source: Source, poll_interval_s: float, clock: Clock = MONOTONIC) -> None:
+    def __init__(self, source: Source, poll_interval_s: float, clock: Clock = MONOTONIC, *,
+                 phase_s: float = 0.0) -> None:
+        """The first poll is ``phase_s`` from now, then one every ``poll_interval_s``."""
         self.source = source
         self.poll_interval_s = poll_interval_s
         self.clock = clock
-        self.next_poll_s = clock.now()
+        self.next_poll_s = clock.now() + phase_s
         self.down = False
 
     def poll(self) -> list[SourceEvent]:

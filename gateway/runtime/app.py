@@ -131,19 +131,23 @@ async def run_gateway(
             raise GatewayStartError(f"OPC-UA server {config.opcua.endpoint}: {error}") from error
         _log.info("event=opcua_serving endpoint=%s insecure_read=%s pid=%s",
                   config.opcua.endpoint, config.opcua.allow_insecure_read, flags.pid)
-        for robot in config.robots:
+        for index, robot in enumerate(config.robots):
             robot = scaled_robot(robot, speed)
             pipeline = RobotPipeline(robot.name, params, fit_pool, config.models.directory)
             loaded = pipeline.load_models()
+            # Robot i polls i/N of a poll interval after robot 0: the robots' judging steps
+            # take turns for the interpreter lock instead of all queueing at one instant.
             runtime = RobotRuntime(robot, pipeline, robot_link(robot), metrics, flags,
                                    sample_period_s=PLC_SAMPLE_PERIOD_S / speed,
-                                   on_write=on_write)
+                                   on_write=on_write,
+                                   poll_phase_s=index / len(config.robots)
+                                   * robot.poll_interval_s)
             robots.append(runtime)
             by_name[robot.name] = runtime
             _log.info("event=robot_start robot=%s source=%s plc=%s ams=%s:%d poll_s=%g "
-                      "write_s=%g models_loaded=%s", robot.name, robot.source, robot.ip,
-                      robot.ams_net_id, robot.ams_port, robot.poll_interval_s,
-                      robot.write_interval_s, loaded or "none")
+                      "poll_phase_s=%g write_s=%g models_loaded=%s", robot.name, robot.source,
+                      robot.ip, robot.ams_net_id, robot.ams_port, robot.poll_interval_s,
+                      runtime.poll_phase_s, robot.write_interval_s, loaded or "none")
         # Everything built so far (detectors, the PLC links) lives as long as the process:
         # keep it out of the garbage collector's scans, which would otherwise pause the
         # loop now and then.

@@ -109,6 +109,7 @@ class RobotRuntime:
         sample_period_s: float = 0.01,
         on_write: WriteObserver | None = None,
         clock: Clock = MONOTONIC,
+        poll_phase_s: float = 0.0,
     ) -> None:
         self.config = config
         self.name = config.name
@@ -119,6 +120,7 @@ class RobotRuntime:
         self.sample_period_s = sample_period_s
         self.on_write = on_write
         self.clock = clock
+        self.poll_phase_s = poll_phase_s  # first poll this long after the job starts
         # Owned by the job (the loop only reads what is replaced whole):
         self.output: PipelineOutput = pipeline.output
         self.last_record: GatewayStatusRecord | None = None
@@ -192,7 +194,8 @@ class RobotRuntime:
         """Poll, judge and write on schedule until ``stop`` is set (blocks: :meth:`run`
         runs it in the robot's thread). ``deliver`` gets every status to publish."""
         self._deliver = deliver
-        schedule = PollSchedule(self.link.source, self.config.poll_interval_s, self.clock)
+        schedule = PollSchedule(self.link.source, self.config.poll_interval_s, self.clock,
+                                phase_s=self.poll_phase_s)
         while True:
             # While polls come the periodic write waits half a poll longer than due,
             # so a poll that is a little late still goes first and the write follows it.

@@ -16,6 +16,7 @@ the same fleet at 1..30 robots).
 
 from __future__ import annotations
 
+import re
 import time
 
 import pyads
@@ -101,6 +102,19 @@ def test_every_robots_verdict_reaches_its_own_plc(fleet_run):
         assert hb - hb0 >= 8 * seconds, (robot, hb0, hb, seconds)
         assert state == MONITORING and safe == 1 and anomaly == 0, (robot, state, safe)
         assert 0 <= count - 1 - seq <= MAX_SEQ_LAG, (robot, count, seq)
+
+
+def test_the_robots_poll_on_phases_spread_over_one_poll_interval(fleet_run):
+    robots = fleet_run["fleet"].robots
+    phases = {}
+    for line in fleet_run["log"].splitlines():
+        if match := re.search(r"event=robot_start robot=(\S+) .*poll_s=(\S+) poll_phase_s=(\S+)",
+                              line):
+            phases[match[1]] = (float(match[2]), float(match[3]))
+    assert sorted(phases) == sorted(robots), fleet_run["log"][-3000:]
+    for i, robot in enumerate(robots):
+        poll_s, phase_s = phases[robot]
+        assert phase_s == pytest.approx(i / len(robots) * poll_s), (robot, phases)
 
 
 def test_sigterm_leaves_every_plc_not_safe(fleet_run):

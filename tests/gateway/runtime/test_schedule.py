@@ -118,7 +118,7 @@ class Run:
 
     def __init__(self, torque: np.ndarray, end_s: float, tmp_path, *,
                  down=(math.inf, math.inf), failing=(math.inf, math.inf),
-                 slow_step_at_s: float | None = None) -> None:
+                 slow_step_at_s: float | None = None, poll_phase_s: float = 0.0) -> None:
         self.clock = SimClock(end_s)
         self.source = ReplaySource(self.clock, torque, down)
         self.sink = RecordingSink(self.clock, failing)
@@ -138,7 +138,8 @@ class Run:
         config = RobotConfig(name="cdpr1", poll_interval_s=POLL_S, write_interval_s=WRITE_S)
         link = RobotLink("cdpr1", self.source, self.sink, ads=None)  # type: ignore[arg-type]
         self.runtime = RobotRuntime(config, pipeline, link, GatewayMetrics(),
-                                    sample_period_s=SAMPLE_S, clock=self.clock)
+                                    sample_period_s=SAMPLE_S, clock=self.clock,
+                                    poll_phase_s=poll_phase_s)
         self.delivered: list[tuple[float, RobotStatus, GatewayStatusRecord | None]] = []
         self.runtime.run_job(threading.Event(), lambda status, record: self.delivered.append(
             (self.clock.now(), status, record)))
@@ -171,6 +172,21 @@ def test_writes_follow_the_polls_at_the_exact_write_period(calm, tmp_path):
     safe = [r.safe_to_proceed for _, r in run.sink.written]
     assert not safe[0] and safe[-1]
     assert [record for _, _, record in run.delivered] == [r for _, r in run.sink.written]
+
+
+def test_a_phased_robot_polls_on_its_own_phase_and_its_writes_ride_on_those_polls(
+        calm, tmp_path):
+    phase_s = 3 / 4 * POLL_S  # robot 3 of a fleet of 4
+    run = Run(calm, 20.0, tmp_path, poll_phase_s=phase_s)
+    polls = np.array(run.source.polls)
+    np.testing.assert_allclose(polls, phase_s + POLL_S * np.arange(len(polls)), atol=1e-9)
+    # the first write goes at once (the PLC hears of the gateway without waiting for a
+    # poll); from the first poll on, every write shares a poll's wake-up, a period apart
+    assert run.sink.written[0][0] == 0.0
+    later = np.array([t for t, _ in run.writes(phase_s)])
+    assert set(later) <= set(run.source.polls)
+    assert np.diff(later).max() == pytest.approx(WRITE_S)
+    assert run.sink.written[-1][1].safe_to_proceed
 
 
 def test_a_gust_is_written_at_the_poll_that_judged_it(gust_recording, tmp_path):

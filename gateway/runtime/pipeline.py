@@ -357,13 +357,15 @@ class RobotPipeline:
         return self._output
 
     def close(self) -> None:
-        """Forget pending fits (running ones finish in their worker, unused)."""
+        """Forget pending fits (running ones finish in their worker, unused); waits for
+        a replacement worker's pool to shut down (an exit while it is still closing
+        races CPython's exit hook, which then prints a traceback)."""
         for stop in self.stops.values():
             self._cancel_refit(stop)
             self._cancel_calibration(stop)
             self._cancel_recalibration_fit(stop)
         if self._own_pool is not None:
-            self._own_pool.shutdown(wait=False, cancel_futures=True)
+            self._own_pool.shutdown(wait=True, cancel_futures=True)
 
     def _submit(self, fn, *args) -> Future:
         """``fit_pool.submit``; if the worker died (killed, out of memory) the pool is

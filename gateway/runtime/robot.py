@@ -187,8 +187,11 @@ class RobotRuntime:
             await asyncio.wait_for(loop.run_in_executor(self._thread, self.link.close), 2.0)
         except (PlcLinkError, TimeoutError, OSError) as error:
             _log.warning("event=link_close_failed robot=%s error=%r", self.name, str(error))
+        # Last in the robot's thread: closing waits for a fit still running in a
+        # replacement worker, which must not hold up the loop (the other robots'
+        # final writes); the interpreter joins that thread before it exits.
+        self._thread.submit(self.pipeline.close)
         self._thread.shutdown(wait=False)
-        self.pipeline.close()
 
     def run_job(self, stop: threading.Event, deliver: Deliver) -> None:
         """Poll, judge and write on schedule until ``stop`` is set (blocks: :meth:`run`

@@ -36,6 +36,7 @@ from gateway.plc import robot_link
 from gateway.runtime.metrics import GatewayMetrics
 from gateway.runtime.pipeline import (
     RobotPipeline,
+    close_fit_pool,
     detector_params,
     fit_worker_pool,
     warm_up,
@@ -171,10 +172,7 @@ async def run_gateway(
     finally:
         await flags.stop()
         metrics.close()
-        # Wait for the worker (at most the fit or warm-up it is running): an exit with
-        # the pool's manager thread still closing races CPython's exit hook, which then
-        # prints a traceback (EBADF on its wake-up pipe) after a clean shutdown.
-        fit_pool.shutdown(wait=True, cancel_futures=True)
+        close_fit_pool(fit_pool)
         for signum in (signal.SIGTERM, signal.SIGINT):
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
                 loop.remove_signal_handler(signum)

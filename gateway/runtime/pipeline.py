@@ -85,6 +85,7 @@ __all__ = [
     "RobotPipeline",
     "THRESHOLD_OVER_HIGH_MAX",
     "calibrated_detector",
+    "close_fit_pool",
     "detector_params",
     "fit_worker_pool",
     "model_check",
@@ -169,6 +170,13 @@ def fit_worker_pool() -> ProcessPoolExecutor:
     """
     return ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
                                initializer=limit_blas_threads_for_process)
+
+
+def close_fit_pool(pool: ProcessPoolExecutor) -> None:
+    """Cancel the pool's pending fits and wait for its worker (at most the fit or warm-up
+    it is running): an exit while the pool's manager thread is still closing races
+    CPython's exit hook, which then prints a traceback (EBADF on its wake-up pipe)."""
+    pool.shutdown(wait=True, cancel_futures=True)
 
 
 def warm_up() -> bool:
@@ -357,15 +365,14 @@ class RobotPipeline:
         return self._output
 
     def close(self) -> None:
-        """Forget pending fits (running ones finish in their worker, unused); waits for
-        a replacement worker's pool to shut down (an exit while it is still closing
-        races CPython's exit hook, which then prints a traceback)."""
+        """Forget pending fits (running ones finish in their worker, unused); close a
+        replacement worker's pool (:func:`close_fit_pool`: waits for it)."""
         for stop in self.stops.values():
             self._cancel_refit(stop)
             self._cancel_calibration(stop)
             self._cancel_recalibration_fit(stop)
         if self._own_pool is not None:
-            self._own_pool.shutdown(wait=True, cancel_futures=True)
+            close_fit_pool(self._own_pool)
 
     def _submit(self, fn, *args) -> Future:
         """``fit_pool.submit``; if the worker died (killed, out of memory) the pool is
